@@ -1,0 +1,1 @@
+"""Data package shipped with magrehab: the platform parameter file (``platform.toml``)."""

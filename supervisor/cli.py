@@ -1,0 +1,78 @@
+"""The ``magrehab`` command line: the composition root. Commands stay thin; work lives in the cores.
+
+Every user error (bad file, bad flag) is raised as ``UserInputError`` and printed by ``main`` as one
+line on stderr with exit code 2 — never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from supervisor.errors import UserInputError
+
+app = typer.Typer(
+    name="magrehab",
+    help="Monitoring and safety supervisor for a magnetically coupled upper-limb rehabilitation robot.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+characterize_app = typer.Typer(help="The paper's static and dynamic characterisation trials, in the model.",
+                               no_args_is_help=True)
+app.add_typer(characterize_app, name="characterize")
+
+PlatformOpt = Annotated[
+    Path | None, typer.Option("--platform", help="Platform parameter file (default: the shipped one).")
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
+
+
+def _emit_json(obj: object) -> None:
+    sys.stdout.write(json.dumps(obj, indent=None, allow_nan=False) + "\n")
+
+
+@characterize_app.command("static")
+def characterize_static(platform: PlatformOpt = None, json_out: JsonOpt = False) -> None:
+    """Bottom magnet locked, increasing calibration load pulling the top magnet: offset vs load."""
+    from estimation.characterize import render_static_table, static_trial
+    from supervisor.config import load_platform
+
+    result = static_trial(load_platform(platform))
+    if json_out:
+        _emit_json(result)
+    else:
+        render_static_table(result)
+
+
+@characterize_app.command("dynamic")
+def characterize_dynamic(platform: PlatformOpt = None, json_out: JsonOpt = False) -> None:
+    """60 cm travel at 10, 20 and 30 RPM with 0–1000 g on the armrest, on the simulated plant."""
+    from estimation.characterize import dynamic_trial, render_dynamic_table
+    from supervisor.config import load_platform
+
+    result = dynamic_trial(load_platform(platform))
+    if json_out:
+        _emit_json(result)
+    else:
+        render_dynamic_table(result)
+
+
+def main() -> None:
+    """Console entry point: run the app, turning UserInputError into one line and exit code 2."""
+    try:
+        app(standalone_mode=True)
+    except UserInputError as e:
+        sys.stderr.write(f"magrehab: error: {e}\n")
+        raise SystemExit(e.exit_code) from None
+    except KeyboardInterrupt:
+        sys.stderr.write("magrehab: interrupted\n")
+        raise SystemExit(130) from None
+
+
+if __name__ == "__main__":
+    main()

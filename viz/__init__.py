@@ -1,0 +1,1 @@
+"""Rerun: live timelines, recordings, replay and reports."""

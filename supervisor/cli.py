@@ -39,7 +39,7 @@ def _emit_json(obj: object) -> None:
 @characterize_app.command("static")
 def characterize_static(platform: PlatformOpt = None, json_out: JsonOpt = False) -> None:
     """Bottom magnet locked, increasing calibration load pulling the top magnet: offset vs load."""
-    from estimation.characterize import render_static_table, static_trial
+    from drivers.characterization import render_static_table, static_trial
     from supervisor.config import load_platform
 
     result = static_trial(load_platform(platform))
@@ -52,7 +52,7 @@ def characterize_static(platform: PlatformOpt = None, json_out: JsonOpt = False)
 @characterize_app.command("dynamic")
 def characterize_dynamic(platform: PlatformOpt = None, json_out: JsonOpt = False) -> None:
     """60 cm travel at 10, 20 and 30 RPM with 0–1000 g on the armrest, on the simulated plant."""
-    from estimation.characterize import dynamic_trial, render_dynamic_table
+    from drivers.characterization import dynamic_trial, render_dynamic_table
     from supervisor.config import load_platform
 
     result = dynamic_trial(load_platform(platform))

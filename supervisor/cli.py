@@ -64,14 +64,28 @@ def characterize_dynamic(platform: PlatformOpt = None, json_out: JsonOpt = False
 
 def main() -> None:
     """Console entry point: run the app, turning UserInputError into one line and exit code 2."""
+    from typer import Abort
+    from typer._click.exceptions import NoArgsIsHelpError, UsageError
+
     try:
-        app(standalone_mode=True)
+        code = app(standalone_mode=False)
+    except NoArgsIsHelpError as e:
+        typer.echo(e.ctx.get_help() if e.ctx else "")
+        raise SystemExit(2) from None
+    except UsageError as e:
+        where = e.ctx.command_path if e.ctx else "magrehab"
+        sys.stderr.write(f"magrehab: error: {e.format_message()} (see '{where} --help')\n")
+        raise SystemExit(2) from None
+    except Abort:
+        sys.stderr.write("magrehab: interrupted\n")
+        raise SystemExit(130) from None
     except UserInputError as e:
         sys.stderr.write(f"magrehab: error: {e}\n")
         raise SystemExit(e.exit_code) from None
     except KeyboardInterrupt:
         sys.stderr.write("magrehab: interrupted\n")
         raise SystemExit(130) from None
+    raise SystemExit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

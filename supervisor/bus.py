@@ -8,8 +8,10 @@ Why it looks like this (evidence in docs/bus.md):
   ports); gossip scouting fills in the rest of the mesh, ``connect/retry`` at a constant 100 ms makes
   start order irrelevant and brings a restarted node back within ~0.1-0.2 s;
 * lease 1 s: a frozen peer's liveliness token goes within about a second (default 10 s);
-* ``lowlatency`` transport with QoS off: ~4x faster round trip; it drops priorities (none of ours matter
-  more than "don't lose it"), congestion control BLOCK still holds (tested: 10 k messages, none lost);
+* ``lowlatency`` transport with QoS off: 64 B round trip p50 ~130 vs ~170 µs here (1.2-1.3x; the 4x of
+  STACK.md only shows with busy-polling receivers); it ignores priorities and cannot fragment (> 64 KB
+  messages; ours are < 1 KB); congestion control BLOCK still holds (10 k messages, none lost). A peer
+  with ``lowlatency=False`` still interoperates (the transport falls back);
 * received samples go from Zenoh's thread into one queue and are decoded and handled on ONE thread, so
   node handlers never run concurrently and never stall Zenoh's network threads.
 """

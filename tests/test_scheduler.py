@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import random
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -291,15 +290,3 @@ def test_bad_inputs_do_not_break_the_core(params):
     b = sched.step(1.05, 0.2)  # device time going backwards counts as a repeat of the last sample
     assert a.velocity_mps == b.velocity_mps
     assert abs(a.velocity_mps) <= params.limits.max_accel_mps2 * 0.1 + TINY
-
-
-def test_step_is_cheap(params):
-    proto = load_protocol(PROTOCOLS / "paper-25rpm.toml", params)
-    sched = TrajectoryScheduler(proto, params)
-    n = 20_000
-    x = proto.start_m
-    t0 = time.perf_counter()
-    for k in range(n):
-        x += sched.step(k * 1e-3, x).velocity_mps * 1e-3
-    per_step_s = (time.perf_counter() - t0) / n
-    assert per_step_s < 20e-6

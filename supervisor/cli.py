@@ -62,6 +62,62 @@ def characterize_dynamic(platform: PlatformOpt = None, json_out: JsonOpt = False
         render_dynamic_table(result)
 
 
+@app.command("sim")
+def sim(
+    scenario: Annotated[Path | None, typer.Option("--scenario", help="Scenario TOML (docs/scenarios.md).")] = None,
+    rate: Annotated[float | None, typer.Option("--rate", help="SAMPLE rate in Hz (default: the platform's).")] = None,
+    platform: PlatformOpt = None,
+    truth: Annotated[Path | None, typer.Option(
+        "--truth", help="Write the ground truth as JSON lines (simulation only).")] = None,
+    command_timeout: Annotated[float | None, typer.Option(
+        "--command-timeout", help="Firmware command timeout (s).")] = None,
+    duration: Annotated[float | None, typer.Option("--duration", help="Stop after this much device time (s).")] = None,
+) -> None:
+    """The simulated platform behind a pseudo-terminal: prints the device path, then speaks the serial protocol."""
+    from drivers.scenario import Scenario, load_scenario
+    from drivers.simulated import configure, run_sim
+    from supervisor.config import load_platform
+
+    params = configure(load_platform(platform), rate_hz=rate, command_timeout_s=command_timeout)
+    scen = load_scenario(scenario) if scenario is not None else Scenario()
+    raise SystemExit(run_sim(params, scen, truth_path=truth, duration_s=duration))
+
+
+@app.command("demo")
+def demo(
+    duration: Annotated[float | None, typer.Option("--duration", help="Stop after this many seconds.")] = None,
+    scenario: Annotated[Path | None, typer.Option("--scenario", help="Scenario TOML for the simulator.")] = None,
+    platform: PlatformOpt = None,
+) -> None:
+    """Drive the simulated platform back and forth at 15 RPM over its serial port, with a live status."""
+    from drivers.demo import run_demo
+    from supervisor.config import load_platform
+
+    raise SystemExit(run_demo(load_platform(platform), platform_path=platform, scenario_path=scenario,
+                              duration_s=duration))
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    scenarios: Annotated[list[Path], typer.Argument(help="Scenario files or directories of them.")],
+    protocol: Annotated[Path | None, typer.Option("--protocol", help="Trajectory protocol for every scenario "
+                                                  "(default: the scenario's own, else paper-15rpm).")] = None,
+    platform: PlatformOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Run scenarios in one process (simulated platform + the live cores), deterministic and fast: RMSE."""
+    from supervisor.config import load_platform
+    from supervisor.evaluation import evaluate
+    from supervisor.evaluation_report import render_evaluation
+    from supervisor.paths import DEFAULT_PROTOCOL
+
+    result = evaluate(load_platform(platform), scenarios, protocol, DEFAULT_PROTOCOL)
+    if json_out:
+        _emit_json(result)
+    else:
+        render_evaluation(result)
+
+
 def main() -> None:
     """Console entry point: run the app, turning UserInputError into one line and exit code 2."""
     from typer import Abort

@@ -1,0 +1,214 @@
+"""One EKF on the paper's model, with a disturbance-force state: filterpy's ExtendedKalmanFilter, nonlinear.
+
+State ``[x1_m, v1_mps, x2_m, v2_mps, disturbance_n]``. The fifth state is a slowly varying force on the
+top magnet (the hand, unmodelled friction): DESIGN.md §6 found it worth 2× in accuracy, because it lets the
+offset be read from the bottom magnet's force balance while the patient pushes. It is frozen (no process
+noise, no coupling into the update) while the filter believes the magnets are detached, where it is not
+observable and would otherwise soak up the error.
+
+filterpy's EKF is linear in ``predict()``: we override ``predict_x`` to integrate the nonlinear model with
+RK4 sub-steps and set ``F`` (the discrete transition Jacobian, the product of the sub-steps' ``I + J·h``)
+before ``predict()`` uses it (../shared/STACK.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from estimation.model import PlatformModel
+
+X1, V1, X2, V2, DIST = range(5)
+N_STATES = 5
+H_ENCODER = np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
+H_LASER = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
+_EYE = np.eye(N_STATES)
+
+
+@dataclass(frozen=True)
+class EkfTuning:
+    """Noise model and numerics of the filters. Units in the names; each default says why."""
+
+    # Integration sub-step: RK4 at 5 ms keeps ω·h ≈ 0.7 for the ~23 Hz coupling mode, well inside RK4's
+    # stability region (2.8); the measurement updates at every sample correct the small phase error.
+    max_substep_s: float = 5e-3
+    # tanh smoothing of sgn(v) in the friction model; wide enough that the filter's Jacobian stays tame.
+    friction_smoothing_mps: float = 2e-3
+    # Unmodelled accelerations (continuous white-noise densities), bottom and top magnet.
+    accel_noise_bottom_mps2_per_rthz: float = 0.05
+    accel_noise_top_mps2_per_rthz: float = 0.2
+    # Random walk of the disturbance force: hand forces change over ~1 s by a few newtons.
+    disturbance_walk_n_per_rthz: float = 3.0
+    # Motor force read-out noise, as the firmware reports it (platform file's motor.* noise).
+    motor_force_noise_n: float = 0.05
+    motor_force_noise_fraction: float = 0.05
+    # Initial uncertainty.
+    initial_position_sigma_m: float = 1e-3
+    initial_velocity_sigma_mps: float = 1e-2
+    initial_disturbance_sigma_n: float = 2.0
+    # Cap on the position variance of the top magnet: beyond this the estimate is meaningless anyway.
+    max_position_sigma_m: float = 1.0
+
+
+class CouplingEKF(ExtendedKalmanFilter):
+    """The 5-state EKF. ``propagate(dt_s, motor_force_n)`` then ``update_encoder`` / ``update_laser``."""
+
+    def __init__(self, model: PlatformModel, tuning: EkfTuning, x1_m: float, x2_m: float | None = None) -> None:
+        super().__init__(dim_x=N_STATES, dim_z=1)
+        self.model = model
+        self.tuning = tuning
+        self.x = np.array([[x1_m], [0.0], [x1_m if x2_m is None else x2_m], [0.0], [0.0]])
+        self.P = np.diag([tuning.initial_position_sigma_m**2, tuning.initial_velocity_sigma_mps**2,
+                          tuning.initial_position_sigma_m**2, tuning.initial_velocity_sigma_mps**2,
+                          tuning.initial_disturbance_sigma_n**2])
+        self._dt_s = 0.0
+        self._motor_force_n = 0.0
+        self._critical_m = model.critical_offset_m
+        self.detached = False
+
+    # -- prediction ---------------------------------------------------------------------------------------
+    def _substep(self, s: list[float], u: float, h: float) -> list[float]:
+        """One RK4 step of the smoothed model (``PlatformModel.derivatives``, inlined: the hot path)."""
+        m = self.model
+        force = m.coupling.force
+        fr = m.top_friction
+        smooth = self.tuning.friction_smoothing_mps
+        b1, inv_m1, inv_m2 = m.bottom_viscous_ns_per_m, 1.0 / m.m1_kg, 1.0 / m.m2_kg
+        fc_n, fs_n, vs, kv = fr.kinetic_n, fr.static_n, fr.stribeck_velocity_mps, fr.viscous_ns_per_m
+        dist = s[DIST]
+        exp, tanh = math.exp, math.tanh
+
+        def acc(x1: float, v1: float, x2: float, v2: float) -> tuple[float, float]:
+            f = force(x1 - x2)
+            r = v2 / vs
+            fric = (fc_n + (fs_n - fc_n) * exp(-r * r)) * tanh(v2 / smooth) + kv * v2
+            return (u - f - b1 * v1) * inv_m1, (f - fric + dist) * inv_m2
+
+        x1, v1, x2, v2 = s[X1], s[V1], s[X2], s[V2]
+        a1, a2 = acc(x1, v1, x2, v2)
+        hh = 0.5 * h
+        b1_, b2_ = acc(x1 + hh * v1, v1 + hh * a1, x2 + hh * v2, v2 + hh * a2)
+        v1b, v2b = v1 + hh * a1, v2 + hh * a2
+        c1, c2 = acc(x1 + hh * v1b, v1 + hh * b1_, x2 + hh * v2b, v2 + hh * b2_)
+        v1c, v2c = v1 + hh * b1_, v2 + hh * b2_
+        d1, d2 = acc(x1 + h * v1c, v1 + h * c1, x2 + h * v2c, v2 + h * c2)
+        v1d, v2d = v1 + h * c1, v2 + h * c2
+        w = h / 6.0
+        return [x1 + w * (v1 + 2 * v1b + 2 * v1c + v1d),
+                v1 + w * (a1 + 2 * b1_ + 2 * c1 + d1),
+                x2 + w * (v2 + 2 * v2b + 2 * v2c + v2d),
+                v2 + w * (a2 + 2 * b2_ + 2 * c2 + d2),
+                dist]
+
+    def _transition(self, s: list[float], dt: float) -> np.ndarray:
+        """Discrete transition Jacobian over ``dt``: exp(J·dt) to second order, J at the interval's start."""
+        j = np.zeros((N_STATES, N_STATES))
+        j[:4, :4] = self.model.jacobian((s[X1], s[V1], s[X2], s[V2]), self.tuning.friction_smoothing_mps)
+        if not self.detached:
+            j[V2, DIST] = 1.0 / self.model.m2_kg
+        jd = j * dt
+        return _EYE + jd + 0.5 * (jd @ jd)
+
+    def predict_x(self, u: float = 0.0) -> None:
+        """Integrate the model over the pending interval with RK4 sub-steps; also builds ``self.F``."""
+        dt = self._dt_s
+        n = max(1, math.ceil(dt / self.tuning.max_substep_s - 1e-9))
+        h = dt / n
+        s = self.x[:, 0].tolist()
+        self.F = self._transition(s, dt)
+        for _ in range(n):
+            s = self._substep(s, self._motor_force_n, h)
+        self.x = np.array(s).reshape(N_STATES, 1)
+
+    def _process_noise(self, dt: float) -> np.ndarray:
+        t = self.tuning
+        u = abs(self._motor_force_n)
+        force_sigma_n = t.motor_force_noise_n + t.motor_force_noise_fraction * u
+        q_v1 = (force_sigma_n * dt / self.model.m1_kg) ** 2 + t.accel_noise_bottom_mps2_per_rthz**2 * dt
+        q_v2 = t.accel_noise_top_mps2_per_rthz**2 * dt
+        q = np.zeros((N_STATES, N_STATES))
+        # Position noise from velocity noise over the interval (white-acceleration model, first order).
+        q[X1, X1], q[X1, V1], q[V1, X1], q[V1, V1] = q_v1 * dt * dt / 3, q_v1 * dt / 2, q_v1 * dt / 2, q_v1
+        q[X2, X2], q[X2, V2], q[V2, X2], q[V2, V2] = q_v2 * dt * dt / 3, q_v2 * dt / 2, q_v2 * dt / 2, q_v2
+        q[DIST, DIST] = 0.0 if self.detached else t.disturbance_walk_n_per_rthz**2 * dt
+        return q
+
+    def propagate(self, dt_s: float, motor_force_n: float) -> None:
+        """Predict over ``dt_s`` of device time with the measured motor force as the (held) input."""
+        if dt_s <= 0:
+            return
+        self.detached = abs(float(self.x[X1, 0] - self.x[X2, 0])) > self._critical_m
+        self._dt_s = dt_s
+        self._motor_force_n = motor_force_n
+        self.Q = self._process_noise(dt_s)
+        self.predict()
+        if self.detached:  # frozen: the disturbance neither moves nor correlates with the rest
+            self.P[DIST, :DIST] = 0.0
+            self.P[:DIST, DIST] = 0.0
+        cap = self.tuning.max_position_sigma_m**2
+        if self.P[X2, X2] > cap:
+            self.P[X2, :] *= math.sqrt(cap / self.P[X2, X2])
+            self.P[:, X2] *= math.sqrt(cap / self.P[X2, X2])
+
+    # -- updates --------------------------------------------------------------------------------------------
+    def innovation(self, h_row: np.ndarray, z: float, r: float) -> tuple[float, float]:
+        """Innovation and its variance for a scalar measurement, at the prior (for gating)."""
+        y = z - float((h_row @ self.x)[0, 0])
+        s = float((h_row @ self.P @ h_row.T)[0, 0]) + r
+        return y, s
+
+    def _update(self, index: int, z: float, r: float) -> None:
+        """Scalar update of a position measured directly (H selects one state).
+
+        Same algebra as filterpy's ``update`` (tests/test_ekf.py checks it to 1e-12), without its per-call
+        overhead (deepcopy, a general matrix inverse): ~4× cheaper, which is what lets ``evaluate`` run
+        two filters at 200 Hz far faster than real time.
+        """
+        p = self.P
+        pht = p[:, index].copy()
+        s = pht[index] + r
+        k = pht / s
+        y = z - self.x[index, 0]
+        self.x[:, 0] += k * y
+        p -= np.outer(k, pht)
+        self.P = 0.5 * (p + p.T)
+        self.y = np.array([[y]])
+        self.S = np.array([[s]])
+        self.K = k.reshape(N_STATES, 1)
+        if self.detached:
+            self.P[DIST, :DIST] = 0.0
+            self.P[:DIST, DIST] = 0.0
+
+    def update_encoder(self, x1_m: float, variance_m2: float) -> None:
+        self._update(X1, x1_m, variance_m2)
+
+    def update_laser(self, x2_m: float, variance_m2: float) -> None:
+        self._update(X2, x2_m, variance_m2)
+
+    def reset_top_to(self, x2_m: float, sigma_m: float) -> None:
+        """Re-initialise the top magnet at a trusted measurement (after persistent laser rejection)."""
+        self.x[X2, 0] = x2_m
+        self.x[V2, 0] = 0.0
+        self.P[X2, :] = 0.0
+        self.P[:, X2] = 0.0
+        self.P[V2, :] = 0.0
+        self.P[:, V2] = 0.0
+        self.P[X2, X2] = sigma_m**2
+        self.P[V2, V2] = self.tuning.initial_velocity_sigma_mps**2
+
+    # -- read-out -----------------------------------------------------------------------------------------------
+    @property
+    def state(self) -> tuple[float, ...]:
+        return tuple(self.x[:, 0].tolist())
+
+    @property
+    def sigma(self) -> tuple[float, ...]:
+        return tuple(np.sqrt(np.maximum(np.diag(self.P), 0.0)).tolist())
+
+    @property
+    def offset_sigma_m(self) -> float:
+        p = self.P
+        return math.sqrt(max(0.0, float(p[X1, X1] + p[X2, X2] - 2 * p[X1, X2])))

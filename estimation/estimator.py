@@ -1,0 +1,206 @@
+"""The estimator core: the paper's two EKFs side by side, and the fused estimate the rest of the system uses.
+
+- ``sensor``: encoder + laser (gated by ``LaserHealth``); reset to the laser when it has rejected it for long
+  (the magnets detached and the model lost the top magnet).
+- ``sensorless``: encoder only; the offset is observed through the bottom magnet's force balance.
+- ``fused``: the sensor-based filter while the laser is healthy, the sensorless one otherwise.
+
+Pure: one ``step(EstimatorInput)`` per device sample, device time only, no I/O — the same core runs live, in
+replay and in the in-process evaluation, so the same samples always give the same estimates, bit for bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from estimation.ekf import DIST, H_ENCODER, H_LASER, V1, X1, CouplingEKF, EkfTuning
+from estimation.health import LASER_STATUS_VALID, LaserHealth, LaserHealthTuning
+from estimation.model import PlatformModel
+from supervisor.config import PlatformParams
+
+SENSOR, SENSORLESS = "sensor", "sensorless"
+
+
+@dataclass(frozen=True)
+class EstimatorInput:
+    """What the estimator needs from one device sample (already in SI units)."""
+
+    seq: int
+    device_time_us: int
+    x1_m: float  # encoder position, at the centre of its count
+    laser_x2_m: float  # laser reading converted to the top magnet's position (meaningless unless valid)
+    laser_status: int
+    laser_seq: int
+    motor_force_n: float
+
+
+@dataclass(frozen=True)
+class FilterOutput:
+    x1_m: float
+    v1_mps: float
+    x2_m: float
+    v2_mps: float
+    disturbance_n: float
+    sigma: tuple[float, ...]
+    innovation: tuple[float, ...]  # (encoder, laser) of this step; 0 where no measurement
+    test_ratio: tuple[float, ...]  # (encoder, laser)
+    detached: bool
+
+
+@dataclass(frozen=True)
+class EstimatorOutput:
+    seq: int
+    device_time_us: int
+    mode: str  # which filter ``fused`` is, "sensor" or "sensorless"
+    sensor: FilterOutput
+    sensorless: FilterOutput
+    fused: FilterOutput
+    laser_health: str
+    offset_m: float
+    offset_sigma_m: float
+    coupling_force_n: float  # the coupling force as seen through the bottom magnet's force balance
+    resets: int = 0
+
+
+@dataclass(frozen=True)
+class EstimatorTuning:
+    ekf: EkfTuning = field(default_factory=EkfTuning)
+    laser: LaserHealthTuning = field(default_factory=LaserHealthTuning)
+    # Sensorless re-sync after a recapture: a filter that believes the magnets apart, seeing this much
+    # coupling force through the bottom magnet (well above the ~0.1 N read-out noise, below the top magnet's
+    # static friction that a recapture must overcome), re-initialises the offset on the attached branch.
+    recapture_force_n: float = 0.6
+    # Low-pass time constant of the force balance used for that decision.
+    force_balance_tau_s: float = 0.02
+    recapture_sigma_m: float = 1e-3
+
+
+class _Filter:
+    """One EKF plus the bookkeeping of its last innovations."""
+
+    def __init__(self, model: PlatformModel, tuning: EkfTuning, x1_m: float) -> None:
+        self.ekf = CouplingEKF(model, tuning, x1_m)
+        self.innovation = [0.0, 0.0]
+        self.test_ratio = [0.0, 0.0]
+
+    def output(self) -> FilterOutput:
+        s = self.ekf.state
+        return FilterOutput(x1_m=s[0], v1_mps=s[1], x2_m=s[2], v2_mps=s[3], disturbance_n=s[4],
+                            sigma=self.ekf.sigma, innovation=tuple(self.innovation),
+                            test_ratio=tuple(self.test_ratio), detached=self.ekf.detached)
+
+
+class DualEstimator:
+    """Runs the sensor-based and sensorless filters and chooses the fused estimate by laser health."""
+
+    def __init__(self, params: PlatformParams, tuning: EstimatorTuning | None = None,
+                 hand_load_kg: float | None = None) -> None:
+        self.params = params
+        self.tuning = tuning or EstimatorTuning()
+        self.model = PlatformModel.from_params(params, hand_load_kg)
+        self.health = LaserHealth(self.tuning.laser)
+        self.encoder_var_m2 = params.encoder_m_per_count**2 / 12.0
+        self.laser_var_m2 = params.laser.noise_m**2
+        self._encoder_gate = self.tuning.laser.gate_sigma
+        self.sensor: _Filter | None = None
+        self.sensorless: _Filter | None = None
+        self._last_time_us: int | None = None
+        self._last_laser_seq: int | None = None
+        self._force_balance_n = 0.0
+        self._prev_v1 = 0.0
+        self.resets = 0
+        self.mode = SENSORLESS
+
+    def _init(self, x1_m: float) -> None:
+        # At session start the armrest sits on the bottom magnet: both filters start coupled (x2 = x1).
+        self.sensor = _Filter(self.model, self.tuning.ekf, x1_m)
+        self.sensorless = _Filter(self.model, self.tuning.ekf, x1_m)
+
+    def step(self, s: EstimatorInput) -> EstimatorOutput:
+        if self.sensor is None or self._last_time_us is None:
+            self._init(s.x1_m)
+            dt = 0.0
+        else:
+            dt = (s.device_time_us - self._last_time_us) * 1e-6
+        self._last_time_us = s.device_time_us
+        t_s = s.device_time_us * 1e-6
+        assert self.sensor is not None and self.sensorless is not None
+        for f in (self.sensor, self.sensorless):
+            f.ekf.propagate(dt, s.motor_force_n)
+            f.innovation = [0.0, 0.0]
+            f.test_ratio = [0.0, 0.0]
+            self._fuse_encoder(f, s.x1_m)
+        self._laser(s, t_s)
+        self._force_balance(s, dt)
+        self._recapture(self.sensorless)
+        self.mode = SENSOR if self.health.healthy else SENSORLESS
+        sensor, sensorless = self.sensor.output(), self.sensorless.output()
+        fused_filter, fused = (self.sensor, sensor) if self.mode == SENSOR else (self.sensorless, sensorless)
+        return EstimatorOutput(
+            seq=s.seq, device_time_us=s.device_time_us, mode=self.mode, sensor=sensor,
+            sensorless=sensorless, fused=fused, laser_health=self.health.state,
+            offset_m=fused.x1_m - fused.x2_m, offset_sigma_m=fused_filter.ekf.offset_sigma_m,
+            coupling_force_n=self._force_balance_n, resets=self.resets)
+
+    def _fuse_encoder(self, f: _Filter, x1_m: float) -> None:
+        y, var = f.ekf.innovation(H_ENCODER, x1_m, self.encoder_var_m2)
+        f.innovation[0] = y
+        f.test_ratio[0] = y * y / (self._encoder_gate**2 * var)
+        f.ekf.update_encoder(x1_m, self.encoder_var_m2)
+
+    def _laser(self, s: EstimatorInput, t_s: float) -> None:
+        self.health.on_time(t_s)
+        if s.laser_seq == self._last_laser_seq:
+            return
+        self._last_laser_seq = s.laser_seq
+        if s.laser_status != LASER_STATUS_VALID:
+            self.health.on_invalid(t_s)
+            return
+        f = self.sensor
+        assert f is not None
+        y, var = f.ekf.innovation(H_LASER, s.laser_x2_m, self.laser_var_m2)
+        ratio = self.health.test_ratio_of(y, var)
+        f.innovation[1] = y
+        f.test_ratio[1] = ratio
+        if self.health.on_reading(t_s, ratio):
+            f.ekf.update_laser(s.laser_x2_m, self.laser_var_m2)
+        elif self.health.state == "failed":
+            f.ekf.reset_top_to(s.laser_x2_m, self.params.laser.noise_m)
+            self.health.acknowledge_reset()
+            self.resets += 1
+
+    def _force_balance(self, s: EstimatorInput, dt: float) -> None:
+        """Coupling force seen through the bottom magnet: motor force minus its inertia and viscous drag."""
+        assert self.sensorless is not None
+        v1 = self.sensorless.ekf.state[V1]
+        if dt <= 0:
+            self._prev_v1 = v1
+            return
+        a1 = (v1 - self._prev_v1) / dt
+        self._prev_v1 = v1
+        seen = s.motor_force_n - self.model.m1_kg * a1 - self.model.bottom_viscous_ns_per_m * v1
+        alpha = dt / (self.tuning.force_balance_tau_s + dt)
+        self._force_balance_n += alpha * (seen - self._force_balance_n)
+
+    def _recapture(self, f: _Filter) -> None:
+        """A filter that lost the top magnet re-finds it once the bottom magnet feels the coupling again."""
+        if not f.ekf.detached or abs(self._force_balance_n) < self.tuning.recapture_force_n:
+            return
+        offset = self.model.coupling.offset_for_force(self._force_balance_n)
+        if offset is None:
+            return
+        x1 = f.ekf.state[X1]
+        f.ekf.reset_top_to(x1 - offset, self.tuning.recapture_sigma_m)
+        f.ekf.x[DIST, 0] = 0.0
+        f.ekf.detached = False
+        self.resets += 1
+
+
+def laser_x2_m(params: PlatformParams, range_mm: int) -> float:
+    """Top magnet position from a laser range: the sensor sits at ``laser.position_m`` looking along +x."""
+    return params.laser.position_m + range_mm * 1e-3
+
+
+def encoder_x1_m(params: PlatformParams, counts: int) -> float:
+    """Bottom magnet position at the centre of its encoder count (the count is a floor)."""
+    return (counts + 0.5) * params.encoder_m_per_count

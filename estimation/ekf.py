@@ -104,13 +104,17 @@ class CouplingEKF(ExtendedKalmanFilter):
                 dist]
 
     def _transition(self, s: list[float], dt: float) -> np.ndarray:
-        """Discrete transition Jacobian over ``dt``: exp(J·dt) to second order, J at the interval's start."""
+        """Discrete transition Jacobian over ``dt``: exp(J·dt) to fourth order (RK4's), J at the start.
+
+        The coupling mode has ω·dt ≈ 0.7 at 200 Hz, so a second-order series would be 8 % off.
+        """
         j = np.zeros((N_STATES, N_STATES))
         j[:4, :4] = self.model.jacobian((s[X1], s[V1], s[X2], s[V2]), self.tuning.friction_smoothing_mps)
         if not self.detached:
             j[V2, DIST] = 1.0 / self.model.m2_kg
-        jd = j * dt
-        return _EYE + jd + 0.5 * (jd @ jd)
+        a = j * dt
+        a2 = a @ a
+        return _EYE + a + a2 @ (_EYE / 2.0 + a / 6.0 + a2 / 24.0)
 
     def predict_x(self, u: float = 0.0) -> None:
         """Integrate the model over the pending interval with RK4 sub-steps; also builds ``self.F``."""

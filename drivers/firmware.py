@@ -14,9 +14,11 @@ Reflexes (the lowest safety layer, DESIGN.md §3.3):
 - Command timeout: the COMMAND stream is the host's heartbeat. No accepted COMMAND for longer than
   ``firmware.command_timeout_s`` while the motor is enabled → set-point 0 at once, EVENT_TIMEOUT_STOP,
   FLAG_TIMEOUT_STOP. It clears with the next accepted COMMAND (the heartbeat is back) or a RESET.
-Reflex stops bypass the slew limiter: the drive's servo brakes at its force limit, which stops the slider
-within ~1 mm from the top speed — well inside the coupling's hold (the top magnet's kinetic energy at
-0.088 m/s stretches the ~6000 N/m coupling by ~1.3 mm, below the ~3.5 mm critical offset).
+Reflex stops bypass the slew limiter: the set-point drops to 0 and the drive's velocity loop brakes. With
+the platform file's servo (kp 80 N·s/m against ~1.7 kg of coupled mass, τ ≈ 20 ms) the slider stops within
+~50 ms and ~1.5 mm from the top speed — inside the end-stop interrupter, and the coupling holds (the top
+magnet's kinetic energy at 0.088 m/s would stretch the ~6000 N/m coupling by ~1.3 mm, below the ~3.5 mm
+critical offset; measured: 0.64 mm).
 """
 
 from __future__ import annotations

@@ -204,7 +204,7 @@ class SimulatedFirmware:
         self.setpoint_mps += lim if dv > lim else (-lim if dv < -lim else dv)
         plant = self.plant
         t_s = self.ticks / self._physics_rate_hz
-        self._hand_force_n = self.patient.hand_force_n(t_s, plant.state.v2_mps)
+        self._hand_force_n = self.patient.hand_force_n(t_s, plant.state.x2_m, plant.state.v2_mps)
         state = plant.step(self.setpoint_mps, self._hand_force_n)
         self.ticks += 1
         self.now_us = round(self.ticks * US_PER_S / self._physics_rate_hz)

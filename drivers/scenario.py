@@ -115,6 +115,8 @@ class Scenario:
     sensors: tuple[tuple[str, float], ...] = ()  # (sensor key, absolute value), sorted
     perturbations: tuple[Perturbation, ...] = ()
     laser_blocks: tuple[LaserBlock, ...] = ()
+    # Trajectory protocol this participant runs (a path, relative to the scenario file); None: the caller's.
+    protocol: str | None = None
     path: str = ""
 
     def world_params(self, params: PlatformParams) -> PlatformParams:
@@ -127,7 +129,7 @@ class Scenario:
         return world
 
 
-_TOP_KEYS = {"name", "seed", "duration_s", "participant", "plant", "sensors", "perturbation", "laser_block"}
+_TOP_KEYS = {"name", "seed", "duration_s", "protocol", "participant", "plant", "sensors", "perturbation", "laser_block"}
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -144,8 +146,11 @@ def load_scenario(path: str | Path) -> Scenario:
     duration = doc.get("duration_s")
     if duration is not None:
         duration = _number(p, "duration_s", duration, SCENARIO_DURATION_RANGE_S, "s")
+    protocol = doc.get("protocol")
+    if protocol is not None and (not isinstance(protocol, str) or not protocol.strip()):
+        raise UserInputError(f"{p}: protocol: expected a protocol file path (string), got {protocol!r}")
     return Scenario(
-        name=name, seed=seed, duration_s=duration,
+        name=name, seed=seed, duration_s=duration, protocol=protocol,
         participant=_participant(p, _table(p, "participant", doc.get("participant", {}))),
         plant_factors=_plant(p, _table(p, "plant", doc.get("plant", {}))),
         sensors=_sensors(p, _table(p, "sensors", doc.get("sensors", {}))),

@@ -40,6 +40,10 @@ class EkfTuning:
     # Unmodelled accelerations (continuous white-noise densities), bottom and top magnet.
     accel_noise_bottom_mps2_per_rthz: float = 0.05
     accel_noise_top_mps2_per_rthz: float = 0.2
+    # While detached the hand's force on the top magnet is unknown (a spasm: tens of newtons on ~1.5 kg) and
+    # the frozen disturbance cannot follow it: the top magnet's acceleration noise is then much larger, so
+    # the laser, not a model that lost the magnet, decides where it is.
+    accel_noise_top_detached_mps2_per_rthz: float = 3.0
     # Random walk of the disturbance force: hand forces change over ~1 s by a few newtons.
     disturbance_walk_n_per_rthz: float = 3.0
     # Motor force read-out noise, as the firmware reports it (platform file's motor.* noise).
@@ -132,7 +136,8 @@ class CouplingEKF(ExtendedKalmanFilter):
         u = abs(self._motor_force_n)
         force_sigma_n = t.motor_force_noise_n + t.motor_force_noise_fraction * u
         q_v1 = (force_sigma_n * dt / self.model.m1_kg) ** 2 + t.accel_noise_bottom_mps2_per_rthz**2 * dt
-        q_v2 = t.accel_noise_top_mps2_per_rthz**2 * dt
+        q_top = t.accel_noise_top_detached_mps2_per_rthz if self.detached else t.accel_noise_top_mps2_per_rthz
+        q_v2 = q_top**2 * dt
         q = np.zeros((N_STATES, N_STATES))
         # Position noise from velocity noise over the interval (white-acceleration model, first order).
         q[X1, X1], q[X1, V1], q[V1, X1], q[V1, V1] = q_v1 * dt * dt / 3, q_v1 * dt / 2, q_v1 * dt / 2, q_v1
@@ -144,7 +149,10 @@ class CouplingEKF(ExtendedKalmanFilter):
         """Predict over ``dt_s`` of device time with the measured motor force as the (held) input."""
         if dt_s <= 0:
             return
+        was_detached = self.detached
         self.detached = abs(float(self.x[X1, 0] - self.x[X2, 0])) > self._critical_m
+        if was_detached and not self.detached:
+            self._restart_disturbance()
         self._dt_s = dt_s
         self._motor_force_n = motor_force_n
         self.Q = self._process_noise(dt_s)
@@ -191,6 +199,13 @@ class CouplingEKF(ExtendedKalmanFilter):
 
     def update_laser(self, x2_m: float, variance_m2: float) -> None:
         self._update(X2, x2_m, variance_m2)
+
+    def _restart_disturbance(self) -> None:
+        """Re-attached: the value frozen at the detachment (often a spasm's) is stale; learn it again."""
+        self.x[DIST, 0] = 0.0
+        self.P[DIST, :] = 0.0
+        self.P[:, DIST] = 0.0
+        self.P[DIST, DIST] = self.tuning.initial_disturbance_sigma_n**2
 
     def reset_top_to(self, x2_m: float, sigma_m: float) -> None:
         """Re-initialise the top magnet at a trusted measurement (after persistent laser rejection)."""

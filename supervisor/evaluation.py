@@ -83,7 +83,6 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     last_detached_s = -math.inf
     max_switch_jump_sigma = 0.0
     prev_mode: str | None = None
-    prev_x2: float | None = None
     mode_switches = 0
     command_seq = 0
     samples = 0
@@ -116,10 +115,12 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
                     acc.add(f"{name}.x2", f.x2_m - truth.x2_m)
                 acc.add("follow_baseline.x2", x1 - truth.x2_m)
             if prev_mode is not None and est.mode != prev_mode:
+                # The jump a switch makes: the two filters' x2 on the same sample, in the new one's σ.
                 mode_switches += 1
-                sigma = max(est.fused.sigma[2], 1e-9)
-                max_switch_jump_sigma = max(max_switch_jump_sigma, abs(est.fused.x2_m - prev_x2) / sigma)
-            prev_mode, prev_x2 = est.mode, est.fused.x2_m
+                if is_coupled:
+                    jump = abs(est.sensor.x2_m - est.sensorless.x2_m) / max(est.fused.sigma[2], 1e-9)
+                    max_switch_jump_sigma = max(max_switch_jump_sigma, jump)
+            prev_mode = est.mode
     return {
         "name": scenario.name,
         "path": scenario.path,
@@ -131,7 +132,7 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
         "rmse_m": whole.table(),
         "rmse_coupled_m": coupled.table(),
         "mode_switches": mode_switches,
-        "max_switch_jump_sigma": max_switch_jump_sigma,
+        "max_switch_jump_sigma": max_switch_jump_sigma,  # over switches while coupled
         "laser_resets": estimator.resets,
     }
 

@@ -57,9 +57,10 @@ def test_blocking_switches_fused_to_sensorless_within_100ms_without_a_jump(block
     switch = next(((t, i) for i, (t, e, _) in enumerate(blocked_run) if t >= BLOCK_AT_S and e.mode == SENSORLESS))
     t_switch, i = switch
     assert t_switch - BLOCK_AT_S <= 0.100
-    prev, now = blocked_run[i - 1][1], blocked_run[i][1]
-    jump = abs(now.fused.x2_m - prev.fused.x2_m)
-    assert jump <= 3 * max(prev.fused.sigma[2], now.fused.sigma[2])
+    now = blocked_run[i][1]
+    # The switch itself moves x2 from one filter's estimate to the other's, on the same sample.
+    jump = abs(now.sensor.x2_m - now.sensorless.x2_m)
+    assert jump <= 3 * now.fused.sigma[2]
     during = [e for t, e, _ in blocked_run if t_switch <= t < BLOCK_AT_S + BLOCK_FOR_S]
     assert all(e.mode == SENSORLESS for e in during)
     assert {e.laser_health for e in during} <= {"invalid", "stale"}

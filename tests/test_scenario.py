@@ -110,3 +110,13 @@ def test_bad_files_name_file_key_and_expectation(tmp_path: Path, text: str, expe
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(UserInputError, match="scenario file not found"):
         load_scenario(tmp_path / "nope.toml")
+
+
+def test_protocol_key_is_a_path_string(tmp_path):
+    ok = tmp_path / "ok.toml"
+    ok.write_text('name = "a"\nseed = 1\nprotocol = "../protocols/paper-15rpm.toml"\n')
+    assert load_scenario(ok).protocol == "../protocols/paper-15rpm.toml"
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "a"\nseed = 1\nprotocol = 15\n')
+    with pytest.raises(UserInputError, match=r"protocol: expected a protocol file path"):
+        load_scenario(bad)

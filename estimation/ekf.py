@@ -166,11 +166,9 @@ class CouplingEKF(ExtendedKalmanFilter):
             self.P[:, X2] *= math.sqrt(cap / self.P[X2, X2])
 
     # -- updates --------------------------------------------------------------------------------------------
-    def innovation(self, h_row: np.ndarray, z: float, r: float) -> tuple[float, float]:
-        """Innovation and its variance for a scalar measurement, at the prior (for gating)."""
-        y = z - float((h_row @ self.x)[0, 0])
-        s = float((h_row @ self.P @ h_row.T)[0, 0]) + r
-        return y, s
+    def innovation(self, index: int, z: float, r: float) -> tuple[float, float]:
+        """Innovation and its variance for a direct measurement of state ``index``, at the prior (gating)."""
+        return z - float(self.x[index, 0]), float(self.P[index, index]) + r
 
     def _update(self, index: int, z: float, r: float) -> None:
         """Scalar update of a position measured directly (H selects one state).

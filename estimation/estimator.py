@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from estimation.ekf import DIST, H_ENCODER, H_LASER, V1, X1, CouplingEKF, EkfTuning
+from estimation.ekf import DIST, V1, X1, X2, CouplingEKF, EkfTuning
 from estimation.health import LASER_STATUS_VALID, LaserHealth, LaserHealthTuning
 from estimation.model import PlatformModel
 from supervisor.config import PlatformParams
@@ -143,7 +143,7 @@ class DualEstimator:
             coupling_force_n=self._force_balance_n, resets=self.resets)
 
     def _fuse_encoder(self, f: _Filter, x1_m: float) -> None:
-        y, var = f.ekf.innovation(H_ENCODER, x1_m, self.encoder_var_m2)
+        y, var = f.ekf.innovation(X1, x1_m, self.encoder_var_m2)
         f.innovation[0] = y
         f.test_ratio[0] = y * y / (self._encoder_gate**2 * var)
         f.ekf.update_encoder(x1_m, self.encoder_var_m2)
@@ -158,7 +158,7 @@ class DualEstimator:
             return
         f = self.sensor
         assert f is not None
-        y, var = f.ekf.innovation(H_LASER, s.laser_x2_m, self.laser_var_m2)
+        y, var = f.ekf.innovation(X2, s.laser_x2_m, self.laser_var_m2)
         ratio = self.health.test_ratio_of(y, var)
         f.innovation[1] = y
         f.test_ratio[1] = ratio

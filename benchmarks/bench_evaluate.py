@@ -1,0 +1,64 @@
+"""Speed of `magrehab evaluate` as a multiple of real time, for one paper scenario on one core.
+
+Prints ONE JSON line. Baseline in the same run: the simulated platform's firmware core alone over the same
+device time (the floor evaluate cannot go below), so the ratio says what the estimator, scheduler and the
+closed loop add. Target (issue 3): evaluate ≥ 50× real time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from drivers.firmware import SimulatedFirmware  # noqa: E402
+from drivers.protocol import Command  # noqa: E402
+from drivers.scenario import load_scenario  # noqa: E402
+from supervisor.config import load_platform  # noqa: E402
+from supervisor.evaluation import run_scenario  # noqa: E402
+from supervisor.protocol_file import load_protocol  # noqa: E402
+
+SCENARIO = ROOT / "scenarios" / "paper-12" / "participant-02.toml"
+PROTOCOL = ROOT / "protocols" / "paper-25rpm.toml"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--device-seconds", type=float, default=60.0)
+    args = ap.parse_args()
+    params = load_platform()
+    scenario = dataclasses.replace(load_scenario(SCENARIO), duration_s=args.device_seconds)
+    protocol = load_protocol(PROTOCOL, params)
+
+    t0 = time.process_time()
+    result = run_scenario(params, scenario, protocol)
+    evaluate_cpu_s = time.process_time() - t0
+
+    fw = SimulatedFirmware(params, scenario)
+    t0 = time.process_time()
+    for i in range(round(args.device_seconds * params.firmware.physics_rate_hz)):
+        if i % 5 == 0:
+            fw.handle(Command(i, 0.02, True))
+        fw.tick()
+    firmware_cpu_s = time.process_time() - t0
+
+    speed = result["duration_s"] / evaluate_cpu_s
+    print(json.dumps({
+        "bench": "evaluate_speed",
+        "scenario": SCENARIO.name,
+        "device_s": result["duration_s"],
+        "evaluate_speed_x": round(speed, 1),
+        "firmware_only_speed_x": round(args.device_seconds / firmware_cpu_s, 1),
+        "ratio_to_firmware_only": round(firmware_cpu_s / evaluate_cpu_s, 3),
+        "target_x": 50,
+    }))
+
+
+if __name__ == "__main__":
+    main()

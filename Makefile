@@ -14,8 +14,10 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# A simulated session: every node as its own process, live status; Ctrl-C stops the motor, then the nodes.
+# (`magrehab demo` is still there: the simulator driven directly over its serial port, no bus.)
 run: $(STAMP)
-	$(BIN)/magrehab demo
+	$(BIN)/magrehab session start --sim --protocol protocols/paper-15rpm.toml
 
 test: $(STAMP)
 	$(BIN)/ruff check .

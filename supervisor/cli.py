@@ -72,6 +72,14 @@ def sim(
     command_timeout: Annotated[float | None, typer.Option(
         "--command-timeout", help="Firmware command timeout (s).")] = None,
     duration: Annotated[float | None, typer.Option("--duration", help="Stop after this much device time (s).")] = None,
+    session: Annotated[str | None, typer.Option(
+        "--session", help="Also join this session's bus as node 'sim' (truth out, fault injections in).")] = None,
+    listen: Annotated[list[str] | None, typer.Option("--listen", help="Bus endpoint to listen on (repeatable).")
+                      ] = None,
+    connect: Annotated[list[str] | None, typer.Option("--connect", help="Bus endpoint to connect to (repeatable).")
+                       ] = None,
+    link: Annotated[Path | None, typer.Option(
+        "--link", help="Keep a symlink to the current pty here (survives unplug_serial).")] = None,
 ) -> None:
     """The simulated platform behind a pseudo-terminal: prints the device path, then speaks the serial protocol."""
     from drivers.scenario import Scenario, load_scenario
@@ -80,7 +88,17 @@ def sim(
 
     params = configure(load_platform(platform), rate_hz=rate, command_timeout_s=command_timeout)
     scen = load_scenario(scenario) if scenario is not None else Scenario()
-    raise SystemExit(run_sim(params, scen, truth_path=truth, duration_s=duration))
+    bus_args = None
+    if session is not None:
+        from supervisor.node_args import node_parser, parse_node_args
+
+        argv = ["--session", session, *(f"--listen={e}" for e in listen or ()),
+                *(f"--connect={e}" for e in connect or ())]
+        bus_args = parse_node_args(node_parser("magrehab sim", "sim bus flags"), argv)
+    elif listen or connect:
+        raise UserInputError("--listen/--connect: need --session (the bus is optional for the simulator)")
+    raise SystemExit(run_sim(params, scen, truth_path=truth, duration_s=duration, bus_args=bus_args,
+                             link_path=link))
 
 
 @app.command("demo")
@@ -116,6 +134,63 @@ def evaluate_cmd(
         _emit_json(result)
     else:
         render_evaluation(result)
+
+
+session_app = typer.Typer(help="Run a session: every node as its own process on the bus, with a live status.",
+                          no_args_is_help=True)
+app.add_typer(session_app, name="session")
+
+
+@session_app.command("start")
+def session_start(
+    sim: Annotated[bool, typer.Option("--sim", help="Run on the simulated platform (launches 'magrehab sim').")
+                   ] = False,
+    port: Annotated[str | None, typer.Option("--port", help="Serial port of the real platform, e.g. /dev/ttyACM0.")
+                    ] = None,
+    scenario: Annotated[Path | None, typer.Option("--scenario", help="Scenario TOML for the simulator.")] = None,
+    protocol: Annotated[Path | None, typer.Option(
+        "--protocol", help="Trajectory protocol TOML (default: protocols/paper-15rpm.toml).")] = None,
+    duration: Annotated[float | None, typer.Option(
+        "--duration", help="End after this many seconds of protocol (default: at the protocol's end).")] = None,
+    rate: Annotated[float | None, typer.Option("--rate", help="Simulator SAMPLE rate in Hz (--sim only).")] = None,
+    session: Annotated[str | None, typer.Option(
+        "--session", help="Session name (default: s-<UTC timestamp>).")] = None,
+    connect: Annotated[list[str] | None, typer.Option(
+        "--connect", help="Endpoint of a node on another host (e.g. the driver); repeatable.")] = None,
+    no_status: Annotated[bool, typer.Option(
+        "--no-status", help="One status line per second instead of the live panel (auto when not a TTY).")] = False,
+    run_dir: Annotated[Path | None, typer.Option(
+        "--run-dir", help="Where endpoints.json and the node logs go (default: recordings/<session>/).")] = None,
+    platform: PlatformOpt = None,
+) -> None:
+    """Start a session: launch the nodes, show their status, stop the motor and the nodes at the end."""
+    from supervisor.paths import DEFAULT_PROTOCOL
+    from supervisor.session import SessionOptions, default_session_name, run_session
+
+    opts = SessionOptions(
+        session=session or default_session_name(), protocol=protocol or DEFAULT_PROTOCOL, sim=sim, port=port,
+        scenario=scenario, rate_hz=rate, duration_s=duration, platform=platform, connect=tuple(connect or ()),
+        status_panel=not no_status and sys.stdout.isatty(), run_dir=run_dir)
+    raise SystemExit(run_session(opts))
+
+
+@app.command("node", context_settings={"allow_extra_args": True, "ignore_unknown_options": True,
+                                       "help_option_names": []})
+def node_cmd(
+    ctx: typer.Context,
+    name: Annotated[str, typer.Argument(help="driver, estimator, scheduler, supervisor or sim.")],
+) -> None:
+    """Run one node in the foreground (multi-host sessions): NAME, then that node's flags (--session ...)."""
+    import os
+
+    from supervisor.node_names import NODE_MODULES
+
+    if name not in NODE_MODULES:
+        raise UserInputError(f"node {name!r}: expected one of {', '.join(NODE_MODULES)}")
+    module, lead = NODE_MODULES[name]
+    argv = [sys.executable, "-m", module, *lead, *ctx.args]
+    sys.stdout.flush()
+    os.execv(sys.executable, argv)
 
 
 def main() -> None:

@@ -1,0 +1,100 @@
+"""The command line every node process shares: ``--session``, ``--listen``, ``--connect``, ``--platform``.
+
+Why one helper: the session launcher starts each node as ``python -m <module> <these flags>``, and an operator
+runs the same flags by hand on another host (``magrehab node NAME ...``); both must mean the same thing for
+every node. A bad flag, session name, endpoint or platform file is one line on stderr and exit code 2, never
+argparse's usage block or a traceback (DESIGN §3.7).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NoReturn
+
+from supervisor.bus import BusConfig, Node, endpoints
+from supervisor.errors import UserInputError
+from supervisor.keys import SessionKeys
+
+DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
+"""Loopback on a free port unless told otherwise: nothing is reachable from the network by accident."""
+
+_ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse that raises UserInputError (one line) instead of printing usage and exiting."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UserInputError(f"{message} (see '{self.prog} --help')")
+
+
+def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """A parser with the common node flags; the node adds its own before calling ``parse_node_args``."""
+    p = _OneLineParser(prog=prog, description=description, allow_abbrev=False)
+    p.add_argument("--session", required=True, help="Session name (the key namespace), [A-Za-z0-9_-]{1,64}.")
+    p.add_argument("--listen", action="append", default=[], metavar="EP",
+                   help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:0).")
+    p.add_argument("--connect", action="append", default=[], metavar="EP",
+                   help="Zenoh endpoint of another node to connect to (repeatable, or comma-separated).")
+    p.add_argument("--platform", type=Path, default=None, metavar="FILE",
+                   help="Platform parameter file (default: the shipped one).")
+    return p
+
+
+@dataclass(frozen=True)
+class NodeArgs:
+    """The parsed common flags, ready to use, plus the node's own flags in ``extra``."""
+
+    keys: SessionKeys
+    bus: BusConfig
+    platform: Path | None
+    extra: argparse.Namespace
+
+
+def check_endpoints(values: Sequence[str], flag: str) -> tuple[str, ...]:
+    """Normalise and validate endpoint flags (``proto/address``), UserInputError naming the bad one."""
+    eps = endpoints(values)
+    for ep in eps:
+        if not _ENDPOINT_RE.fullmatch(ep):
+            raise UserInputError(f"{flag} {ep!r}: expected a Zenoh endpoint such as tcp/127.0.0.1:7447")
+    return eps
+
+
+def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> NodeArgs:
+    """Parse ``argv`` (default ``sys.argv[1:]``) into session keys, bus config and the node's own flags."""
+    ns = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    keys = SessionKeys(ns.session)
+    listen = check_endpoints(ns.listen, "--listen") or DEFAULT_LISTEN
+    bus = BusConfig(listen=listen, connect=check_endpoints(ns.connect, "--connect"))
+    if ns.platform is not None and not ns.platform.is_file():
+        raise UserInputError(f"--platform {ns.platform}: file not found")
+    return NodeArgs(keys=keys, bus=bus, platform=ns.platform, extra=ns)
+
+
+def open_node(args: NodeArgs, name: str, *, signals: bool = True) -> Node:
+    """Open the node's bus session (and, from the main thread, make SIGINT/SIGTERM end ``run()``)."""
+    node = Node(args.bus, args.keys, name)
+    if signals:
+        node.install_signal_handlers()
+    try:
+        node.open()
+    except Exception as e:  # zenoh.ZError: a bad or busy endpoint is the user's flag, not a crash
+        raise UserInputError(f"{name}: cannot open the bus on {', '.join(args.bus.listen)}: {e}") from None
+    return node
+
+
+def node_main(main: Callable[[list[str]], int], prog: str) -> NoReturn:
+    """Run a node's ``main(argv)``; a UserInputError becomes one line on stderr and exit code 2."""
+    try:
+        code = main(sys.argv[1:])
+    except UserInputError as e:
+        sys.stderr.write(f"{prog}: error: {e}\n")
+        raise SystemExit(e.exit_code) from None
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    raise SystemExit(code)

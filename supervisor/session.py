@@ -1,0 +1,412 @@
+"""The session launcher: start every node as its own process on a loopback mesh, watch them, stop them safely.
+
+Why it looks like this (docs/architecture.md, "A session"):
+
+* every node is ``python -m <module>`` (supervisor/node_names.py) with the common node flags; nothing of a
+  node is imported here. Each gets one free loopback port and ``BusConfig.loopback_mesh``; the launcher joins
+  as node ``cli`` with a port of its own and writes every endpoint to ``<run dir>/endpoints.json`` (its first
+  stdout line names that file) so a recorder, a test or an ``inject`` command can join;
+* start order: simulator (its pty path, read from its stdout), estimator and supervisor, then the driver once
+  they are alive (so every sample finds its consumers), then the scheduler last — the protocol starts on the
+  first sample it sees, when the command path is already up;
+* the end (protocol done, ``--duration`` after the protocol started, Ctrl-C/SIGTERM, a node died): first the
+  motor — ``Control(stop)`` to the supervisor and scheduler, then wait (bounded) until samples show the
+  motor disabled and the bottom magnet still — then SIGTERM the nodes in reverse start order, SIGKILL after a
+  timeout. Below this layer the driver stops on a vanished supervisor and the firmware on silence;
+* exit code 0 only if every node ran until asked to stop and then exited cleanly; otherwise 1, naming the
+  node, its exit code and the last line it wrote to stderr.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from drivers.protocol import FLAG_MOTOR_ENABLED
+from supervisor.bus import BusConfig, Node, free_tcp_ports
+from supervisor.errors import UserInputError
+from supervisor.keys import SessionKeys
+from supervisor.messages import (
+    Control,
+    DeviceEvent,
+    Estimate,
+    Event,
+    LinkStatus,
+    Sample,
+    Setpoint,
+    SupervisorState,
+)
+from supervisor.node_names import CLI_NODE, NODE_MODULES
+from supervisor.node_process import NodeProcess
+from supervisor.session_status import SessionStatus
+
+SIM_DEVICE_PREFIX = "magrehab-sim: device "  # drivers/simulated.py DEVICE_LINE_PREFIX (not imported: a node)
+SIM_START_TIMEOUT_S = 15.0
+NODES_ALIVE_TIMEOUT_S = 20.0
+"""Python start-up (zenoh, numpy, scipy imports) takes ~1 s per node; a loaded CI box needs more."""
+MOTOR_STOP_TIMEOUT_S = 3.0
+"""Longest wait for the samples to show the motor stopped before the nodes are terminated anyway."""
+STILL_WINDOW_S = 0.1
+STILL_SPEED_MPS = 1e-3
+""""Stopped": the bottom magnet moved less than 1 mm/s over the last 100 ms of device time."""
+TERMINATE_TIMEOUT_S = 5.0
+PANEL_PERIOD_S = 0.25
+LINE_PERIOD_S = 1.0
+POLL_S = 0.05
+LAUNCHER_LINE_PREFIX = "magrehab-session: "
+
+
+def default_session_name(now: datetime | None = None) -> str:
+    """A fresh session name: ``s-<UTC timestamp>`` (valid as a key chunk)."""
+    return "s-" + (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """Everything ``magrehab session start`` was told (already validated by ``prepare``)."""
+
+    session: str
+    protocol: Path
+    sim: bool = False
+    port: str | None = None
+    scenario: Path | None = None
+    rate_hz: float | None = None
+    duration_s: float | None = None
+    platform: Path | None = None
+    connect: tuple[str, ...] = ()
+    """Endpoints of nodes running elsewhere (e.g. a driver on another host); every local node connects."""
+    status_panel: bool = True
+    run_dir: Path | None = None
+
+    @property
+    def local_nodes(self) -> list[str]:
+        """Nodes this host launches, in start order."""
+        nodes = ["sim"] if self.sim else []
+        nodes += ["estimator", "supervisor"]
+        if self.sim or self.port is not None:
+            nodes.append("driver")
+        return [*nodes, "scheduler"]
+
+    @property
+    def expected_nodes(self) -> tuple[str, ...]:
+        """Nodes whose liveliness the session needs (a remote driver included)."""
+        nodes = self.local_nodes
+        if "driver" not in nodes:
+            nodes.insert(-1, "driver")
+        return tuple(nodes)
+
+
+def prepare(opts: SessionOptions) -> SessionOptions:
+    """Check every file and flag before anything starts (one UserInputError line, exit 2)."""
+    SessionKeys(opts.session)
+    from drivers.scenario import load_scenario
+    from drivers.simulated import configure
+    from supervisor.config import load_platform
+    from supervisor.node_args import check_endpoints
+    from supervisor.protocol_file import load_protocol
+
+    if opts.sim and opts.port is not None:
+        raise UserInputError("--sim and --port: choose one (the simulated platform, or the real one's port)")
+    if not opts.sim and opts.port is None and not opts.connect:
+        raise UserInputError("expected --sim, --port PATH, or --connect EP of a driver running elsewhere")
+    if not opts.sim and (opts.scenario is not None or opts.rate_hz is not None):
+        raise UserInputError("--scenario/--rate: only with --sim")
+    if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
+        raise UserInputError(f"--duration: expected seconds > 0, got {opts.duration_s:g}")
+    params = load_platform(opts.platform)
+    load_protocol(opts.protocol, params)
+    if opts.sim:
+        configure(params, rate_hz=opts.rate_hz)
+        if opts.scenario is not None:
+            load_scenario(opts.scenario)
+    check_endpoints(opts.connect, "--connect")
+    return opts
+
+
+@dataclass
+class _Outcome:
+    reason: str = ""
+    failures: list[str] = field(default_factory=list)
+
+
+class SessionLauncher:
+    """Runs one session to its end; ``run()`` returns the exit code."""
+
+    def __init__(self, opts: SessionOptions, out: Any = None) -> None:
+        from supervisor.paths import RECORDINGS_DIR
+
+        self.opts = opts
+        self.keys = SessionKeys(opts.session)
+        self.out = out or sys.stdout
+        self.run_dir = opts.run_dir or RECORDINGS_DIR / opts.session
+        self.status = SessionStatus(opts.session, opts.expected_nodes)
+        self.procs: list[NodeProcess] = []
+        self.outcome = _Outcome()
+        self._signals = 0
+        self._protocol_started_s: float | None = None
+        self._recent_samples: deque[Sample] = deque(maxlen=512)
+        self._stop_sent_s: float | None = None
+        self._counts = {"samples": 0, "estimates": 0}
+        self._first_sample_seq: int | None = None
+        self._last_sample_seq: int | None = None
+        self._reported_dead: set[str] = set()
+        self._bus_open = False
+
+    # -- the whole session -----------------------------------------------------------------------------
+    def run(self) -> int:
+        opts = self.opts
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise UserInputError(f"--run-dir {self.run_dir}: cannot create it: {e.strerror}") from None
+        names = [*opts.local_nodes, CLI_NODE]
+        ports = dict(zip(names, free_tcp_ports(len(names)), strict=True))
+        self.endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in ports.items()}
+        self.ports = ports
+        endpoints_file = self.run_dir / "endpoints.json"
+        endpoints_file.write_text(json.dumps({"session": opts.session, "endpoints": self.endpoints,
+                                              "remote": list(opts.connect)}, indent=2) + "\n")
+        self._say(f"{opts.session} endpoints {endpoints_file}")
+        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        self.node = Node(self._bus(CLI_NODE), self.keys, CLI_NODE)
+        try:
+            self.node.open()
+            self._bus_open = True
+            self._subscribe()
+            if self._start_nodes():
+                self._watch()
+        finally:
+            self._stop_motor()
+            self._stop_nodes()
+            self.node.close()
+            self._bus_open = False
+            for s, h in previous.items():
+                signal.signal(s, h)
+        return self._report()
+
+    # -- start -----------------------------------------------------------------------------------------
+    def _bus(self, name: str) -> BusConfig:
+        mesh = BusConfig.loopback_mesh(self.ports, name)
+        return BusConfig(listen=mesh.listen, connect=mesh.connect + self.opts.connect)
+
+    def _node_args(self, name: str) -> list[str]:
+        bus = self._bus(name)
+        args = ["--session", self.opts.session, *(f"--listen={e}" for e in bus.listen),
+                *(f"--connect={e}" for e in bus.connect)]
+        if self.opts.platform is not None:
+            args.append(f"--platform={self.opts.platform}")
+        return args
+
+    def _launch(self, name: str, extra: list[str]) -> NodeProcess:
+        module, lead = NODE_MODULES[name]
+        proc = NodeProcess(name, module, [*lead, *self._node_args(name), *extra], self.run_dir / f"{name}.log")
+        self.procs.append(proc)
+        return proc
+
+    def _start_nodes(self) -> bool:
+        opts = self.opts
+        port = opts.port
+        if opts.sim:
+            link = self.run_dir / "device"
+            extra = [f"--link={link}"]
+            if opts.scenario is not None:
+                extra.append(f"--scenario={opts.scenario}")
+            if opts.rate_hz is not None:
+                extra.append(f"--rate={opts.rate_hz:g}")
+            sim = self._launch("sim", extra)
+        self._launch("estimator", [])
+        self._launch("supervisor", [])
+        if opts.sim:
+            line = sim.wait_stdout_line(SIM_DEVICE_PREFIX, SIM_START_TIMEOUT_S)
+            if line is None:
+                self.outcome.reason = "the simulator did not announce its device"
+                return False
+            port = str(link)
+            self._say(f"simulated platform on {line[len(SIM_DEVICE_PREFIX):]} (link {link})")
+        if not self._wait_alive([n for n in ("sim", "estimator", "supervisor") if n in opts.local_nodes]):
+            return False
+        if port is not None:
+            self._launch("driver", [f"--port={port}"])
+        if not self._wait_alive(["driver"]):
+            return False
+        self._launch("scheduler", [f"--protocol={opts.protocol}"])
+        if not self._wait_alive(["scheduler"]):
+            return False
+        self._protocol_started_s = time.monotonic()
+        self.status.started_s = self._protocol_started_s
+        self._say(f"all nodes up; protocol {opts.protocol.name} started")
+        return True
+
+    def _wait_alive(self, names: list[str]) -> bool:
+        deadline = time.monotonic() + NODES_ALIVE_TIMEOUT_S
+        while not all(self.status.alive.get(n) for n in names):
+            self.node.poll(POLL_S)
+            if self._check_processes() or self._signals:
+                self.outcome.reason = self.outcome.reason or "interrupted during start"
+                return False
+            if time.monotonic() > deadline:
+                missing = [n for n in names if not self.status.alive.get(n)]
+                self.outcome.reason = f"node(s) never came up: {', '.join(missing)}"
+                self.outcome.failures.append(self.outcome.reason)
+                return False
+        return True
+
+    # -- watch -----------------------------------------------------------------------------------------
+    def _subscribe(self) -> None:
+        k, st, node = self.keys, self.status, self.node
+        now = time.monotonic
+        node.watch_liveliness(st.on_alive)
+        node.subscribe(k.sample, Sample, self._on_sample)
+        node.subscribe(k.estimate, Estimate, self._on_estimate)
+        node.subscribe(k.setpoint, Setpoint, lambda m: st.on_setpoint(m, now()))
+        node.subscribe(k.supervisor_state, SupervisorState, lambda m: setattr(st, "supervisor", m))
+        node.subscribe(k.link_status, LinkStatus, lambda m: setattr(st, "link", m))
+        node.subscribe(k.events, Event, st.on_event)
+        node.subscribe(k.device_event, DeviceEvent, lambda _m: None)
+
+    def _on_sample(self, s: Sample) -> None:
+        self.status.on_sample(s, time.monotonic())
+        self._recent_samples.append(s)
+        self._counts["samples"] += 1
+        if self._first_sample_seq is None:
+            self._first_sample_seq = s.seq
+        self._last_sample_seq = s.seq
+
+    def _on_estimate(self, e: Estimate) -> None:
+        self.status.on_estimate(e, time.monotonic())
+        self._counts["estimates"] += 1
+
+    def _watch(self) -> None:
+        opts = self.opts
+        show: Callable[[float], None]
+        live = None
+        if opts.status_panel:
+            from rich.live import Live
+
+            live = Live(self.status.render(time.monotonic()), refresh_per_second=4, transient=False)
+            live.start()
+
+            def show(now_s: float) -> None:
+                live.update(self.status.render(now_s))
+            period = PANEL_PERIOD_S
+        else:
+            def show(now_s: float) -> None:
+                self._say(self.status.line(now_s))
+            period = LINE_PERIOD_S
+        next_show = time.monotonic() + period
+        try:
+            while True:
+                self.node.poll(POLL_S)
+                now = time.monotonic()
+                self.status.tick(now)
+                if now >= next_show:
+                    show(now)
+                    next_show = now + period
+                if self._signals:
+                    self.outcome.reason = "interrupted by the operator"
+                    return
+                if self._check_processes():
+                    return
+                if self.status.protocol_done:
+                    self.outcome.reason = "protocol done"
+                    return
+                assert self._protocol_started_s is not None
+                if opts.duration_s is not None and now - self._protocol_started_s >= opts.duration_s:
+                    self.outcome.reason = f"--duration {opts.duration_s:g} s reached"
+                    return
+        finally:
+            if live is not None:
+                live.update(self.status.render(time.monotonic()))
+                live.stop()
+
+    def _check_processes(self) -> bool:
+        """True if a node died without being asked to (recorded as a failure)."""
+        dead = [p for p in self.procs if p.died_unexpectedly and p.name not in self._reported_dead]
+        for p in dead:
+            self._reported_dead.add(p.name)
+            msg = f"node {p.name} died unexpectedly (exit code {p.returncode}): {p.last_stderr_line or 'no stderr'}"
+            self.outcome.failures.append(msg)
+            self.outcome.reason = self.outcome.reason or msg
+        return bool(dead)
+
+    # -- stop ------------------------------------------------------------------------------------------
+    def _stop_motor(self) -> None:
+        """Control(stop), then wait (bounded) for samples showing the motor disabled and x1 still."""
+        if not self._bus_open:
+            return
+        self._stop_sent_s = time.monotonic()
+        self.node.publish(self.keys.control, Control(action="stop", wall_ns=time.time_ns()))
+        stop_seq = self._last_sample_seq
+        deadline = time.monotonic() + MOTOR_STOP_TIMEOUT_S
+        while time.monotonic() < deadline and self._signals < 2:
+            self.node.poll(POLL_S)
+            if self._motor_stopped(stop_seq):
+                self._say("motor stopped")
+                return
+            if not any(p.returncode is None for p in self.procs if p.name == "driver") and "driver" in \
+                    self.opts.local_nodes:
+                break
+        if self._counts["samples"]:
+            self._say("warning: samples did not show the motor stopped in time; terminating the nodes anyway")
+
+    def _motor_stopped(self, after_seq: int | None) -> bool:
+        if not self._recent_samples:
+            return False
+        last = self._recent_samples[-1]
+        if after_seq is not None and last.seq == after_seq:
+            return False
+        if last.flags & FLAG_MOTOR_ENABLED:
+            return False
+        window = [s for s in self._recent_samples if last.device_time_us - s.device_time_us <= STILL_WINDOW_S * 1e6]
+        span_s = (last.device_time_us - window[0].device_time_us) * 1e-6
+        if span_s < STILL_WINDOW_S * 0.9:
+            return False
+        return abs(last.x1_m - window[0].x1_m) / span_s < STILL_SPEED_MPS
+
+    def _stop_nodes(self) -> None:
+        for p in reversed(self.procs):
+            if p.returncode is None:
+                p.terminate()
+                code = p.wait_or_kill(TERMINATE_TIMEOUT_S)
+                if p.killed:
+                    self.outcome.failures.append(
+                        f"node {p.name} ignored SIGTERM for {TERMINATE_TIMEOUT_S:g} s: killed "
+                        f"(last stderr: {p.last_stderr_line or '-'})")
+                elif code != 0:
+                    self.outcome.failures.append(
+                        f"node {p.name} exited with code {code} on SIGTERM: {p.last_stderr_line or 'no stderr'}")
+            else:
+                self._check_processes()
+                p.stop_requested = True
+            p.close()
+
+    def _report(self) -> int:
+        c = self._counts
+        codes = " ".join(f"{p.name}={p.returncode}" for p in self.procs)
+        self._say(f"{self.opts.session} ended: {self.outcome.reason or 'stopped'}; {c['samples']} samples, "
+                  f"{c['estimates']} estimates seen; exit codes {codes}; logs in {self.run_dir}")
+        for f in self.outcome.failures:
+            sys.stderr.write(f"magrehab: error: {f}\n")
+        return 1 if self.outcome.failures else 0
+
+    # -- helpers ---------------------------------------------------------------------------------------
+    def _on_signal(self, *_a: object) -> None:
+        self._signals += 1
+
+    def _say(self, text: str) -> None:
+        self.out.write(LAUNCHER_LINE_PREFIX + text + "\n")
+        self.out.flush()
+
+
+def run_session(opts: SessionOptions) -> int:
+    """Validate, then run the session; the exit code."""
+    return SessionLauncher(prepare(opts)).run()

@@ -1,0 +1,118 @@
+"""A whole simulated session as the operator runs it: ``magrehab session start --sim`` in a subprocess, watched
+from a test-side bus node that joins through the endpoints file the launcher announces on its first line.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from drivers.protocol import FLAG_MOTOR_ENABLED
+from supervisor.bus import BusConfig, Node, free_tcp_ports
+from supervisor.keys import SessionKeys
+from supervisor.messages import Estimate, Sample
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parent.parent
+MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
+SESSION_S = 30.0
+WALL_BUDGET_S = 75.0
+EXPECTED_NODES = {"sim", "driver", "estimator", "scheduler", "supervisor", "cli"}
+MIN_COVERAGE = 0.999
+LAST_SAMPLES = 20
+STILL_SPAN_M = 1e-4  # the last samples' x1 within 0.1 mm: the motor is not moving
+
+
+def _lines(stream, into: list[str]) -> None:
+    for line in stream:
+        into.append(line.rstrip("\n"))
+
+
+def test_simulated_session_runs_and_stops_the_motor(tmp_path: Path) -> None:
+    session = f"test-{uuid.uuid4().hex[:8]}"
+    proc = subprocess.Popen(
+        [str(MAGREHAB), "session", "start", "--sim", "--duration", f"{SESSION_S:g}", "--no-status",
+         "--session", session, "--run-dir", str(tmp_path / "run")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stdout.readline()
+        assert " endpoints " in first, first
+        info = json.loads(Path(first.split(" endpoints ", 1)[1].strip()).read_text())
+        assert info["session"] == session
+        out: list[str] = [first]
+        err: list[str] = []
+        readers = [threading.Thread(target=_lines, args=(proc.stdout, out), daemon=True),
+                   threading.Thread(target=_lines, args=(proc.stderr, err), daemon=True)]
+        for t in readers:
+            t.start()
+
+        keys = SessionKeys(session)
+        (port,) = free_tcp_ports(1)
+        observer = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values())),
+                        keys, "observer")
+        seen_alive: set[str] = set()
+        samples: list[Sample] = []
+        estimate_seqs: set[int] = set()
+        with observer:
+            observer.watch_liveliness(lambda n, alive: seen_alive.add(n) if alive else None)
+            observer.subscribe(keys.sample, Sample, samples.append)
+            observer.subscribe(keys.estimate, Estimate, lambda e: estimate_seqs.add(e.seq))
+            deadline = time.monotonic() + WALL_BUDGET_S
+            while proc.poll() is None and time.monotonic() < deadline:
+                observer.poll(0.05)
+            observer.poll(0.2)
+        assert proc.poll() is not None, "the session did not end on --duration"
+        for t in readers:
+            t.join(timeout=2)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+    assert proc.returncode == 0, "\n".join(out[-5:] + err)
+    assert seen_alive >= EXPECTED_NODES, seen_alive
+    # Every sample the driver published got its estimate (the estimator starts before and stops after it).
+    seqs = [s.seq for s in samples]
+    assert len(seqs) > 0.9 * SESSION_S * 200
+    covered = sum(1 for q in seqs if q in estimate_seqs)
+    coverage = covered / len(seqs)
+    print(f"samples {len(seqs)}, estimates {len(estimate_seqs)}, coverage {coverage:.5f}")
+    assert coverage >= MIN_COVERAGE
+    # The motor was stopped before the nodes went: the last samples show it disabled and the magnet still.
+    last = samples[-LAST_SAMPLES:]
+    assert all(not s.flags & FLAG_MOTOR_ENABLED for s in last)
+    x1 = [s.x1_m for s in last]
+    assert max(x1) - min(x1) <= STILL_SPAN_M
+    assert any("motor stopped" in line for line in out), out[-5:]
+
+
+def _start(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([str(MAGREHAB), "session", "start", *args], capture_output=True, text=True, timeout=30)
+
+
+def test_bad_flag_is_one_line_and_exit_2() -> None:
+    r = _start("--sim", "--no-such-flag")
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "--no-such-flag" in r.stderr
+
+
+def test_bad_protocol_file_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "bad"\n[[step]]\nkind = "move"\nto_m = 5.0\nspeed_rpm = 15\n')
+    r = _start("--sim", "--protocol", str(bad), "--run-dir", str(tmp_path / "run"))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "step[0].to_m" in lines[0], r.stderr
+    assert not (tmp_path / "run").exists()  # nothing was started
+
+
+def test_sim_and_port_together_is_refused(tmp_path: Path) -> None:
+    r = _start("--sim", "--port", "/dev/null", "--run-dir", str(tmp_path / "run"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1

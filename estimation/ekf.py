@@ -44,6 +44,11 @@ class EkfTuning:
     # the frozen disturbance cannot follow it: the top magnet's acceleration noise is then much larger, so
     # the laser, not a model that lost the magnet, decides where it is.
     accel_noise_top_detached_mps2_per_rthz: float = 3.0
+    # ... and the arm carried on the armrest damps its velocity (a spasm's excursion ends within ~0.5 s):
+    # without this prior a laser outlier could set the free magnet's velocity running away between readings.
+    detached_velocity_decay_s: float = 0.2
+    # Physical bound on the armrest's speed (a human arm, even in a spasm).
+    max_top_speed_mps: float = 2.0
     # Random walk of the disturbance force: hand forces change over ~1 s by a few newtons.
     disturbance_walk_n_per_rthz: float = 3.0
     # Motor force read-out noise, as the firmware reports it (platform file's motor.* noise).
@@ -84,12 +89,13 @@ class CouplingEKF(ExtendedKalmanFilter):
         fc_n, fs_n, vs, kv = fr.kinetic_n, fr.static_n, fr.stribeck_velocity_mps, fr.viscous_ns_per_m
         dist = s[DIST]
         exp, tanh = math.exp, math.tanh
+        decay = 1.0 / self.tuning.detached_velocity_decay_s if self.detached else 0.0
 
         def acc(x1: float, v1: float, x2: float, v2: float) -> tuple[float, float]:
             f = force(x1 - x2)
             r = v2 / vs
             fric = (fc_n + (fs_n - fc_n) * exp(-r * r)) * tanh(v2 / smooth) + kv * v2
-            return (u - f - b1 * v1) * inv_m1, (f - fric + dist) * inv_m2
+            return (u - f - b1 * v1) * inv_m1, (f - fric + dist) * inv_m2 - decay * v2
 
         x1, v1, x2, v2 = s[X1], s[V1], s[X2], s[V2]
         a1, a2 = acc(x1, v1, x2, v2)
@@ -114,7 +120,9 @@ class CouplingEKF(ExtendedKalmanFilter):
         """
         j = np.zeros((N_STATES, N_STATES))
         j[:4, :4] = self.model.jacobian((s[X1], s[V1], s[X2], s[V2]), self.tuning.friction_smoothing_mps)
-        if not self.detached:
+        if self.detached:
+            j[V2, V2] -= 1.0 / self.tuning.detached_velocity_decay_s
+        else:
             j[V2, DIST] = 1.0 / self.model.m2_kg
         a = j * dt
         a2 = a @ a
@@ -157,6 +165,7 @@ class CouplingEKF(ExtendedKalmanFilter):
         self._motor_force_n = motor_force_n
         self.Q = self._process_noise(dt_s)
         self.predict()
+        self._bound_top_speed()
         if self.detached:  # frozen: the disturbance neither moves nor correlates with the rest
             self.P[DIST, :DIST] = 0.0
             self.P[:DIST, DIST] = 0.0
@@ -188,9 +197,16 @@ class CouplingEKF(ExtendedKalmanFilter):
         self.y = np.array([[y]])
         self.S = np.array([[s]])
         self.K = k.reshape(N_STATES, 1)
+        self._bound_top_speed()
         if self.detached:
             self.P[DIST, :DIST] = 0.0
             self.P[:DIST, DIST] = 0.0
+
+    def _bound_top_speed(self) -> None:
+        vmax = self.tuning.max_top_speed_mps
+        v2 = self.x[V2, 0]
+        if v2 > vmax or v2 < -vmax:
+            self.x[V2, 0] = vmax if v2 > 0 else -vmax
 
     def update_encoder(self, x1_m: float, variance_m2: float) -> None:
         self._update(X1, x1_m, variance_m2)

@@ -70,9 +70,13 @@ class EstimatorTuning:
     # coupling force through the bottom magnet (well above the ~0.1 N read-out noise, below the top magnet's
     # static friction that a recapture must overcome), re-initialises the offset on the attached branch.
     recapture_force_n: float = 0.6
-    # Low-pass time constant of the force balance used for that decision.
-    force_balance_tau_s: float = 0.02
+    # Low-pass time constant of the force balance (published as coupling_force_n): short, because the
+    # supervisor's watchdog confirms a detachment from how fast this force collapses (≤ 50 ms budget).
+    force_balance_tau_s: float = 0.005
     recapture_sigma_m: float = 1e-3
+    # While the sensor-based filter believes the magnets apart, this many consecutive rejected laser
+    # readings re-initialise it at the laser (instead of LaserHealthTuning.fail_after_s).
+    detached_reset_after_readings: int = 2
 
 
 class _Filter:
@@ -164,7 +168,9 @@ class DualEstimator:
         f.test_ratio[1] = ratio
         if self.health.on_reading(t_s, ratio):
             f.ekf.update_laser(s.laser_x2_m, self.laser_var_m2)
-        elif self.health.state == "failed":
+        elif self.health.state == "failed" or (
+                f.ekf.detached and self.health.consecutive_rejected >= self.tuning.detached_reset_after_readings):
+            # A filter that knows it lost the magnet has no model authority left: the laser wins sooner.
             f.ekf.reset_top_to(s.laser_x2_m, self.params.laser.noise_m)
             self.health.acknowledge_reset()
             self.resets += 1

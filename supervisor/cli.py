@@ -121,6 +121,8 @@ def evaluate_cmd(
     protocol: Annotated[Path | None, typer.Option("--protocol", help="Trajectory protocol for every scenario "
                                                   "(default: the scenario's own, else paper-15rpm).")] = None,
     platform: PlatformOpt = None,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, max=64,
+                                      help="Scenarios run in parallel (processes); results are identical.")] = 1,
     json_out: JsonOpt = False,
 ) -> None:
     """Run scenarios in one process (simulated platform + the live cores), deterministic and fast: RMSE."""
@@ -129,7 +131,7 @@ def evaluate_cmd(
     from supervisor.evaluation_report import render_evaluation
     from supervisor.paths import DEFAULT_PROTOCOL
 
-    result = evaluate(load_platform(platform), scenarios, protocol, DEFAULT_PROTOCOL)
+    result = evaluate(load_platform(platform), scenarios, protocol, DEFAULT_PROTOCOL, jobs=jobs)
     if json_out:
         _emit_json(result)
     else:

@@ -20,18 +20,26 @@ from pathlib import Path
 
 from drivers.firmware import SimulatedFirmware
 from drivers.plant import PlantState
-from drivers.protocol import Command, Sample
+from drivers.protocol import EVENT_END_STOP_HIT, Command, Event, Sample
 from drivers.scenario import Scenario, load_scenario
-from estimation.estimator import DualEstimator, EstimatorInput, encoder_x1_m, laser_x2_m
+from estimation.estimator import DualEstimator, EstimatorInput, EstimatorOutput, encoder_x1_m, laser_x2_m
 from supervisor.config import PlatformParams
 from supervisor.errors import UserInputError
 from supervisor.protocol_file import TrajectoryProtocol, load_protocol
+from supervisor.safety_states import State, Trigger
 from supervisor.scheduler import TrajectoryScheduler
+from supervisor.supervisor_core import SetpointInput, SupervisorCore, SupervisorInput
+from supervisor.watchdog import SafetyLimits
 
 COUPLED_SETTLE_S = 1.0
 FILTERS = ("sensor", "sensorless", "fused")
 # After the protocol ends, keep running briefly so the last move's settling is part of the run.
 END_MARGIN_S = 1.0
+# A supervisor detection counts for a true detachment if it comes at most this long before the true
+# crossing (the force peaks at the crossing, so nothing sound fires much earlier) ...
+DETECTION_EARLY_S = 0.05
+# ... or before the magnets are back together plus this long.
+DETECTION_LATE_S = 1.0
 
 
 @dataclass
@@ -77,6 +85,9 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     fw.plant.state = PlantState(start, 0.0, start, 0.0)  # the session put the armrest at the start
     scheduler = TrajectoryScheduler(protocol, params)
     estimator = DualEstimator(params)
+    supervisor = SupervisorCore(params, SafetyLimits(estimator.model.peak_force_n, estimator.model.critical_offset_m))
+    episodes: list[list[float]] = []  # [true crossing, back together] per true detachment
+    end_stop_hits = 0
     duration_s = scenario.duration_s or protocol.nominal_duration_s(params) + END_MARGIN_S
     sample_period_s = 1.0 / params.firmware.sample_rate_hz
     whole, coupled = _Rmse(), _Rmse()
@@ -90,6 +101,8 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     n_ticks = round(duration_s * params.firmware.physics_rate_hz)
     for _ in range(n_ticks):
         for msg in fw.tick():
+            if isinstance(msg, Event) and msg.code == EVENT_END_STOP_HIT:
+                end_stop_hits += 1
             if not isinstance(msg, Sample):
                 continue
             samples += 1
@@ -100,11 +113,19 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
                 laser_x2_m=laser_x2_m(params, msg.laser_range_mm), laser_status=msg.laser_status,
                 laser_seq=msg.laser_seq, motor_force_n=msg.motor_force_n))
             sp = scheduler.step(t_s, x1)
+            step = supervisor.step(supervisor_input(est, msg.flags), SetpointInput(sp.velocity_mps, sp.done))
+            for action, from_m in step.scheduler_actions:
+                apply_scheduler_action(scheduler, action, from_m)
             command_seq += 1
-            fw.handle(Command(command_seq, sp.velocity_mps, True))
+            fw.handle(Command(command_seq, step.command.velocity_mps, step.command.enable))
             truth = fw.truth()
             assert truth is not None
             if abs(truth.x1_m - truth.x2_m) >= critical:
+                # A new true detachment only after the magnets were together for COUPLED_SETTLE_S: the
+                # armrest swinging back and forth over the bottom magnet while recaptured is the same one.
+                if not episodes or episodes[-1][1] < t_s - COUPLED_SETTLE_S:
+                    episodes.append([t_s, t_s])
+                episodes[-1][1] = t_s
                 last_detached_s = t_s
             is_coupled = t_s - last_detached_s > COUPLED_SETTLE_S
             for acc in (whole, coupled) if is_coupled else (whole,):
@@ -134,7 +155,50 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
         "mode_switches": mode_switches,
         "max_switch_jump_sigma": max_switch_jump_sigma,  # over switches while coupled
         "laser_resets": estimator.resets,
+        **safety_figures(supervisor, episodes),
+        "end_stop_hits": end_stop_hits,
+        "final_state": str(supervisor.state),
     }
+
+
+def supervisor_input(est: EstimatorOutput, device_flags: int) -> SupervisorInput:
+    """The estimator core's output as the supervisor core takes it (the node does the same from the bus)."""
+    s = est.sensor
+    return SupervisorInput(seq=est.seq, device_time_us=est.device_time_us, x1_m=est.fused.x1_m,
+                           coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
+                           sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2], sensor_offset_m=s.x1_m - s.x2_m,
+                           fused_offset_sigma_m=est.offset_sigma_m, device_flags=device_flags)
+
+
+def apply_scheduler_action(scheduler: TrajectoryScheduler, action: str, from_m: float | None) -> None:
+    if action == "pause":
+        scheduler.pause()
+    elif action == "resume":
+        scheduler.resume()
+    elif action == "replan" and from_m is not None:
+        scheduler.replan_from(from_m, 0.0)
+    elif action == "stop":
+        scheduler.stop()
+
+
+def safety_figures(supervisor: SupervisorCore, episodes: list[list[float]]) -> dict:
+    """Match the supervisor's detections to the true detachments (offset past the critical offset)."""
+    detections = [t.device_time_us * 1e-6 for t in supervisor.history if t.trigger == Trigger.DETACHED]
+    reattachments = [t.device_time_us * 1e-6 for t in supervisor.history if t.trigger == Trigger.REATTACHED]
+    used: set[int] = set()
+    rows = []
+    for start, end in episodes:
+        hit = next((i for i, d in enumerate(detections)
+                    if i not in used and start - DETECTION_EARLY_S <= d <= end + DETECTION_LATE_S), None)
+        detected = None if hit is None else detections[hit]
+        if hit is not None:
+            used.add(hit)
+        reattached = None if detected is None else next((r for r in reattachments if r >= detected), None)
+        rows.append({"true_s": round(start, 6), "detected_s": None if detected is None else round(detected, 6),
+                     "reattached_s": None if reattached is None else round(reattached, 6)})
+    faults = [t.reason for t in supervisor.history if t.state == State.FAULT and t.previous != State.FAULT]
+    return {"detachments": rows, "false_detachments": len(detections) - len(used), "faults": faults,
+            "transitions": len(supervisor.history)}
 
 
 def summarize(results: list[dict]) -> dict:
@@ -152,8 +216,13 @@ def summarize(results: list[dict]) -> dict:
     return out
 
 
+def _run_job(job: tuple[PlatformParams, Scenario, TrajectoryProtocol]) -> dict:
+    return run_scenario(*job)
+
+
 def evaluate(params: PlatformParams, paths: list[Path], protocol_path: Path | None,
-             default_protocol: Path) -> dict:
+             default_protocol: Path, jobs: int = 1) -> dict:
+    """Run every scenario; ``jobs`` > 1 runs them in that many processes (results identical, in order)."""
     files = scenario_files(paths)
     scenarios = [load_scenario(f) for f in files]  # validate all before running any
     protocol_cache: dict[Path, TrajectoryProtocol] = {}
@@ -164,7 +233,14 @@ def evaluate(params: PlatformParams, paths: list[Path], protocol_path: Path | No
             protocol_cache[p] = load_protocol(p, params)
         return protocol_cache[p]
 
-    results = [run_scenario(params, sc, protocol_for(sc)) for sc in scenarios]
+    work = [(params, sc, protocol_for(sc)) for sc in scenarios]
+    if jobs > 1 and len(work) > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("fork").Pool(min(jobs, len(work))) as pool:
+            results = pool.map(_run_job, work, chunksize=1)
+    else:
+        results = [_run_job(w) for w in work]
     return {"scenarios": results, "summary": summarize(results)}
 
 

@@ -1,0 +1,212 @@
+"""The safety supervisor's core: watchdog + recovery + state machine + arbiter, one ``step`` per estimate.
+
+Pure (device time only, no I/O): the supervisor node feeds it estimates, set-points, device flags, operator
+actions and the faults its liveness/staleness watchers find; the in-process evaluation feeds it the same
+things from the simulated firmware. It returns the motor command, the state, the transitions (each with
+its reason, published as an event) and what the scheduler must do (pause on detachment, re-plan from the
+magnets' position and resume after re-attachment or a reset).
+
+Faults are *latched* in the state machine and *active* while their cause lasts: an operator reset is
+refused while any cause is still active (the end-stop latch of the device is the exception: the same reset
+clears it in the device, through the driver).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from drivers.protocol import FLAG_END_STOP_LATCHED, FLAG_TIMEOUT_STOP
+from supervisor.arbiter import ArbiterTuning, ArbitratedCommand, CommandArbiter
+from supervisor.config import PlatformParams
+from supervisor.recovery import RecoveryController, RecoveryInput, RecoveryTuning
+from supervisor.safety_states import LATCHED_STATES, SafetyStateMachine, State, Transition, Trigger
+from supervisor.watchdog import DetachmentWatchdog, SafetyLimits, WatchdogInput, WatchdogTuning
+
+DEVICE_LATCH_FAULTS = frozenset({"device_end_stop", "device_timeout_stop"})
+
+
+@dataclass(frozen=True)
+class SupervisorInput:
+    """One estimate as the supervisor needs it (from messages.Estimate or the estimator core)."""
+
+    seq: int
+    device_time_us: int
+    x1_m: float
+    coupling_force_n: float
+    laser_health: str
+    sensor_x2_m: float
+    sensor_x2_sigma_m: float
+    sensor_offset_m: float
+    fused_offset_sigma_m: float
+    device_flags: int = 0
+
+
+@dataclass(frozen=True)
+class SetpointInput:
+    velocity_mps: float
+    done: bool
+
+
+@dataclass(frozen=True)
+class SupervisorTuning:
+    # The estimate's offset σ may exceed the critical offset briefly (a filter re-acquiring the laser);
+    # only this long a stretch is an estimator health failure. Non-finite values fail at once.
+    estimator_unhealthy_after_s: float = 0.3
+    watchdog: WatchdogTuning = field(default_factory=WatchdogTuning)
+    recovery: RecoveryTuning = field(default_factory=RecoveryTuning)
+    arbiter: ArbiterTuning = field(default_factory=ArbiterTuning)
+
+
+@dataclass
+class SupervisorStep:
+    command: ArbitratedCommand
+    state: State
+    transitions: list[Transition]
+    scheduler_actions: list[tuple[str, float | None]]  # ("pause" | "resume" | "replan" | "stop", from_m)
+    recovery_phase: str
+
+
+class SupervisorCore:
+    def __init__(self, params: PlatformParams, limits: SafetyLimits, tuning: SupervisorTuning | None = None,
+                 *, autostart: bool = True) -> None:
+        self.tuning = tuning or SupervisorTuning()
+        self.limits = limits
+        self.machine = SafetyStateMachine()
+        self.watchdog = DetachmentWatchdog(limits, self.tuning.watchdog)
+        self.recovery = RecoveryController(limits.critical_offset_m, self.watchdog.prealarm_n, self.tuning.recovery)
+        self.arbiter = CommandArbiter(params, self.tuning.arbiter)
+        self.active_faults: dict[str, str] = {}
+        self._autostart = autostart
+        self._pending: list[Transition] = []
+        self._actions: list[tuple[str, float | None]] = []
+        self._last_x1_m = math.nan
+        self._last_us = 0
+        self._uncertain_since_us: int | None = None
+        self.history: list[Transition] = []
+
+    @property
+    def state(self) -> State:
+        return self.machine.state
+
+    # -- inputs from outside the estimate stream -----------------------------------------------------------
+    def set_fault(self, key: str, reason: str, device_time_us: int | None = None) -> None:
+        """A fault cause became active (liveness, staleness, link, device latch, estimator health)."""
+        self.active_faults[key] = reason
+        self._fire(Trigger.FAULT, device_time_us, f"{key}: {reason}")
+
+    def clear_fault(self, key: str) -> None:
+        self.active_faults.pop(key, None)
+
+    def operator(self, action: str, device_time_us: int | None = None) -> Transition | None:
+        """pause | resume | stop | reset. Returns the transition, or None when refused (reason in .refusal)."""
+        t_us = self._last_us if device_time_us is None else device_time_us
+        self.refusal = ""
+        if action == "pause":
+            tr = self._fire(Trigger.PAUSE, t_us, "operator pause")
+            if tr:
+                self._actions.append(("pause", None))
+        elif action == "resume":
+            tr = self._fire(Trigger.RESUME, t_us, "operator resume")
+            if tr:
+                self._actions.append(("resume", None))
+        elif action == "stop":
+            tr = self._fire(Trigger.STOP, t_us, "operator emergency stop")
+            if tr:
+                self._actions.append(("pause", None))
+        elif action == "reset":
+            blocking = {k: v for k, v in self.active_faults.items() if k not in DEVICE_LATCH_FAULTS}
+            if blocking:
+                key, why = next(iter(blocking.items()))
+                self.refusal = f"reset refused: {key} still active ({why})"
+                return None
+            for k in DEVICE_LATCH_FAULTS:
+                self.active_faults.pop(k, None)
+            self.watchdog.reset()
+            tr = self._fire(Trigger.RESET, t_us, "operator reset")
+            if tr and tr.state == State.RUNNING:
+                self._actions += [("replan", self._last_x1_m), ("resume", None)]
+        else:
+            self.refusal = f"unknown operator action {action!r}"
+            return None
+        if tr is None and not self.refusal:
+            self.refusal = f"{action} not allowed in state {self.state}"
+        return tr
+
+    # -- the per-estimate step ------------------------------------------------------------------------------
+    def step(self, inp: SupervisorInput, setpoint: SetpointInput | None) -> SupervisorStep:
+        t_us = inp.device_time_us
+        self._last_us, self._last_x1_m = t_us, inp.x1_m
+        laser_ok = inp.laser_health == "ok"
+        self._device_faults(inp)
+        self._estimator_health(inp)
+        if self.state == State.IDLE and self._autostart and not self.active_faults:
+            self._fire(Trigger.START, t_us, "inputs fresh: starting the protocol")
+        verdict, why = self.watchdog.step(WatchdogInput(t_us, inp.coupling_force_n, inp.sensor_offset_m, laser_ok))
+        if verdict == "prealarm":
+            self._fire(Trigger.PREALARM, t_us, why)
+        elif verdict == "prealarm_clear":
+            self._fire(Trigger.PREALARM_CLEAR, t_us, why)
+        elif verdict == "detached" and self.state != State.RECOVERING and self._fire(Trigger.DETACHED, t_us, why):
+            self.recovery.start(t_us)
+            self._actions.append(("pause", None))
+        recovery_v = None
+        phase = "idle"
+        if self.state == State.RECOVERING:
+            out = self.recovery.step(RecoveryInput(t_us, inp.x1_m, inp.sensor_x2_m, inp.sensor_x2_sigma_m, laser_ok,
+                                                   inp.coupling_force_n))
+            phase = out.phase
+            if out.failed:
+                self.active_faults["recovery"] = out.reason
+                self._fire(Trigger.RECOVERY_FAILED, t_us, out.reason)
+            elif out.reattached:
+                self._fire(Trigger.REATTACHED, t_us, out.reason)
+                self.watchdog.reset()
+                self._actions += [("replan", inp.x1_m), ("resume", None)]
+            else:
+                recovery_v = out.velocity_mps
+        if setpoint is not None and setpoint.done and self.state in (State.RUNNING, State.WARNING):
+            self._fire(Trigger.FINISHED, t_us, "protocol finished")
+        cmd = self.arbiter.decide(self.state, t_us, inp.x1_m, setpoint.velocity_mps if setpoint else None, recovery_v)
+        transitions, self._pending = self._pending, []
+        actions, self._actions = self._actions, []
+        return SupervisorStep(cmd, self.state, transitions, actions, phase)
+
+    def idle_command(self, device_time_us: int) -> ArbitratedCommand:
+        """A command without a fresh estimate (inputs stale): whatever the state, stop."""
+        return self.arbiter.decide(State.FAULT, device_time_us, self._last_x1_m, None, None)
+
+    # -- internals -------------------------------------------------------------------------------------------
+    def _device_faults(self, inp: SupervisorInput) -> None:
+        for flag, key, why in ((FLAG_END_STOP_LATCHED, "device_end_stop", "device end stop latched"),
+                               (FLAG_TIMEOUT_STOP, "device_timeout_stop", "device stopped: host commands timed out")):
+            if inp.device_flags & flag:
+                if key not in self.active_faults:
+                    self.set_fault(key, why, inp.device_time_us)
+            elif key in self.active_faults and self.state not in LATCHED_STATES:
+                self.clear_fault(key)
+
+    def _estimator_health(self, inp: SupervisorInput) -> None:
+        values = (inp.x1_m, inp.coupling_force_n, inp.sensor_x2_m, inp.fused_offset_sigma_m)
+        bad = not all(math.isfinite(v) for v in values)
+        if not bad:
+            uncertain = self.state != State.RECOVERING and inp.fused_offset_sigma_m > self.limits.critical_offset_m
+            if not uncertain:
+                self._uncertain_since_us = None
+            elif self._uncertain_since_us is None:
+                self._uncertain_since_us = inp.device_time_us
+            bad = uncertain and (inp.device_time_us - self._uncertain_since_us) * 1e-6 \
+                >= self.tuning.estimator_unhealthy_after_s
+        if bad:
+            if "estimator_health" not in self.active_faults:
+                self.set_fault("estimator_health", "estimate not finite or offset σ above the critical offset",
+                               inp.device_time_us)
+        else:
+            self.clear_fault("estimator_health")
+
+    def _fire(self, trigger: Trigger, device_time_us: int | None, reason: str) -> Transition | None:
+        tr = self.machine.fire(trigger, self._last_us if device_time_us is None else device_time_us, reason)
+        if tr is not None:
+            self._pending.append(tr)
+            self.history.append(tr)
+        return tr

@@ -195,6 +195,18 @@ def node_cmd(
     os.execv(sys.executable, argv)
 
 
+docs_app = typer.Typer(help="Documents generated from the code.", no_args_is_help=True)
+app.add_typer(docs_app, name="docs")
+
+
+@docs_app.command("safety")
+def docs_safety() -> None:
+    """Print docs/safety.md: the state machine, watchdog, recovery and arbitration, from the code."""
+    from supervisor.safety_doc import render
+
+    sys.stdout.write(render())
+
+
 def main() -> None:
     """Console entry point: run the app, turning UserInputError into one line and exit code 2."""
     from typer import Abort

@@ -163,6 +163,18 @@ def session_start(
         "--no-status", help="One status line per second instead of the live panel (auto when not a TTY).")] = False,
     run_dir: Annotated[Path | None, typer.Option(
         "--run-dir", help="Where endpoints.json and the node logs go (default: recordings/<session>/).")] = None,
+    viewer: Annotated[str, typer.Option(
+        "--viewer", help="Live Rerun viewer: auto (spawn with a display, else web) | spawn | web | none | "
+        "connect=rerun+http://HOST:PORT/proxy.")] = "auto",
+    bind: Annotated[str, typer.Option(
+        "--bind", help="Address the viewer's servers listen on (default loopback only).")] = "127.0.0.1",
+    record: Annotated[Path | None, typer.Option(
+        "--record", help="Recording file (default: recordings/<participant>-<UTC timestamp>.rrd).")] = None,
+    participant: Annotated[str, typer.Option(
+        "--participant", help="Participant code (goes into the recording's name and metadata).")] = "anonymous",
+    recover: Annotated[bool, typer.Option(
+        "--recover", help="Repair unfinished (footer-less) recordings found at start instead of only naming them.")
+                       ] = False,
     platform: PlatformOpt = None,
 ) -> None:
     """Start a session: launch the nodes, show their status, stop the motor and the nodes at the end."""
@@ -172,8 +184,21 @@ def session_start(
     opts = SessionOptions(
         session=session or default_session_name(), protocol=protocol or DEFAULT_PROTOCOL, sim=sim, port=port,
         scenario=scenario, rate_hz=rate, duration_s=duration, platform=platform, connect=tuple(connect or ()),
-        status_panel=not no_status and sys.stdout.isatty(), run_dir=run_dir)
+        status_panel=not no_status and sys.stdout.isatty(), run_dir=run_dir, viewer=viewer, bind=bind,
+        record=record, participant=participant, recover=recover)
     raise SystemExit(run_session(opts))
+
+
+@app.command("recover")
+def recover_cmd(
+    file: Annotated[Path, typer.Argument(help="A recording without footer (its writer was killed).")],
+    out: Annotated[Path | None, typer.Option("-o", "--out", help="Repaired file (default: <name>.recovered.rrd).")
+                   ] = None,
+) -> None:
+    """Repair a recording whose writer was killed (rerun rrd merge), verify the result, print its path."""
+    from viz.recordings import recover
+
+    typer.echo(str(recover(file, out)))
 
 
 @app.command("node", context_settings={"allow_extra_args": True, "ignore_unknown_options": True,

@@ -13,6 +13,7 @@ NODE_MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
     "estimator": ("estimation.node", ()),
     "scheduler": ("supervisor.scheduler_node", ()),
     "supervisor": ("supervisor.forwarder_node", ()),
+    "viz": ("viz.node", ()),
 }
 """Node name → (module, leading arguments). ``supervisor`` is the minimal forwarder until the safety node lands."""
 

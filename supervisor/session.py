@@ -86,11 +86,20 @@ class SessionOptions:
     """Endpoints of nodes running elsewhere (e.g. a driver on another host); every local node connects."""
     status_panel: bool = True
     run_dir: Path | None = None
+    viewer: str = "auto"
+    """Live viewer of the viz node: auto | spawn | web | none | connect=URL (viz/viewer.py)."""
+    bind: str = "127.0.0.1"
+    record: Path | None = None
+    """Recording file (default ``recordings/<participant>-<UTC timestamp>.rrd``)."""
+    participant: str = "anonymous"
+    recover: bool = False
+    """Repair footer-less recordings found in the recordings folder at start (else: one line suggesting it)."""
 
     @property
     def local_nodes(self) -> list[str]:
         """Nodes this host launches, in start order."""
-        nodes = ["sim"] if self.sim else []
+        nodes = ["viz"]  # first up, last down: it records every message of the session
+        nodes += ["sim"] if self.sim else []
         nodes += ["estimator", "supervisor"]
         if self.sim or self.port is not None:
             nodes.append("driver")
@@ -129,6 +138,9 @@ def prepare(opts: SessionOptions) -> SessionOptions:
         if opts.scenario is not None:
             load_scenario(opts.scenario)
     check_endpoints(opts.connect, "--connect")
+    from supervisor.viz_launch import check_recording_options
+
+    check_recording_options(opts.record, opts.participant, opts.viewer)
     return opts
 
 
@@ -160,6 +172,9 @@ class SessionLauncher:
         self._last_sample_seq: int | None = None
         self._reported_dead: set[str] = set()
         self._bus_open = False
+        from supervisor.viz_launch import default_recording_path
+
+        self.record_path = opts.record or default_recording_path(RECORDINGS_DIR, opts.participant)
 
     # -- the whole session -----------------------------------------------------------------------------
     def run(self) -> int:
@@ -176,6 +191,9 @@ class SessionLauncher:
         endpoints_file.write_text(json.dumps({"session": opts.session, "endpoints": self.endpoints,
                                               "remote": list(opts.connect)}, indent=2) + "\n")
         self._say(f"{opts.session} endpoints {endpoints_file}")
+        from supervisor.viz_launch import offer_recovery
+
+        offer_recovery(self.record_path.parent, opts.recover, self._say)
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         self.node = Node(self._bus(CLI_NODE), self.keys, CLI_NODE)
         try:
@@ -215,6 +233,8 @@ class SessionLauncher:
     def _start_nodes(self) -> bool:
         opts = self.opts
         port = opts.port
+        if not self._start_viz():
+            return False
         if opts.sim:
             link = self.run_dir / "device"
             extra = [f"--link={link}"]
@@ -245,6 +265,24 @@ class SessionLauncher:
         self.status.started_s = self._protocol_started_s
         self._say(f"all nodes up; protocol {opts.protocol.name} started")
         return True
+
+    def _start_viz(self) -> bool:
+        """The recorder first (viewer line echoed), so it is alive before any sample flows."""
+        from supervisor.config import load_platform
+        from supervisor.viz_launch import VIEWER_LINE_PREFIX, display_limits, viz_args
+
+        opts = self.opts
+        viz = self._launch("viz", viz_args(
+            record=self.record_path, viewer=opts.viewer, bind=opts.bind, participant=opts.participant,
+            protocol=opts.protocol, scenario=opts.scenario, sim=opts.sim,
+            limits=display_limits(load_platform(opts.platform)), viewer_log=self.run_dir / "viewer.log"))
+        line = viz.wait_stdout_line(VIEWER_LINE_PREFIX, SIM_START_TIMEOUT_S)
+        if line is None:
+            self.outcome.reason = "the viz node did not start (see viz.log)"
+            self.outcome.failures.append(self.outcome.reason)
+            return False
+        self._say(f"recording {self.record_path}; {line[len('magrehab-viz: '):]}")
+        return self._wait_alive(["viz"])
 
     def _wait_alive(self, names: list[str]) -> bool:
         deadline = time.monotonic() + NODES_ALIVE_TIMEOUT_S
@@ -335,8 +373,11 @@ class SessionLauncher:
             self._reported_dead.add(p.name)
             msg = f"node {p.name} died unexpectedly (exit code {p.returncode}): {p.last_stderr_line or 'no stderr'}"
             self.outcome.failures.append(msg)
+            if p.name == "viz":  # the motor does not need it: the session goes on, the recording ends here
+                self._say(f"warning: {msg}; recording {self.record_path} ends here (`magrehab recover` it)")
+                continue
             self.outcome.reason = self.outcome.reason or msg
-        return bool(dead)
+        return any(p.name != "viz" for p in dead)
 
     # -- stop ------------------------------------------------------------------------------------------
     def _stop_motor(self) -> None:

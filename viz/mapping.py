@@ -1,0 +1,446 @@
+"""Bus message → what to log: the pure core of the viz node (no Rerun, no I/O, no clock).
+
+Why a core of its own: the live node, replay and the tests must log exactly the same thing for the same
+messages, and at 1 kHz the per-message work must be a few list appends. ``VizMapper`` turns each message
+into rows of named columns grouped by entity (docs/recordings.md is the layout); ``take()`` hands over
+everything gathered since the last call as numpy columns, which the Rerun shell (``viz/logger.py``) sends
+with one ``send_columns`` per entity.
+
+Every row is stamped with two timelines: ``sample`` (the sample's seq) and ``device_time`` (the device
+clock, integer µs → ns in the shell). Messages that are not tied to a sample (operator actions, link
+status, ``Event.device_time_us == -1``) are stamped with the latest sample's seq and device time, and
+their own fields keep what they said. Raw entities (``/raw/*``) keep every field of every message
+bit-exactly, for replay; the plot entities are derived from them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from supervisor.messages import (
+    NO_DEVICE_TIME_US,
+    Command,
+    Control,
+    DeviceEvent,
+    Estimate,
+    Event,
+    FilterState,
+    Inject,
+    LinkStatus,
+    Sample,
+    Setpoint,
+    SupervisorState,
+    Truth,
+)
+
+FILTERS = ("sensor", "sensorless", "fused")
+MEASUREMENTS = ("encoder", "laser")
+"""Order of ``FilterState.innovation`` / ``test_ratio`` (estimation/estimator.py)."""
+X2_STATE = 2
+"""Index of x2 in ``FilterState.sigma`` (state order x1, v1, x2, v2, disturbance)."""
+TEST_RATIO_LIMITS = (0.5, 1.0)
+"""Innovation test ratio: < 0.5 normal, > 1 rejected (DESIGN §5)."""
+RAIL_PERIOD_US = 33_333
+"""The 2-D rail view is a picture for the operator: ~30 frames per second of device time are plenty."""
+TEXT_LEVELS = {"info": "INFO", "warning": "WARN", "error": "ERROR"}
+"""Our Event levels → Rerun TextLog levels."""
+STATE_CODES = {"idle": 0, "running": 1, "warning": 2, "paused": 3, "recovering": 4, "fault": 5, "estop": 6,
+               "done": 7, "stopped": 8}
+"""Safety state → number for the state plot (the text goes to the event log); unknown states plot as -1."""
+UNKNOWN_STATE_CODE = -1
+QUIET_EVENT_KINDS = frozenset({"node_status"})
+"""Periodic housekeeping events: kept in ``/raw/event`` and ``/events/status``, not in the operator's log."""
+
+
+@dataclass(frozen=True)
+class DisplayLimits:
+    """The model's derived limits (computed by the launcher from estimation.model, like the supervisor's)."""
+
+    critical_offset_m: float
+    warning_offset_m: float
+    peak_force_n: float
+    prealarm_force_n: float
+
+
+@dataclass(frozen=True)
+class RailGeometry:
+    """What the 2-D rail view draws that never changes (platform parameters)."""
+
+    length_m: float
+    interrupters_m: tuple[float, ...]
+    end_stops_m: tuple[float, float]
+    laser_position_m: float
+
+
+@dataclass
+class Columns:
+    """Rows of one message kind: shared index columns plus named value columns of equal length."""
+
+    seq: np.ndarray
+    device_time_us: np.ndarray
+    values: dict[str, np.ndarray]
+
+
+@dataclass
+class TextRows:
+    """TextLog rows of one entity."""
+
+    seq: np.ndarray
+    device_time_us: np.ndarray
+    text: list[str]
+    level: list[str]
+
+
+@dataclass(frozen=True)
+class RailFrame:
+    """One picture of the rail: where the magnets, the target and the truth are (NaN = not known)."""
+
+    seq: int
+    device_time_us: int
+    x1_m: float
+    x2_m: float
+    x2_sigma_m: float
+    x2_laser_m: float
+    target_m: float
+    x2_truth_m: float
+    state: str
+
+
+@dataclass
+class Batch:
+    """Everything to log since the last ``take()``: ``raw``/``scalars`` keyed by entity path."""
+
+    raw: dict[str, Columns] = field(default_factory=dict)
+    scalars: dict[str, Columns] = field(default_factory=dict)
+    """entity → Columns with one value column ``"value"`` (NaN rows already dropped)."""
+    texts: dict[str, TextRows] = field(default_factory=dict)
+    rail: list[RailFrame] = field(default_factory=list)
+
+    @property
+    def empty(self) -> bool:
+        return not (self.raw or self.scalars or self.texts or self.rail)
+
+    @property
+    def rows(self) -> int:
+        """Logged rows in this batch (for benchmarks: cost per row)."""
+        return (sum(len(c.seq) * len(c.values) for c in self.raw.values()) + sum(len(c.seq) for c in
+                self.scalars.values()) + sum(len(t.seq) for t in self.texts.values()) + len(self.rail))
+
+
+class _Group:
+    """Rows of one message kind under construction: index lists, raw fields, derived scalars."""
+
+    __slots__ = ("fields", "scalars", "seq", "t_us")
+
+    def __init__(self) -> None:
+        self.seq: list[int] = []
+        self.t_us: list[int] = []
+        self.fields: dict[str, list[Any]] = {}
+        self.scalars: dict[str, list[Any]] = {}
+
+    def add(self, seq: int, t_us: int, fields: dict[str, Any], scalars: dict[str, Any]) -> None:
+        n = len(self.seq)
+        self.seq.append(seq)
+        self.t_us.append(t_us)
+        for store, row in ((self.fields, fields), (self.scalars, scalars)):
+            for k, v in row.items():
+                col = store.get(k)
+                if col is None:
+                    col = store[k] = [_missing(v)] * n
+                col.append(v)
+            if len(row) != len(store):  # a key this row lacks (rare: variable-length filter vectors)
+                for col in store.values():
+                    if len(col) == n:
+                        col.append(_missing(col[0]))
+
+    def __len__(self) -> int:
+        return len(self.seq)
+
+
+def _missing(example: Any) -> Any:
+    if isinstance(example, tuple):
+        return (math.nan,) * len(example)
+    if isinstance(example, bool):
+        return False
+    if isinstance(example, int):
+        return -1
+    if isinstance(example, str):
+        return ""
+    return math.nan
+
+
+def _array(values: list[Any]) -> np.ndarray:
+    first = values[0]
+    if isinstance(first, bool):
+        return np.asarray(values, dtype=np.bool_)
+    if isinstance(first, int):
+        return np.asarray(values, dtype=np.int64)
+    if isinstance(first, float):
+        return np.asarray(values, dtype=np.float64)
+    return np.asarray(values, dtype=object).astype(str)
+
+
+class VizMapper:
+    """``on_<kind>(msg)`` per bus message; ``take()`` → the ``Batch`` gathered since the last call."""
+
+    def __init__(self, limits: DisplayLimits, rail: RailGeometry) -> None:
+        self.limits = limits
+        self.rail = rail
+        self._groups: dict[str, _Group] = {}
+        self._texts: dict[str, tuple[list[int], list[int], list[str], list[str]]] = {}
+        self._rail: list[RailFrame] = []
+        self.last_seq = -1
+        self.last_device_time_us = 0
+        self._next_rail_us: int | None = None
+        self._x2 = (math.nan, math.nan)
+        self._x2_laser_m = math.nan
+        self._target_m = math.nan
+        self._x2_truth_m = math.nan
+        self._state = ""
+        self.counts: dict[str, int] = {}
+
+    # -- per message -----------------------------------------------------------------------------------
+    def on_sample(self, s: Sample) -> None:
+        self.last_seq, self.last_device_time_us = s.seq, s.device_time_us
+        x2_laser = self.rail.laser_position_m + s.laser_range_m if s.laser_valid else math.nan
+        self._x2_laser_m = x2_laser
+        self._add("sample", s.seq, s.device_time_us, _fields(s), {
+            "/position/x1/encoder": s.x1_m,
+            "/position/x2/laser": x2_laser,
+            "/sensors/laser_valid": 1.0 if s.laser_valid else 0.0,
+            "/force/motor": s.motor_force_n,
+        })
+        if self._next_rail_us is None or s.device_time_us >= self._next_rail_us:
+            self._next_rail_us = s.device_time_us + RAIL_PERIOD_US
+            self._rail.append(RailFrame(seq=s.seq, device_time_us=s.device_time_us, x1_m=s.x1_m,
+                                        x2_m=self._x2[0], x2_sigma_m=self._x2[1], x2_laser_m=x2_laser,
+                                        target_m=self._target_m, x2_truth_m=self._x2_truth_m, state=self._state))
+
+    def on_estimate(self, e: Estimate) -> None:
+        fields: dict[str, Any] = {"seq": e.seq, "device_time_us": e.device_time_us, "mode": e.mode,
+                                  "laser_health": e.laser_health, "offset_m": e.offset_m,
+                                  "offset_sigma_m": e.offset_sigma_m, "coupling_force_n": e.coupling_force_n}
+        filters: list[FilterState] = [e.sensor, e.sensorless, e.fused]
+        for name, f in zip(FILTERS, filters, strict=True):
+            _filter_fields(fields, name, f)
+        band: list[float] = []
+        for f in (e.fused, e.sensor, e.sensorless):
+            s2 = _x2_sigma(f)
+            band += [f.x2_m + s2, f.x2_m - s2]
+        ratios = tuple(_at(f.test_ratio, i) for f in filters[:2] for i in range(len(MEASUREMENTS)))
+        self._x2 = (e.fused.x2_m, _x2_sigma(e.fused))
+        self._add("estimate", e.seq, e.device_time_us, fields, {
+            "/position/x1/estimate": tuple(f.x1_m for f in filters),
+            "/position/x2/estimate": tuple(f.x2_m for f in filters),
+            "/position/x2/sigma_band": tuple(band),
+            "/offset/estimate": (e.sensor.x1_m - e.sensor.x2_m, e.sensorless.x1_m - e.sensorless.x2_m, e.offset_m,
+                                 e.offset_m + e.offset_sigma_m, e.offset_m - e.offset_sigma_m),
+            "/innovation/test_ratio": ratios,
+            "/force/coupling": e.coupling_force_n,
+        })
+
+    def on_setpoint(self, sp: Setpoint) -> None:
+        self._target_m = sp.target_m
+        self._add("setpoint", sp.seq, sp.device_time_us, _fields(sp), {
+            "/command/setpoint": sp.velocity_mps, "/position/x1/target": sp.target_m})
+
+    def on_command(self, c: Command) -> None:
+        self._add("command", c.source_seq, c.device_time_us, _fields(c), {
+            "/command/command": (c.velocity_mps, 1.0 if c.enable else 0.0)})
+
+    def on_supervisor_state(self, st: SupervisorState) -> None:
+        seq, t_us = self._stamp(st.seq, st.device_time_us)
+        self._add("supervisor_state", seq, t_us, _fields(st), {
+            "/safety/state": float(STATE_CODES.get(st.state, UNKNOWN_STATE_CODE))})
+        if st.state != self._state:
+            level = "ERROR" if st.state in ("fault", "estop") else "WARN" if st.state in ("warning", "recovering") \
+                else "INFO"
+            self._text("/events", seq, t_us, f"[supervisor] state {self._state or '-'} → {st.state}: {st.reason}",
+                       level)
+            self._state = st.state
+
+    def on_truth(self, t: Truth) -> None:
+        self._x2_truth_m = t.x2_m
+        self._add("truth", t.seq, t.device_time_us, _fields(t), {
+            "/position/x1/truth": t.x1_m, "/position/x2/truth": t.x2_m, "/offset/truth": t.x1_m - t.x2_m,
+            "/force/hand_truth": t.hand_force_n})
+
+    def on_event(self, ev: Event) -> None:
+        seq, t_us = self._stamp(None, ev.device_time_us)
+        fields = _fields(ev)
+        fields["data"] = json.dumps(ev.data, sort_keys=True)
+        self._add("event", seq, t_us, fields, {})
+        entity = "/events/status" if ev.kind in QUIET_EVENT_KINDS else "/events"
+        self._text(entity, seq, t_us, f"[{ev.source}] {ev.kind}: {ev.text}", TEXT_LEVELS.get(ev.level, "INFO"))
+
+    def on_device_event(self, de: DeviceEvent) -> None:
+        seq, t_us = self._stamp(None, de.device_time_us)
+        fields = _fields(de)
+        fields["values"] = json.dumps(de.values, sort_keys=True)
+        self._add("device_event", seq, t_us, fields, {})
+        level = "INFO" if de.kind in ("hello", "reset_done") else "WARN"
+        self._text("/events", seq, t_us, f"[device] {de.kind}: {de.detail}", level)
+
+    def on_link_status(self, ls: LinkStatus) -> None:
+        seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
+        self._add("link_status", seq, t_us, _fields(ls), {"/link/rate_hz": ls.rate_hz})
+
+    def on_control(self, c: Control) -> None:
+        seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
+        self._add("control", seq, t_us, {**_fields(c), "from_m": _opt(c.from_m)}, {})
+        where = f" from {c.from_m:.3f} m" if c.from_m is not None else ""
+        self._text("/events", seq, t_us, f"[operator] {c.action}{where}", "WARN" if c.action == "stop" else "INFO")
+
+    def on_inject(self, i: Inject) -> None:
+        seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
+        self._add("inject", seq, t_us, {**_fields(i), "duration_s": _opt(i.duration_s), "force_n": _opt(i.force_n),
+                                        "target": i.target or ""}, {})
+        detail = ", ".join(f"{k}={v:g}" for k, v in (("duration_s", i.duration_s), ("force_n", i.force_n))
+                           if v is not None)
+        self._text("/events", seq, t_us, f"[inject] {i.kind} {detail}".rstrip(), "WARN")
+
+    def note(self, text: str, level: str = "WARN") -> None:
+        """A line from the viz node itself (viewer lost, restarted): ``/events``, stamped at the latest sample."""
+        seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
+        self._text("/events", seq, t_us, f"[viz] {text}", level)
+
+    # -- hand over -------------------------------------------------------------------------------------
+    def take(self) -> Batch:
+        """Everything gathered since the last call, as columns; the limit lines span the batch's samples."""
+        b = Batch()
+        sample = self._groups.get("sample")
+        if sample is not None and len(sample):
+            self._limit_lines(sample)
+        for kind, g in self._groups.items():
+            if not len(g):
+                continue
+            seq = np.asarray(g.seq, dtype=np.int64)
+            t_us = np.asarray(g.t_us, dtype=np.int64)
+            if g.fields:
+                b.raw[f"/raw/{kind}"] = Columns(seq, t_us, {k: _array(v) for k, v in g.fields.items()})
+            for entity, vals in g.scalars.items():
+                v = np.asarray(vals, dtype=np.float64)
+                ok = np.isfinite(v) if v.ndim == 1 else np.isfinite(v).any(axis=1)
+                if ok.all():
+                    b.scalars[entity] = Columns(seq, t_us, {"value": v})
+                elif ok.any():
+                    b.scalars[entity] = Columns(seq[ok], t_us[ok], {"value": v[ok]})
+        for entity, (seq_l, t_l, text, level) in self._texts.items():
+            if seq_l:
+                b.texts[entity] = TextRows(np.asarray(seq_l, dtype=np.int64), np.asarray(t_l, dtype=np.int64),
+                                           text, level)
+        b.rail = self._rail
+        for kind, g in self._groups.items():
+            self.counts[kind] = self.counts.get(kind, 0) + len(g)
+        self._groups = {}
+        self._texts = {}
+        self._rail = []
+        return b
+
+    # -- helpers ---------------------------------------------------------------------------------------
+    def _add(self, kind: str, seq: int, t_us: int, fields: dict[str, Any], scalars: dict[str, Any]) -> None:
+        g = self._groups.get(kind)
+        if g is None:
+            g = self._groups[kind] = _Group()
+        g.add(seq, t_us, fields, scalars)
+
+    def _text(self, entity: str, seq: int, t_us: int, text: str, level: str) -> None:
+        rows = self._texts.get(entity)
+        if rows is None:
+            rows = self._texts[entity] = ([], [], [], [])
+        rows[0].append(seq)
+        rows[1].append(t_us)
+        rows[2].append(text)
+        rows[3].append(level)
+
+    def _stamp(self, seq: int | None, device_time_us: int) -> tuple[int, int]:
+        """(seq, device time) to log a message at: its own when it has them, else the latest sample's."""
+        if device_time_us == NO_DEVICE_TIME_US or device_time_us < 0:
+            return self.last_seq, self.last_device_time_us
+        return (self.last_seq if seq is None or seq < 0 else seq), device_time_us
+
+    def _limit_lines(self, sample: _Group) -> None:
+        """Horizontal limit lines: two points per batch (its first and last sample) per line."""
+        lim = self.limits
+        lines: dict[str, Any] = {
+            "/offset/limits": (lim.critical_offset_m, -lim.critical_offset_m, lim.warning_offset_m,
+                               -lim.warning_offset_m),
+            "/force/limits": (lim.peak_force_n, -lim.peak_force_n, lim.prealarm_force_n, -lim.prealarm_force_n),
+            "/innovation/limits": TEST_RATIO_LIMITS}
+        g = self._groups["limits"] = _Group()
+        for i in sorted({0, len(sample) - 1}):
+            g.add(sample.seq[i], sample.t_us[i], {}, lines)
+
+
+def _fields(msg: Any) -> dict[str, Any]:
+    """Every field of a message struct: scalars bit-exact, lists/dicts/None as JSON text (one column each)."""
+    out = {}
+    for name in msg.__struct_fields__:
+        v = getattr(msg, name)
+        out[name] = v if isinstance(v, int | float | str) else json.dumps(v, sort_keys=True)
+    return out
+
+
+def concat_batches(batches: list[Batch]) -> Batch:
+    """One batch of several consecutive ones (the file gets fewer, larger chunks than the live viewer)."""
+    if len(batches) == 1:
+        return batches[0]
+    raw: dict[str, list[Columns]] = {}
+    scalars: dict[str, list[Columns]] = {}
+    texts: dict[str, list[TextRows]] = {}
+    out = Batch()
+    for b in batches:
+        for store, src in ((raw, b.raw), (scalars, b.scalars)):
+            for entity, c in src.items():
+                store.setdefault(entity, []).append(c)
+        for entity, t in b.texts.items():
+            texts.setdefault(entity, []).append(t)
+        out.rail.extend(b.rail)
+    out.raw = {e: _concat_columns(parts) for e, parts in raw.items()}
+    out.scalars = {e: _concat_columns(parts) for e, parts in scalars.items()}
+    out.texts = {e: TextRows(np.concatenate([t.seq for t in parts]), np.concatenate([t.device_time_us for t in parts]),
+                             [x for t in parts for x in t.text], [x for t in parts for x in t.level])
+                 for e, parts in texts.items()}
+    return out
+
+
+def _concat_columns(parts: list[Columns]) -> Columns:
+    """Rows of consecutive batches; a field some batch lacks is filled like a missing row (NaN, -1, "")."""
+    if len(parts) == 1:
+        return parts[0]
+    like: dict[str, np.ndarray] = {}
+    for c in parts:
+        for k, v in c.values.items():
+            like.setdefault(k, v)
+    values = {k: np.concatenate([c.values[k] if k in c.values else
+                                 np.full(len(c.seq), _missing(ex[:1].tolist()[0]), dtype=ex.dtype) for c in parts])
+              for k, ex in like.items()}
+    return Columns(np.concatenate([c.seq for c in parts]), np.concatenate([c.device_time_us for c in parts]), values)
+
+
+def _at(values: list[float], i: int) -> float:
+    return float(values[i]) if i < len(values) else math.nan
+
+
+def _x2_sigma(f: FilterState) -> float:
+    return _at(f.sigma, X2_STATE)
+
+
+def _opt(value: float | None) -> float:
+    return math.nan if value is None else float(value)
+
+
+def _filter_fields(out: dict[str, Any], name: str, f: FilterState) -> None:
+    out[f"{name}.x1_m"] = f.x1_m
+    out[f"{name}.v1_mps"] = f.v1_mps
+    out[f"{name}.x2_m"] = f.x2_m
+    out[f"{name}.v2_mps"] = f.v2_mps
+    out[f"{name}.disturbance_n"] = f.disturbance_n
+    for vec in ("sigma", "innovation", "test_ratio"):
+        for i, v in enumerate(getattr(f, vec)):
+            out[f"{name}.{vec}.{i}"] = float(v)

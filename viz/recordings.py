@@ -1,0 +1,260 @@
+"""Reading recordings back, finding unfinished ones, and repairing them (``magrehab recover``).
+
+Why read chunks and not the dataframe API: ``ChunkStore.reader(index=...)`` returns one row per index
+value (latest wins), so two events stamped with the same sample, or several commands of one sample, would
+collapse into one. Reading every chunk of an entity and ordering the rows by their RowId (the order they
+were logged in) gives back every row, bit-exact. It works on a footer-less file (a killed writer) too:
+``RrdReader.stream()`` scans the whole file when there is no footer.
+
+The layout read here is docs/recordings.md; ``Recording.raw[kind]`` maps field name → numpy array.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from supervisor.errors import UserInputError
+
+FOOTER_MAGIC = b"RRF2FOOT"
+"""The last bytes of a finished .rrd start with this (observed with rerun 0.41); a killed writer leaves none."""
+FOOTER_TAIL_BYTES = 64
+UNFINISHED_QUIET_S = 10.0
+"""A footer-less file written to in the last 10 s may belong to a session still running: not 'unfinished'."""
+INDEX_COLUMNS = ("sample", "device_time")
+_ROW_ID = "rerun.controls.RowId"
+
+
+@dataclass
+class Recording:
+    """A session recording as arrays. ``raw[kind]``: every field of every bus message of that kind."""
+
+    path: Path
+    meta: dict[str, Any]
+    raw: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    text_log: list[dict[str, Any]] = field(default_factory=list)
+    finished: bool = True
+    """False when the file has no footer (the writer was killed)."""
+
+    def _kind(self, kind: str) -> dict[str, np.ndarray]:
+        return self.raw.get(kind, {})
+
+    @property
+    def samples(self) -> dict[str, np.ndarray]:
+        """Every ``messages.Sample`` field as a column, one row per sample, sorted by seq."""
+        return _sorted_by(self._kind("sample"), "seq")
+
+    @property
+    def estimates(self) -> dict[str, np.ndarray]:
+        """Every ``Estimate`` field (filters flattened: ``fused.x2_m``, ``sensor.sigma.2``…), sorted by seq."""
+        return _sorted_by(self._kind("estimate"), "seq")
+
+    @property
+    def events(self) -> list[dict[str, Any]]:
+        """Bus ``Event``s in arrival order (``data`` parsed back from JSON)."""
+        rows = _rows(self._kind("event"))
+        for r in rows:
+            r["data"] = json.loads(r.get("data") or "{}")
+        return rows
+
+    def messages(self, kind: str) -> list[dict[str, Any]]:
+        """Rows of any raw kind (``setpoint``, ``command``, ``supervisor_state``, ``truth``…) in arrival order."""
+        return _rows(self._kind(kind))
+
+    def sample_messages(self) -> list[Any]:
+        """The samples as ``messages.Sample`` again, by seq (what a replay node publishes)."""
+        from supervisor.messages import Sample
+
+        cols = self.samples
+        names = Sample.__struct_fields__
+        n = len(cols.get("seq", ()))
+        return [Sample(**{k: cols[k][i].item() for k in names}) for i in range(n)]
+
+
+def has_footer(path: Path) -> bool:
+    """The file ends with an RRD footer (written by a clean close)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - FOOTER_TAIL_BYTES))
+            return FOOTER_MAGIC in f.read()
+    except OSError:
+        return False
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Read a .rrd (finished or footer-less) into arrays; UserInputError if it is missing or not a recording."""
+    import rerun as rr
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserInputError(f"{p}: recording not found")
+    per_entity: dict[str, list[Any]] = {}
+    meta_text = ""
+    texts: list[Any] = []
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "no footer/manifest": expected for a killed writer
+            chunks = list(rr.chunk.RrdReader(str(p)).stream().to_chunks())
+    except Exception as e:  # the reader's own error types: the file is not a (readable) recording
+        raise UserInputError(f"{p}: not a readable Rerun recording: {e}") from None
+    for c in chunks:
+        entity = c.entity_path
+        if entity == "/meta" and c.is_static:
+            rb = c.to_record_batch()
+            for name in rb.schema.names:
+                if name.endswith("TextDocument:text"):
+                    meta_text = rb.column(name)[0].as_py()[0]
+        elif entity.startswith("/raw/"):
+            per_entity.setdefault(entity[len("/raw/"):], []).append(c.to_record_batch())
+        elif entity.startswith("/events"):
+            texts.append((entity, c.to_record_batch()))
+    rec = Recording(path=p, meta=json.loads(meta_text) if meta_text else {}, finished=has_footer(p))
+    for kind, batches in per_entity.items():
+        rec.raw[kind] = _columns(batches)
+    rec.text_log = _text_rows(texts)
+    return rec
+
+
+def _columns(batches: list[Any]) -> dict[str, np.ndarray]:
+    """Concatenate an entity's chunks, in logging order (RowId), each one-value list cell → its value."""
+    import pyarrow as pa
+
+    table = pa.concat_tables([pa.Table.from_batches([b]) for b in batches], promote_options="default")
+    order = np.argsort(np.asarray(table.column(_ROW_ID).to_pylist(), dtype=object), kind="stable")
+    table = table.take(pa.array(order))
+    out: dict[str, np.ndarray] = {}
+    for name in table.column_names:
+        if name == _ROW_ID:
+            continue
+        col = table.column(name).combine_chunks()
+        if name == "device_time":
+            out["log_device_time_ns"] = col.cast(pa.int64()).to_numpy()
+            continue
+        if name == "sample":
+            out["log_sample"] = col.to_numpy()
+            continue
+        if pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+            col = col.flatten()
+        out[name] = col.to_numpy(zero_copy_only=False)
+    return out
+
+
+def _text_rows(texts: list[tuple[str, Any]]) -> list[dict[str, Any]]:
+    import pyarrow as pa
+
+    rows: list[tuple[bytes, dict[str, Any]]] = []
+    for entity, rb in texts:
+        t = pa.Table.from_batches([rb])
+        names = t.column_names
+        text_col = next((n for n in names if n.endswith(":text")), None)
+        level_col = next((n for n in names if n.endswith(":level")), None)
+        if text_col is None:
+            continue
+        ids = t.column(_ROW_ID).to_pylist()
+        seq = t.column("sample").to_pylist() if "sample" in names else [None] * len(ids)
+        tns = t.column("device_time").cast(pa.int64()).to_pylist() if "device_time" in names else [None] * len(ids)
+        text = t.column(text_col).to_pylist()
+        level = t.column(level_col).to_pylist() if level_col else [None] * len(ids)
+        for i in range(len(ids)):
+            rows.append((ids[i], {"entity": entity, "sample": seq[i], "device_time_ns": tns[i],
+                                  "text": (text[i] or [""])[0], "level": (level[i] or [None])[0]}))
+    rows.sort(key=lambda r: r[0])
+    return [r for _, r in rows]
+
+
+def _sorted_by(cols: dict[str, np.ndarray], key: str) -> dict[str, np.ndarray]:
+    if key not in cols:
+        return cols
+    order = np.argsort(cols[key], kind="stable")
+    return {k: v[order] for k, v in cols.items()}
+
+
+def _rows(cols: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+    if not cols:
+        return []
+    names = list(cols)
+    n = len(cols[names[0]])
+    return [{k: cols[k][i].item() if hasattr(cols[k][i], "item") else cols[k][i] for k in names} for i in range(n)]
+
+
+# -- unfinished recordings -----------------------------------------------------------------------------
+def find_unfinished(folder: Path, now_s: float | None = None) -> list[Path]:
+    """Footer-less .rrd files in ``folder`` not written to in the last ``UNFINISHED_QUIET_S`` seconds."""
+    now = time.time() if now_s is None else now_s
+    out = []
+    for p in sorted(folder.glob("*.rrd")) if folder.is_dir() else []:
+        try:
+            quiet = now - p.stat().st_mtime > UNFINISHED_QUIET_S
+        except OSError:
+            continue
+        if quiet and not has_footer(p):
+            out.append(p)
+    return out
+
+
+def rerun_cli() -> Path:
+    from viz.viewer import viewer_binary
+
+    return viewer_binary()
+
+
+def verify(path: Path) -> tuple[bool, str]:
+    """``rerun rrd verify`` of the bundled binary: (ok, its last output line)."""
+    r = _run_cli(["rrd", "verify", str(path)])
+    lines = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    return r.returncode == 0, lines[-1] if lines else ""
+
+
+def recover(path: str | Path, out: str | Path | None = None) -> Path:
+    """Repair a footer-less recording: ``rerun rrd merge FILE > OUT`` (bundled binary), then verify OUT.
+
+    Default OUT: ``<name>.recovered.rrd`` beside it. The original is left untouched.
+    """
+    src = Path(path)
+    if not src.is_file():
+        raise UserInputError(f"{src}: recording not found")
+    dst = Path(out) if out is not None else src.with_name(src.stem + ".recovered.rrd")
+    if dst.resolve() == src.resolve():
+        raise UserInputError(f"-o {dst}: must differ from the input (the original is never modified)")
+    if dst.exists():
+        raise UserInputError(f"-o {dst}: exists already")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=dst.name + ".", suffix=".part", dir=dst.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            r = _run_cli(["rrd", "merge", str(src)], stdout=f)
+        if r.returncode != 0:
+            raise UserInputError(f"{src}: rerun rrd merge failed: {_last_line(r.stderr)}")
+        ok, line = verify(Path(tmp))
+        if not ok:
+            raise UserInputError(f"{src}: the repaired file does not verify: {line}")
+        os.replace(tmp, dst)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return dst
+
+
+def _run_cli(args: list[str], stdout: Any = subprocess.PIPE) -> subprocess.CompletedProcess:
+    env = dict(os.environ)
+    env.pop("RERUN", None)
+    return subprocess.run([str(rerun_cli()), *args], stdout=stdout, stderr=subprocess.PIPE,
+                          stdin=subprocess.DEVNULL, text=stdout is subprocess.PIPE, env=env, check=False)
+
+
+def _last_line(text: Any) -> str:
+    if isinstance(text, bytes):
+        text = text.decode("utf-8", "replace")
+    lines = [ln for ln in (text or "").splitlines() if ln.strip()]
+    return lines[-1] if lines else "no output"

@@ -39,6 +39,11 @@ DEFAULT_STOP_HEARTBEAT_S = 0.050
 """STOP heartbeat period while stale: 5x inside the firmware's 250 ms command timeout."""
 INITIAL_BACKOFF_S = 0.050
 MAX_BACKOFF_S = 1.0
+LOOP_LATENCY_RING = 256
+"""Receive stamps of the last 256 samples kept for the closed-loop latency (≥ 0.25 s at 1 kHz: any later
+command is not "caused" by that sample any more)."""
+LOOP_LATENCY_MAX_KEPT = 10_000
+"""Latencies kept between two LinkStatus reports at most (10 s of 1 kHz commands if nobody asks)."""
 
 State = Literal["idle", "active", "stopped"]
 """idle: no valid command yet; active: forwarding the supervisor's commands; stopped: the driver stopped it."""
@@ -231,6 +236,8 @@ class DriverCore:
         self._last_cmd_seq: int | None = None
         self._frame_seq = 0
         self.counts_mismatch = False
+        self._rx_ring: list[tuple[int, int]] = [(-1, 0)] * LOOP_LATENCY_RING  # (seq, host_rx_ns) by seq % size
+        self._loop_latency_us: list[int] = []
 
     # ---- device → bus --------------------------------------------------------------------------------
 
@@ -260,6 +267,7 @@ class DriverCore:
 
     def _on_sample(self, s: proto.Sample, host_rx_ns: int) -> bus.Sample:
         self.seqs.observe(s.seq, s.device_time_us)
+        self._rx_ring[s.seq % LOOP_LATENCY_RING] = (s.seq, host_rx_ns)
         if self._laser_unmask_us is not None and s.device_time_us >= self._laser_unmask_us:
             self.laser_masked, self._laser_unmask_us = False, None
         out = sample_to_bus(self.params, s, host_rx_ns, self.laser_masked)
@@ -292,6 +300,12 @@ class DriverCore:
         self.state = "active"
         self._active_velocity_mps = velocity
         return Verdict(self._frame(velocity, cmd.enable))
+
+    def record_loop_latency(self, source_seq: int, written_ns: int) -> None:
+        """An accepted command's frame for sample ``source_seq`` was written at ``written_ns`` (host wall clock)."""
+        seq, rx_ns = self._rx_ring[source_seq % LOOP_LATENCY_RING]
+        if seq == source_seq and len(self._loop_latency_us) < LOOP_LATENCY_MAX_KEPT:
+            self._loop_latency_us.append((written_ns - rx_ns) // 1000)
 
     def _check(self, cmd: bus.Command) -> RejectReason | None:
         if not self.supervisor_alive:
@@ -406,12 +420,14 @@ class DriverCore:
     def link_status(self, extra_rejected: int = 0) -> bus.LinkStatus:
         """Link health since start; ``extra_rejected`` adds command payloads the bus runtime could not decode.
 
-        Starts a new rate window (call it once per status period).
+        Starts a new rate window and hands over the closed-loop latencies (call it once per status period).
         """
         st, base = self.decoder.stats, self.decoder_base
+        latencies, self._loop_latency_us = self._loop_latency_us, []
         return bus.LinkStatus(
             frames=base.frames_ok + st.frames_ok, crc_errors=base.crc_errors + st.crc_errors,
             bad_frames=base.bad_frames + st.bad_frames + base.overflows + st.overflows,
             resyncs=base.resyncs + st.resyncs, seq_gaps=self.seqs.gaps, rate_hz=self.seqs.take_rate_hz(),
             port=self.port, connected=self.connected, commands_sent=self.commands_sent,
-            commands_rejected=self.commands_rejected + extra_rejected, stale_stops=self.stale_stops)
+            commands_rejected=self.commands_rejected + extra_rejected, stale_stops=self.stale_stops,
+            loop_latency_us=latencies)

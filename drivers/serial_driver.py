@@ -211,8 +211,9 @@ class SerialDriverNode:
         with self._lock:
             verdict = self.core.on_command(cmd, time.monotonic())
             connected = self.core.connected
-        if connected:
-            self._write(verdict.frame)
+        if connected and self._write(verdict.frame) and verdict.accepted:
+            with self._lock:
+                self.core.record_loop_latency(cmd.source_seq, time.time_ns())
         if not verdict.accepted:
             self._pending_rejects += 1
             now = time.monotonic()

@@ -176,6 +176,9 @@ def session_start(
         "--recover", help="Repair unfinished (footer-less) recordings found at start instead of only naming them.")
                        ] = False,
     platform: PlatformOpt = None,
+    allow_fault_injection: Annotated[bool, typer.Option(
+        "--allow-fault-injection", help="Real hardware: accept software-side fault injection (laser mask in the "
+        "driver, kill NODE). Always allowed with --sim.")] = False,
 ) -> None:
     """Start a session: launch the nodes, show their status, stop the motor and the nodes at the end."""
     from supervisor.paths import DEFAULT_PROTOCOL
@@ -185,8 +188,112 @@ def session_start(
         session=session or default_session_name(), protocol=protocol or DEFAULT_PROTOCOL, sim=sim, port=port,
         scenario=scenario, rate_hz=rate, duration_s=duration, platform=platform, connect=tuple(connect or ()),
         status_panel=not no_status and sys.stdout.isatty(), run_dir=run_dir, viewer=viewer, bind=bind,
-        record=record, participant=participant, recover=recover)
+        record=record, participant=participant, recover=recover,
+        allow_fault_injection=allow_fault_injection)
     raise SystemExit(run_session(opts))
+
+
+SessionNameOpt = Annotated[str | None, typer.Option(
+    "--session", help="The running session to address (default: the only one running).")]
+EndpointsOpt = Annotated[Path | None, typer.Option(
+    "--endpoints", help="The session's endpoints.json (sessions run with --run-dir elsewhere).")]
+
+
+def _running(session: str | None, endpoints: Path | None):  # -> supervisor.run_dir.RunningSession
+    from supervisor.paths import RECORDINGS_DIR
+    from supervisor.run_dir import find_session
+
+    return find_session(RECORDINGS_DIR, session, endpoints)
+
+
+def _operator(action: str, session: str | None, endpoints: Path | None) -> None:
+    from supervisor.operator_cli import operator_action
+
+    raise SystemExit(operator_action(_running(session, endpoints), action))
+
+
+@session_app.command("pause")
+def session_pause(session: SessionNameOpt = None, endpoints: EndpointsOpt = None) -> None:
+    """Pause the running session: the motor ramps to rest, the protocol holds its place."""
+    _operator("pause", session, endpoints)
+
+
+@session_app.command("resume")
+def session_resume(session: SessionNameOpt = None, endpoints: EndpointsOpt = None) -> None:
+    """Resume a paused session."""
+    _operator("resume", session, endpoints)
+
+
+@session_app.command("stop")
+def session_stop(session: SessionNameOpt = None, endpoints: EndpointsOpt = None) -> None:
+    """Emergency stop: motor disabled at once, latched until 'session reset' (which leads to paused)."""
+    _operator("stop", session, endpoints)
+
+
+@session_app.command("reset")
+def session_reset(session: SessionNameOpt = None, endpoints: EndpointsOpt = None) -> None:
+    """Clear a latched fault or emergency stop (refused while a fault's cause is still active)."""
+    _operator("reset", session, endpoints)
+
+
+@session_app.command("status")
+def session_status_cmd(session: SessionNameOpt = None, endpoints: EndpointsOpt = None,
+                       watch: Annotated[bool, typer.Option("--watch", help="Print again every second.")] = False,
+                       ) -> None:
+    """State and reason, active faults, node liveliness, rates, link."""
+    from supervisor.operator_cli import status
+
+    raise SystemExit(status(_running(session, endpoints), watch=watch))
+
+
+inject_app = typer.Typer(help="Fault injection into a running session (refused on real hardware unless the "
+                         "session was started with --allow-fault-injection).", no_args_is_help=True)
+app.add_typer(inject_app, name="inject")
+ForOpt = Annotated[float | None, typer.Option("--for", min=0.001, max=600.0, help="Duration (s).")]
+
+
+def _inject(kind: str, session: str | None, endpoints: Path | None, duration_s: float | None = None,
+            force_n: float | None = None) -> None:
+    from supervisor.operator_cli import inject
+
+    raise SystemExit(inject(_running(session, endpoints), kind, duration_s, force_n))
+
+
+@inject_app.command("block-laser")
+def inject_block_laser(for_s: ForOpt = None, session: SessionNameOpt = None, endpoints: EndpointsOpt = None) -> None:
+    """Block the laser (until unblock-laser, or for --for S)."""
+    _inject("block_laser", session, endpoints, for_s)
+
+
+@inject_app.command("unblock-laser")
+def inject_unblock_laser(session: SessionNameOpt = None, endpoints: EndpointsOpt = None) -> None:
+    """Unblock the laser."""
+    _inject("unblock_laser", session, endpoints)
+
+
+@inject_app.command("spasm")
+def inject_spasm(force: Annotated[float, typer.Option("--force", min=-200.0, max=200.0,
+                                                      help="Hand force on the armrest (N, signed).")],
+                 for_s: Annotated[float, typer.Option("--for", min=0.001, max=10.0, help="Duration (s).")] = 0.2,
+                 session: SessionNameOpt = None, endpoints: EndpointsOpt = None) -> None:
+    """A spasm: a force pulse on the armrest (simulated platform only)."""
+    _inject("spasm", session, endpoints, for_s, force)
+
+
+@inject_app.command("unplug-serial")
+def inject_unplug_serial(for_s: ForOpt = None, session: SessionNameOpt = None,
+                         endpoints: EndpointsOpt = None) -> None:
+    """Unplug the serial link for --for S (simulated platform only; default 1 s)."""
+    _inject("unplug_serial", session, endpoints, 1.0 if for_s is None else for_s)
+
+
+@inject_app.command("kill")
+def inject_kill(name: Annotated[str, typer.Argument(help="driver, estimator, scheduler, supervisor or sim.")],
+                session: SessionNameOpt = None, endpoints: EndpointsOpt = None) -> None:
+    """SIGKILL one node of the session (its pid from the run dir's pids.json)."""
+    from supervisor.operator_cli import kill_node
+
+    raise SystemExit(kill_node(_running(session, endpoints), name))
 
 
 @app.command("recover")
@@ -215,7 +322,10 @@ def node_cmd(
     if name not in NODE_MODULES:
         raise UserInputError(f"node {name!r}: expected one of {', '.join(NODE_MODULES)}")
     module, lead = NODE_MODULES[name]
-    argv = [sys.executable, "-m", module, *lead, *ctx.args]
+    extra = list(ctx.args)
+    if name == "supervisor":
+        extra = _supervisor_limit_args(extra) + extra
+    argv = [sys.executable, "-m", module, *lead, *extra]
     sys.stdout.flush()
     os.execv(sys.executable, argv)
 
@@ -230,6 +340,26 @@ def docs_safety() -> None:
     from supervisor.safety_doc import render
 
     sys.stdout.write(render())
+
+
+def _supervisor_limit_args(args: list[str]) -> list[str]:
+    """Default ``--peak-force-n`` / ``--critical-offset-m`` from the model of ``--platform`` (as the launcher does)."""
+    from estimation.model import PlatformModel
+    from supervisor.config import load_platform
+
+    platform: Path | None = None
+    for i, a in enumerate(args):
+        if a.startswith("--platform="):
+            platform = Path(a.split("=", 1)[1])
+        elif a == "--platform" and i + 1 < len(args):
+            platform = Path(args[i + 1])
+    model = PlatformModel.from_params(load_platform(platform))
+    out = []
+    if not any(a == "--peak-force-n" or a.startswith("--peak-force-n=") for a in args):
+        out.append(f"--peak-force-n={model.peak_force_n!r}")
+    if not any(a == "--critical-offset-m" or a.startswith("--critical-offset-m=") for a in args):
+        out.append(f"--critical-offset-m={model.critical_offset_m!r}")
+    return out
 
 
 def main() -> None:

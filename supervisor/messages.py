@@ -98,6 +98,9 @@ class LinkStatus(msgspec.Struct, frozen=True, kw_only=True, tag="link_status"):
     commands_sent: int
     commands_rejected: int
     stale_stops: int
+    loop_latency_us: list[int] = []
+    """Closed-loop latencies since the previous status: a sample's ``host_rx_ns`` → the COMMAND frame with
+    ``source_seq`` == its seq written to the port (µs, accepted commands only; benchmarks/bench_closed_loop.py)."""
 
 
 class FilterState(msgspec.Struct, frozen=True, kw_only=True):
@@ -159,6 +162,8 @@ class SupervisorState(_Timed, frozen=True, kw_only=True, tag="supervisor_state")
     seq: int
     state: str
     reason: str
+    faults: dict[str, str] = {}
+    """Fault causes still active (key → why): a reset is refused while any is."""
 
 
 EventLevel = Literal["info", "warning", "error"]
@@ -210,6 +215,9 @@ class Control(msgspec.Struct, frozen=True, kw_only=True, tag="control"):
     action: ControlAction
     from_m: float | None = None
     wall_ns: int
+    origin: str = "operator"
+    """Who sent it: ``operator`` (CLI, launcher) or ``supervisor`` (its orders to the scheduler). The supervisor
+    acts on operator Controls only; the scheduler obeys the supervisor's only (one authority over motion)."""
 
 
 Message = (

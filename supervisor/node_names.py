@@ -12,10 +12,10 @@ NODE_MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
     "driver": ("drivers.serial_driver", ()),
     "estimator": ("estimation.node", ()),
     "scheduler": ("supervisor.scheduler_node", ()),
-    "supervisor": ("supervisor.forwarder_node", ()),
+    "supervisor": ("supervisor.supervisor_node", ()),
     "viz": ("viz.node", ()),
 }
-"""Node name → (module, leading arguments). ``supervisor`` is the minimal forwarder until the safety node lands."""
+"""Node name → (module, leading arguments)."""
 
 CLI_NODE = "cli"
 """The launcher's own liveliness name (it watches the others and sends operator Controls)."""

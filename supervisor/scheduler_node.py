@@ -1,8 +1,9 @@
 """The scheduler node: every bus ``Sample`` → TrajectoryScheduler → one bus ``Setpoint``; ``Control`` obeyed.
 
 A thin shell around ``supervisor.scheduler.TrajectoryScheduler`` (device time and x1 of each sample in, one
-set-point out, stamped with the sample's seq and device time). Operator actions (``Control`` pause, resume,
-stop, replan with ``from_m``) take effect from the last sample's device time, as the core defines. When the
+set-point out, stamped with the sample's seq and device time). The supervisor's orders (``Control`` with
+``origin="supervisor"``: pause, resume, stop, replan with ``from_m``) take effect from the last sample's device
+time, as the core defines; operator Controls go to the supervisor, which decides what the plan does. When the
 protocol is over (``done``: finished, or stopped and at rest) an ``Event(kind="protocol_done")`` goes out
 once (``data.stopped`` tells which); the session launcher ends the session on it.
 Run: ``python -m supervisor.scheduler_node --session S --protocol FILE [common node flags]``.
@@ -22,6 +23,8 @@ from supervisor.protocol_file import load_protocol
 from supervisor.scheduler import SetpointOut, TrajectoryScheduler
 
 NODE_NAME = "scheduler"
+SUPERVISOR_ORIGIN = "supervisor"
+"""``Control.origin`` of the only authority the plan obeys: the safety supervisor decides pause/resume/replan."""
 PROTOCOL_DONE = "protocol_done"
 """``Event.kind`` published once when the protocol is over and the set-point is at rest."""
 
@@ -69,6 +72,8 @@ def main(argv: list[str]) -> int:
 
     def on_control(c: Control) -> None:
         nonlocal stopped
+        if c.origin != SUPERVISOR_ORIGIN:  # operator actions reach the plan only through the supervisor
+            return
         stopped = stopped or c.action == "stop"
         apply_control(scheduler, c)
 

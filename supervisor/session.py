@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -94,6 +95,13 @@ class SessionOptions:
     participant: str = "anonymous"
     recover: bool = False
     """Repair footer-less recordings found in the recordings folder at start (else: one line suggesting it)."""
+    allow_fault_injection: bool = False
+    """Real hardware only: accept software-side fault injection (always possible on the simulated platform)."""
+
+    @property
+    def mode(self) -> str:
+        """``sim`` or ``hardware`` (recorded in session.json: ``magrehab inject`` refuses on hardware)."""
+        return "sim" if self.sim else "hardware"
 
     @property
     def local_nodes(self) -> list[str]:
@@ -171,6 +179,7 @@ class SessionLauncher:
         self._first_sample_seq: int | None = None
         self._last_sample_seq: int | None = None
         self._reported_dead: set[str] = set()
+        self._injected_kills: set[str] = set()
         self._bus_open = False
         from supervisor.viz_launch import default_recording_path
 
@@ -190,6 +199,9 @@ class SessionLauncher:
         endpoints_file = self.run_dir / "endpoints.json"
         endpoints_file.write_text(json.dumps({"session": opts.session, "endpoints": self.endpoints,
                                               "remote": list(opts.connect)}, indent=2) + "\n")
+        self._write_run_file("session.json", {
+            "session": opts.session, "mode": opts.mode, "allow_fault_injection": opts.sim or
+            opts.allow_fault_injection, "launcher_pid": os.getpid(), "started_ns": time.time_ns()})
         self._say(f"{opts.session} endpoints {endpoints_file}")
         from supervisor.viz_launch import offer_recovery
 
@@ -228,7 +240,23 @@ class SessionLauncher:
         module, lead = NODE_MODULES[name]
         proc = NodeProcess(name, module, [*lead, *self._node_args(name), *extra], self.run_dir / f"{name}.log")
         self.procs.append(proc)
+        self._write_run_file("pids.json", {p.name: p.pid for p in self.procs})  # for `magrehab inject kill`
         return proc
+
+    def _write_run_file(self, name: str, obj: dict) -> None:
+        tmp = self.run_dir / f".{name}.tmp"
+        tmp.write_text(json.dumps(obj, indent=2) + "\n")
+        tmp.replace(self.run_dir / name)
+
+    def _supervisor_args(self) -> list[str]:
+        """The model's derived limits (the supervisor never imports estimation/) and the nodes it watches."""
+        from estimation.model import PlatformModel
+        from supervisor.config import load_platform
+
+        model = PlatformModel.from_params(load_platform(self.opts.platform))
+        watched = [n for n in self.opts.expected_nodes if n != "supervisor"]
+        return [f"--peak-force-n={model.peak_force_n!r}", f"--critical-offset-m={model.critical_offset_m!r}",
+                f"--expect={','.join(watched)}"]
 
     def _start_nodes(self) -> bool:
         opts = self.opts
@@ -244,7 +272,7 @@ class SessionLauncher:
                 extra.append(f"--rate={opts.rate_hz:g}")
             sim = self._launch("sim", extra)
         self._launch("estimator", [])
-        self._launch("supervisor", [])
+        self._launch("supervisor", self._supervisor_args())
         if opts.sim:
             line = sim.wait_stdout_line(SIM_DEVICE_PREFIX, SIM_START_TIMEOUT_S)
             if line is None:
@@ -255,7 +283,8 @@ class SessionLauncher:
         if not self._wait_alive([n for n in ("sim", "estimator", "supervisor") if n in opts.local_nodes]):
             return False
         if port is not None:
-            self._launch("driver", [f"--port={port}"])
+            inject = ["--allow-inject"] if opts.allow_fault_injection and not opts.sim else []
+            self._launch("driver", [f"--port={port}", *inject])
         if not self._wait_alive(["driver"]):
             return False
         self._launch("scheduler", [f"--protocol={opts.protocol}"])
@@ -308,7 +337,7 @@ class SessionLauncher:
         node.subscribe(k.setpoint, Setpoint, lambda m: st.on_setpoint(m, now()))
         node.subscribe(k.supervisor_state, SupervisorState, lambda m: setattr(st, "supervisor", m))
         node.subscribe(k.link_status, LinkStatus, lambda m: setattr(st, "link", m))
-        node.subscribe(k.events, Event, st.on_event)
+        node.subscribe(k.events, Event, self._on_event)
         node.subscribe(k.device_event, DeviceEvent, lambda _m: None)
 
     def _on_sample(self, s: Sample) -> None:
@@ -318,6 +347,12 @@ class SessionLauncher:
         if self._first_sample_seq is None:
             self._first_sample_seq = s.seq
         self._last_sample_seq = s.seq
+
+    def _on_event(self, ev: Event) -> None:
+        self.status.on_event(ev)
+        if ev.kind == "injection" and ev.data.get("kind") == "kill" and isinstance(ev.data.get("node"), str):
+            # A fault-injection kill is expected: the session stays up so the fault can be seen and handled.
+            self._injected_kills.add(str(ev.data["node"]))
 
     def _on_estimate(self, e: Estimate) -> None:
         self.status.on_estimate(e, time.monotonic())
@@ -368,6 +403,10 @@ class SessionLauncher:
 
     def _check_processes(self) -> bool:
         """True if a node died without being asked to (recorded as a failure)."""
+        for p in self.procs:
+            if p.died_unexpectedly and p.name in self._injected_kills:
+                p.stop_requested = True
+                self._say(f"node {p.name} killed by fault injection (exit code {p.returncode}); session kept up")
         dead = [p for p in self.procs if p.died_unexpectedly and p.name not in self._reported_dead]
         for p in dead:
             self._reported_dead.add(p.name)

@@ -1,0 +1,209 @@
+"""Closed-loop latency of a live session beside a raw Zenoh round trip over the same number of hops.
+
+Prints one JSON line. For each SAMPLE rate (200 Hz, 1 kHz) a whole simulated session runs
+(``magrehab session start --sim --rate R``, every process of it), and the driver measures, for every accepted
+command, the time from its sample's arrival at the driver (``Sample.host_rx_ns``) to the COMMAND frame with
+``source_seq`` == that sample's seq being written to the port (``LinkStatus.loop_latency_us``): driver →
+estimator → supervisor → driver, 3 bus hops plus decoding, the EKF, the safety core and encoding. In the same
+run, at the same rate, a ping goes round a chain of 3 processes (this one → relay → relay → this one) with plain
+Zenoh callbacks on the same transport configuration (``BusConfig``): the transport's share of the loop.
+
+``python benchmarks/bench_closed_loop.py [--duration S]`` (default 20 s per rate; ~1.5 minutes in all).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from supervisor.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
+from supervisor.keys import SessionKeys  # noqa: E402
+from supervisor.messages import LinkStatus  # noqa: E402
+
+MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
+RATES_HZ = (200.0, 1000.0)
+SETTLE_S = 2.0
+"""Skip the first seconds after all nodes are up (protocol start, first status windows)."""
+PROTOCOL = """name = "bench: long strokes"
+repeat = 20
+start_m = 0.30
+
+[[step]]
+kind = "move"
+to_m = 0.55
+speed_mps = 0.03
+
+[[step]]
+kind = "move"
+to_m = 0.30
+speed_mps = 0.03
+"""
+PING_BYTES = 64
+
+
+def percentiles_us(values: list[int]) -> dict[str, float | int | None]:
+    if not values:
+        return {"n": 0, "p50_us": None, "p99_us": None, "p99_9_us": None, "max_us": None}
+    v = sorted(values)
+
+    def q(p: float) -> float:
+        return float(v[min(len(v) - 1, int(p * len(v)))])
+
+    return {"n": len(v), "p50_us": q(0.50), "p99_us": q(0.99), "p99_9_us": q(0.999), "max_us": float(v[-1])}
+
+
+def _zenoh_config(listen: int, connect: list[int]) -> zenoh.Config:
+    return BusConfig(listen=(f"tcp/127.0.0.1:{listen}",),
+                     connect=tuple(f"tcp/127.0.0.1:{p}" for p in connect)).to_zenoh_config()
+
+
+def relay(listen: int, connect: list[int], in_key: str, out_key: str) -> None:
+    """One hop of the ping chain: every payload on ``in_key`` straight onto ``out_key`` (Zenoh's thread)."""
+    s = zenoh.open(_zenoh_config(listen, connect))
+    pub = s.declare_publisher(out_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    sub = s.declare_subscriber(in_key, lambda smp: pub.put(smp.payload))
+    print("ready", flush=True)
+    sys.stdin.read()
+    sub.undeclare()
+    pub.undeclare()
+    s.close()
+
+
+def ping_chain(rate_hz: float, duration_s: float, stop: threading.Event) -> list[int]:
+    """Round trips (µs) of a paced ping through this process → relay → relay → this process (3 hops)."""
+    pa, pb, pc = free_tcp_ports(3)
+    prefix = f"bench/{uuid.uuid4().hex[:8]}"
+    hops = [f"{prefix}/h{i}" for i in range(3)]
+    relays = [subprocess.Popen([sys.executable, __file__, "--relay", str(pb), str(pa), hops[0], hops[1]],
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True),
+              subprocess.Popen([sys.executable, __file__, "--relay", str(pc), f"{pa},{pb}", hops[1], hops[2]],
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)]
+    for r in relays:
+        assert r.stdout.readline().strip() == "ready"
+    s = zenoh.open(_zenoh_config(pa, [pb, pc]))
+    rtts: list[int] = []
+    sent: dict[int, int] = {}
+
+    def on_back(smp: zenoh.Sample) -> None:
+        now = time.perf_counter_ns()
+        i = int.from_bytes(smp.payload.to_bytes()[:8], "little")
+        t0 = sent.pop(i, None)
+        if t0 is not None:
+            rtts.append((now - t0) // 1000)
+
+    sub = s.declare_subscriber(hops[2], on_back)
+    pub = s.declare_publisher(hops[0], congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    time.sleep(1.0)  # the mesh forms, declarations propagate
+    period = 1.0 / rate_hz
+    i = 0
+    next_t = time.perf_counter()
+    end = next_t + duration_s
+    while time.perf_counter() < end and not stop.is_set():
+        sent[i] = time.perf_counter_ns()
+        pub.put(i.to_bytes(8, "little") + bytes(PING_BYTES - 8))
+        i += 1
+        next_t += period
+        time.sleep(max(0.0, next_t - time.perf_counter()))
+    time.sleep(0.2)
+    sub.undeclare()
+    pub.undeclare()
+    s.close()
+    for r in relays:
+        r.stdin.close()
+        r.wait(10)
+    return rtts
+
+
+def session_loop(rate_hz: float, duration_s: float, tmp: Path) -> tuple[list[int], dict]:
+    """Run a simulated session at ``rate_hz``; the driver's closed-loop latencies (µs) over ``duration_s``."""
+    name = f"bench-{uuid.uuid4().hex[:8]}"
+    proto = tmp / "strokes.toml"
+    proto.write_text(PROTOCOL)
+    run_dir = tmp / name
+    proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", "--rate", f"{rate_hz:g}", "--no-status",
+                             "--session", name, "--run-dir", str(run_dir), "--protocol", str(proto),
+                             "--duration", f"{duration_s + SETTLE_S + 10:g}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        first = proc.stdout.readline()
+        info = json.loads(Path(first.split(" endpoints ", 1)[1].strip()).read_text())
+        while "all nodes up" not in proc.stdout.readline():
+            if proc.poll() is not None:
+                raise RuntimeError("the session ended before all nodes were up")
+        threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
+        (port,) = free_tcp_ports(1)
+        latencies: list[int] = []
+        stats = {"commands_rejected": 0, "stale_stops": 0}
+        node = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values())),
+                    SessionKeys(name), "bench").open()
+        collecting = False
+
+        def on_status(m: LinkStatus) -> None:
+            if collecting:
+                latencies.extend(m.loop_latency_us)
+                stats.update(commands_rejected=m.commands_rejected, stale_stops=m.stale_stops)
+
+        node.subscribe(node.keys.link_status, LinkStatus, on_status)
+        end = time.monotonic() + SETTLE_S
+        while time.monotonic() < end:
+            node.poll(0.05)
+        collecting = True
+        end = time.monotonic() + duration_s
+        while time.monotonic() < end:
+            node.poll(0.05)
+        node.poll(1.1)  # the status that closes the window
+        node.close()
+        return latencies, stats
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=20.0, help="seconds measured per rate (default 20)")
+    p.add_argument("--relay", nargs=4, metavar=("LISTEN", "CONNECT", "IN", "OUT"), help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.relay:
+        listen, connect, in_key, out_key = a.relay
+        relay(int(listen), [int(c) for c in connect.split(",")], in_key, out_key)
+        return
+    result: dict = {"bench": "closed_loop", "duration_s": a.duration, "hops": 3}
+    with tempfile.TemporaryDirectory() as tmp:
+        for rate in RATES_HZ:
+            stop = threading.Event()
+            raw: list[int] = []
+            chain = threading.Thread(target=lambda r=rate, raw=raw, stop=stop: raw.extend(
+                ping_chain(r, a.duration + SETTLE_S, stop)))
+            loop_thread_result: dict = {}
+
+            def run_session(r: float = rate, out: dict = loop_thread_result) -> None:
+                out["lat"], out["stats"] = session_loop(r, a.duration, Path(tmp))
+
+            sess = threading.Thread(target=run_session)
+            sess.start()
+            time.sleep(6.0)  # the session's processes are starting: let them settle before the pings begin
+            chain.start()
+            sess.join()
+            stop.set()
+            chain.join()
+            key = f"{rate:g}hz"
+            result[key] = {"closed_loop": percentiles_us(loop_thread_result["lat"]),
+                           "raw_zenoh_3hop": percentiles_us(raw), **loop_thread_result["stats"]}
+    sys.stdout.write(json.dumps(result) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,275 @@
+"""The safety supervisor node: the session's only command authority, a thin shell around ``SupervisorCore``.
+
+``python -m supervisor.supervisor_node --session S --peak-force-n F --critical-offset-m D [--expect NODES]
+[common node flags]``
+
+Why it looks like this (DESIGN §3.3-3.4, docs/architecture.md):
+
+* **One command per estimate** (= the sample rate): ``Command(seq=counter, source_seq=estimate.seq, ...)`` —
+  these are also the driver's heartbeat. The device flags come from ``driver/sample`` (kept by seq: the
+  sample reaches us one hop before its estimate), the set-point is the latest one if it arrived within
+  ``--input-stale`` of wall time, else None.
+* **Faults from outside the estimate stream** (wall clock, liveliness, link) go to ``core.set_fault`` and are
+  answered at once with a zero, disabled command — the next estimate may never come: estimates silent
+  → ``estimates_stale`` (a hung estimator keeps its token for the whole lease, so freshness is watched, and
+  zero commands keep the driver's heartbeat while the motor stays stopped); set-points silent while running
+  → ``setpoints_stale``; an expected node's token gone → ``node_<name>`` (active until it is back; reset
+  still needed); the driver's ``link_fault`` / ``link_restored`` → ``link``.
+* **Operator Controls** (``origin="operator"``: pause, resume, stop, reset) → ``core.operator``; a refusal is
+  published as an Event. The core's orders to the scheduler go out as Controls with ``origin="supervisor"``
+  (the scheduler obeys only those; we ignore our own).
+* **State out**: ``SupervisorState`` on every transition and every ``STATE_PERIOD_S``, each transition also
+  as ``Event(kind="transition")`` for the timeline.
+* The detachment limits come in as flags (the launcher derives them from the model): nothing here imports
+  ``estimation/`` (DESIGN §2a).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+from supervisor.bus import Node
+from supervisor.config import load_platform
+from supervisor.errors import UserInputError
+from supervisor.input_freshness import InputFreshness
+from supervisor.keys import check_name
+from supervisor.messages import (
+    NO_DEVICE_TIME_US,
+    Command,
+    Control,
+    Estimate,
+    Event,
+    EventLevel,
+    Sample,
+    Setpoint,
+    SupervisorState,
+)
+from supervisor.node_args import node_main, node_parser, open_node, parse_node_args
+from supervisor.node_status import final_status_line, report_status_every
+from supervisor.safety_states import State, Transition
+from supervisor.supervisor_core import SetpointInput, SupervisorCore, SupervisorInput
+from supervisor.watchdog import SafetyLimits
+
+NODE_NAME = "supervisor"
+ORIGIN = "supervisor"
+"""``Control.origin`` of the orders this node gives the scheduler."""
+DEFAULT_EXPECTED = ("driver", "estimator", "scheduler")
+INPUT_STALE_S = 0.100
+"""Estimates or set-points older than this (wall clock) are stale: 20 periods at 200 Hz, 100 at 1 kHz."""
+WATCH_PERIOD_S = 0.020
+"""Freshness check and, while estimates are stale, stop-command heartbeat: 5x inside the driver's 100 ms."""
+STATE_PERIOD_S = 0.5
+FLAGS_KEPT = 256
+"""Device flags of the last 256 samples, looked up by the estimate's seq."""
+OPERATOR_ACTIONS = ("pause", "resume", "stop", "reset")
+DRIVER_LINK_EVENTS = {"link_fault", "link_restored"}
+_LEVEL_BY_STATE: dict[State, EventLevel] = {State.FAULT: "error", State.ESTOP: "warning",
+                                            State.RECOVERING: "warning", State.WARNING: "warning"}
+
+
+def supervisor_input(est: Estimate, device_flags: int) -> SupervisorInput:
+    """A bus ``Estimate`` as the core takes it (the same mapping ``evaluation.supervisor_input`` does)."""
+    s = est.sensor
+    return SupervisorInput(seq=est.seq, device_time_us=est.device_time_us, x1_m=est.fused.x1_m,
+                           coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
+                           sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2] if len(s.sigma) > 2 else math.nan,
+                           sensor_offset_m=s.x1_m - s.x2_m, fused_offset_sigma_m=est.offset_sigma_m,
+                           device_flags=device_flags)
+
+
+def transition_event(tr: Transition) -> Event:
+    return Event(device_time_us=tr.device_time_us, wall_ns=time.time_ns(), source=NODE_NAME, kind="transition",
+                 level=_LEVEL_BY_STATE.get(tr.state, "info"), text=tr.reason,
+                 data={"from": str(tr.previous), "trigger": str(tr.trigger), "to": str(tr.state)})
+
+
+class SupervisorShell:
+    """Wires a SupervisorCore to a bus Node (every handler runs on the node's one handler thread)."""
+
+    def __init__(self, node: Node, core: SupervisorCore, expected: tuple[str, ...],
+                 input_stale_s: float = INPUT_STALE_S, driver: str = "driver") -> None:
+        self.node, self.core, self.keys = node, core, node.keys
+        self.expected = expected
+        self.driver = driver
+        self.fresh = InputFreshness(input_stale_s)
+        self.seen_nodes: set[str] = set()
+        self._flags: list[tuple[int, int]] = [(-1, 0)] * FLAGS_KEPT
+        self._last_flags = 0
+        self._setpoint: Setpoint | None = None
+        self._last_est: Estimate | None = None
+        self._cmd_seq = 0
+        self._published = 0  # transitions of core.history already published
+
+    def start(self) -> None:
+        node, k = self.node, self.keys
+        for key, type_ in ((k.command, Command), (k.supervisor_state, SupervisorState), (k.events, Event),
+                           (k.control, Control)):
+            node.publisher(key, type_)
+        node.subscribe(k.sample, Sample, self.on_sample)
+        node.subscribe(k.estimate, Estimate, self.on_estimate)
+        node.subscribe(k.setpoint, Setpoint, self.on_setpoint)
+        node.subscribe(k.control, Control, self.on_control)
+        node.subscribe(k.events, Event, self.on_event)
+        node.watch_liveliness(self.on_alive)
+        node.every(WATCH_PERIOD_S, self.watch)
+        node.every(STATE_PERIOD_S, self.publish_state)
+        report_status_every(node)
+        self.publish_state()
+
+    # -- inputs ----------------------------------------------------------------------------------------
+    def on_sample(self, s: Sample) -> None:
+        self.fresh.arrived("samples", time.monotonic())
+        self._flags[s.seq % FLAGS_KEPT] = (s.seq, s.flags)
+        self._last_flags = s.flags
+
+    def on_estimate(self, e: Estimate) -> None:
+        now = time.monotonic()
+        if self.fresh.arrived("estimates", now):
+            self.core.clear_fault("estimates_stale")
+        self._last_est = e
+        seq, flags = self._flags[e.seq % FLAGS_KEPT]
+        sp = self._setpoint if self.fresh.is_fresh("setpoints", now) else None
+        step = self.core.step(supervisor_input(e, flags if seq == e.seq else self._last_flags),
+                              None if sp is None else SetpointInput(sp.velocity_mps, sp.done))
+        self._command(e.seq, e.device_time_us, step.command.velocity_mps, step.command.enable)
+        for action, from_m in step.scheduler_actions:
+            self.node.publish(self.keys.control, Control(action=action, from_m=from_m,  # type: ignore[arg-type]
+                                                         wall_ns=time.time_ns(), origin=ORIGIN))
+        self._publish_transitions()
+
+    def on_setpoint(self, sp: Setpoint) -> None:
+        self._setpoint = sp
+        if self.fresh.arrived("setpoints", time.monotonic()):
+            self.core.clear_fault("setpoints_stale")
+
+    def on_control(self, c: Control) -> None:
+        if c.origin == ORIGIN or c.action not in OPERATOR_ACTIONS:
+            return  # our own orders to the scheduler, or one that is the scheduler's alone (replan)
+        tr = self.core.operator(c.action)
+        if tr is None:
+            self._event("operator_refused", "warning", self.core.refusal, {"action": c.action})
+        elif tr.state not in (State.RUNNING, State.WARNING, State.PAUSED, State.RECOVERING):
+            self._stop_now()
+        self._publish_transitions()
+
+    def on_event(self, ev: Event) -> None:
+        if ev.source != self.driver or ev.kind not in DRIVER_LINK_EVENTS:
+            return
+        if ev.kind == "link_fault":
+            self._fault("link", ev.text)
+        else:
+            self.core.clear_fault("link")
+            self.publish_state()
+
+    def on_alive(self, name: str, alive: bool) -> None:
+        if name not in self.expected:
+            return
+        key = f"node_{name}"
+        if alive:
+            self.seen_nodes.add(name)
+            if key in self.core.active_faults:
+                self.core.clear_fault(key)
+                self.publish_state()
+        elif name in self.seen_nodes:
+            self._fault(key, f"{name}'s liveliness token vanished")
+
+    # -- wall-clock watch ------------------------------------------------------------------------------
+    def watch(self) -> None:
+        now = time.monotonic()
+        fresh = self.fresh
+        if fresh.went_stale("estimates", now):
+            upstream = "" if fresh.is_fresh("samples", now) else " (no samples either: driver, link or device)"
+            self._fault("estimates_stale", f"no estimate for {fresh.stale_after_s * 1000:.0f} ms{upstream}")
+        elif not fresh.is_fresh("estimates", now):
+            self._stop_now()  # the driver's heartbeat, motor stopped (also before the first estimate)
+        if self.core.state in (State.RUNNING, State.WARNING) and fresh.went_stale("setpoints", now):
+            self._fault("setpoints_stale", f"no set-point for {fresh.stale_after_s * 1000:.0f} ms while running")
+
+    # -- outputs ---------------------------------------------------------------------------------------
+    def publish_state(self) -> None:
+        e, core = self._last_est, self.core
+        self.node.publish(self.keys.supervisor_state, SupervisorState(
+            seq=e.seq if e else -1, device_time_us=e.device_time_us if e else NO_DEVICE_TIME_US,
+            state=str(core.state), reason=core.machine.reason, faults=dict(core.active_faults)))
+
+    def _fault(self, key: str, reason: str) -> None:
+        self.core.set_fault(key, reason)
+        self._stop_now()
+        self._publish_transitions()
+        self.publish_state()  # the active causes changed even when the state did not
+
+    def _stop_now(self) -> None:
+        """A zero, disabled command now, without waiting for an estimate that may never come."""
+        e = self._last_est
+        cmd = self.core.idle_command(e.device_time_us if e else 0)
+        self._command(e.seq if e else -1, e.device_time_us if e else NO_DEVICE_TIME_US, cmd.velocity_mps,
+                      cmd.enable)
+
+    def _command(self, source_seq: int, device_time_us: int, velocity_mps: float, enable: bool) -> None:
+        self._cmd_seq += 1
+        self.node.publish(self.keys.command, Command(seq=self._cmd_seq, source_seq=source_seq,
+                                                     device_time_us=device_time_us, velocity_mps=velocity_mps,
+                                                     enable=enable))
+
+    def _publish_transitions(self) -> None:
+        history = self.core.history
+        if self._published == len(history):
+            return
+        for tr in history[self._published:]:
+            self.node.publish(self.keys.events, transition_event(tr))
+        self._published = len(history)
+        self.publish_state()
+
+    def _event(self, kind: str, level: EventLevel, text: str, data: dict | None = None) -> None:
+        e = self._last_est
+        self.node.publish(self.keys.events, Event(
+            device_time_us=e.device_time_us if e else NO_DEVICE_TIME_US, wall_ns=time.time_ns(),
+            source=NODE_NAME, kind=kind, level=level, text=text, data=data or {}))
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return v
+
+
+def _node_list(text: str) -> tuple[str, ...]:
+    try:
+        return tuple(check_name(n.strip(), "--expect node") for n in text.split(",") if n.strip())
+    except UserInputError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def main(argv: list[str]) -> int:
+    parser = node_parser("supervisor.supervisor_node", "The safety supervisor node (the only command authority).")
+    parser.add_argument("--peak-force-n", type=_positive, required=True, metavar="N",
+                        help="The coupling's peak force (the model's; the launcher derives it).")
+    parser.add_argument("--critical-offset-m", type=_positive, required=True, metavar="M",
+                        help="The offset at the force peak (the model's; the launcher derives it).")
+    parser.add_argument("--expect", type=_node_list, default=DEFAULT_EXPECTED, metavar="NODES",
+                        help="Comma-separated nodes whose liveliness is watched (default driver,estimator,scheduler).")
+    parser.add_argument("--input-stale", type=_positive, default=INPUT_STALE_S, metavar="S",
+                        help="Seconds of silence after which estimates / set-points are stale (default 0.1).")
+    args = parse_node_args(parser, argv)
+    ns = args.extra
+    core = SupervisorCore(load_platform(args.platform), SafetyLimits(ns.peak_force_n, ns.critical_offset_m))
+    node = open_node(args, NODE_NAME)
+    shell = SupervisorShell(node, core, ns.expect, ns.input_stale)
+    try:
+        shell.start()
+        node.run()
+        shell._stop_now()  # leaving: the last command says stop (the driver stops on our token going anyway)
+    finally:
+        final_status_line(node)
+        node.close()
+    return 0
+
+
+if __name__ == "__main__":
+    node_main(main, "supervisor.supervisor_node")

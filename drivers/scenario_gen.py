@@ -117,3 +117,4 @@ if __name__ == "__main__":
     scenarios = Path(__file__).resolve().parent.parent / "scenarios"
     write_family(scenarios / "paper-12", 12, seed=2024, prefix="participant", spasm_index=12)
     write_spasm_family(scenarios / "spasms", 12, seed=4242, prefix="spasm")
+    write_family(scenarios / "nominal-48", 48, seed=48, prefix="nominal", blocked_every=4)

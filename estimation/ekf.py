@@ -38,8 +38,11 @@ class EkfTuning:
     # tanh smoothing of sgn(v) in the friction model; wide enough that the filter's Jacobian stays tame.
     friction_smoothing_mps: float = 2e-3
     # Unmodelled accelerations (continuous white-noise densities), bottom and top magnet.
+    # Tuned on simulated participants (hand forces ≤ 3 N RMS, ±15 % mismatch): the top magnet's unmodelled
+    # acceleration is small once the disturbance state carries the hand; a larger value lets the offset
+    # wander with the motor-force noise (0.2 → 0.05 cut the worst coupled x2 RMSE by ~20 %).
     accel_noise_bottom_mps2_per_rthz: float = 0.05
-    accel_noise_top_mps2_per_rthz: float = 0.2
+    accel_noise_top_mps2_per_rthz: float = 0.05
     # While detached the hand's force on the top magnet is unknown (a spasm: tens of newtons on ~1.5 kg) and
     # the frozen disturbance cannot follow it: the top magnet's acceleration noise is then much larger, so
     # the laser, not a model that lost the magnet, decides where it is.
@@ -49,8 +52,9 @@ class EkfTuning:
     detached_velocity_decay_s: float = 0.2
     # Physical bound on the armrest's speed (a human arm, even in a spasm).
     max_top_speed_mps: float = 2.0
-    # Random walk of the disturbance force: hand forces change over ~1 s by a few newtons.
-    disturbance_walk_n_per_rthz: float = 3.0
+    # Random walk of the disturbance force: a voluntary push changes by a few newtons within ~0.3 s
+    # (3 → 10 N/√s cut the worst coupled x2 RMSE by ~15 %; 20+ lets noise in).
+    disturbance_walk_n_per_rthz: float = 10.0
     # Motor force read-out noise, as the firmware reports it (platform file's motor.* noise).
     motor_force_noise_n: float = 0.05
     motor_force_noise_fraction: float = 0.05

@@ -22,7 +22,14 @@ from drivers.firmware import SimulatedFirmware
 from drivers.plant import PlantState
 from drivers.protocol import EVENT_END_STOP_HIT, Command, Event, Sample
 from drivers.scenario import Scenario, load_scenario
-from estimation.estimator import DualEstimator, EstimatorInput, EstimatorOutput, encoder_x1_m, laser_x2_m
+from estimation.estimator import (
+    DualEstimator,
+    EstimatorInput,
+    EstimatorOutput,
+    EstimatorTuning,
+    encoder_x1_m,
+    laser_x2_m,
+)
 from supervisor.config import PlatformParams
 from supervisor.errors import UserInputError
 from supervisor.protocol_file import TrajectoryProtocol, load_protocol
@@ -35,6 +42,8 @@ COUPLED_SETTLE_S = 1.0
 FILTERS = ("sensor", "sensorless", "fused")
 # After the protocol ends, keep running briefly so the last move's settling is part of the run.
 END_MARGIN_S = 1.0
+# Longest the run is extended, past the protocol's nominal end, waiting for the protocol to report done.
+END_CAP_S = 30.0
 # A supervisor detection counts for a true detachment if it comes at most this long before the true
 # crossing (the force peaks at the crossing, so nothing sound fires much earlier) ...
 DETECTION_EARLY_S = 0.05
@@ -78,15 +87,16 @@ def scenario_files(paths: list[Path]) -> list[Path]:
     return files
 
 
-def run_scenario(params: PlatformParams, scenario: Scenario, protocol: TrajectoryProtocol) -> dict:
+def run_scenario(params: PlatformParams, scenario: Scenario, protocol: TrajectoryProtocol,
+                 estimator_tuning: EstimatorTuning | None = None) -> dict:
     """Run one scenario closed-loop, return its figures (the ``evaluate --json`` per-scenario object)."""
     fw = SimulatedFirmware(params, scenario)
     start = protocol.start_m
     fw.plant.state = PlantState(start, 0.0, start, 0.0)  # the session put the armrest at the start
     scheduler = TrajectoryScheduler(protocol, params)
-    estimator = DualEstimator(params)
+    estimator = DualEstimator(params, estimator_tuning)
     supervisor = SupervisorCore(params, SafetyLimits(estimator.model.peak_force_n, estimator.model.critical_offset_m))
-    episodes: list[list[float]] = []  # [true crossing, back together] per true detachment
+    episodes: list[list] = []  # [true crossing s, back together s, laser blocked at any time] per detachment
     end_stop_hits = 0
     duration_s = scenario.duration_s or protocol.nominal_duration_s(params) + END_MARGIN_S
     sample_period_s = 1.0 / params.firmware.sample_rate_hz
@@ -99,7 +109,12 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     samples = 0
     critical = estimator.model.critical_offset_m
     n_ticks = round(duration_s * params.firmware.physics_rate_hz)
-    for _ in range(n_ticks):
+    # Without a fixed duration, run until the protocol is done (its last move may settle late), within a cap.
+    cap_ticks = n_ticks if scenario.duration_s else round((duration_s + END_CAP_S) * params.firmware.physics_rate_hz)
+    protocol_done = False
+    ticks = 0
+    while ticks < cap_ticks and not (protocol_done and ticks >= n_ticks):
+        ticks += 1
         for msg in fw.tick():
             if isinstance(msg, Event) and msg.code == EVENT_END_STOP_HIT:
                 end_stop_hits += 1
@@ -113,6 +128,7 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
                 laser_x2_m=laser_x2_m(params, msg.laser_range_mm), laser_status=msg.laser_status,
                 laser_seq=msg.laser_seq, motor_force_n=msg.motor_force_n))
             sp = scheduler.step(t_s, x1)
+            protocol_done = protocol_done or sp.done
             step = supervisor.step(supervisor_input(est, msg.flags), SetpointInput(sp.velocity_mps, sp.done))
             for action, from_m in step.scheduler_actions:
                 apply_scheduler_action(scheduler, action, from_m)
@@ -124,8 +140,9 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
                 # A new true detachment only after the magnets were together for COUPLED_SETTLE_S: the
                 # armrest swinging back and forth over the bottom magnet while recaptured is the same one.
                 if not episodes or episodes[-1][1] < t_s - COUPLED_SETTLE_S:
-                    episodes.append([t_s, t_s])
+                    episodes.append([t_s, t_s, False])
                 episodes[-1][1] = t_s
+                episodes[-1][2] = episodes[-1][2] or truth.laser_blocked
                 last_detached_s = t_s
             is_coupled = t_s - last_detached_s > COUPLED_SETTLE_S
             for acc in (whole, coupled) if is_coupled else (whole,):
@@ -146,7 +163,7 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
         "name": scenario.name,
         "path": scenario.path,
         "protocol": protocol.name,
-        "duration_s": round(n_ticks / params.firmware.physics_rate_hz, 6),
+        "duration_s": round(ticks / params.firmware.physics_rate_hz, 6),
         "samples": samples,
         "sample_period_s": sample_period_s,
         "coupled_fraction": coupled.n / whole.n if whole.n else 0.0,
@@ -181,13 +198,13 @@ def apply_scheduler_action(scheduler: TrajectoryScheduler, action: str, from_m: 
         scheduler.stop()
 
 
-def safety_figures(supervisor: SupervisorCore, episodes: list[list[float]]) -> dict:
+def safety_figures(supervisor: SupervisorCore, episodes: list[list]) -> dict:
     """Match the supervisor's detections to the true detachments (offset past the critical offset)."""
     detections = [t.device_time_us * 1e-6 for t in supervisor.history if t.trigger == Trigger.DETACHED]
     reattachments = [t.device_time_us * 1e-6 for t in supervisor.history if t.trigger == Trigger.REATTACHED]
     used: set[int] = set()
     rows = []
-    for start, end in episodes:
+    for start, end, blocked in episodes:
         hit = next((i for i, d in enumerate(detections)
                     if i not in used and start - DETECTION_EARLY_S <= d <= end + DETECTION_LATE_S), None)
         detected = None if hit is None else detections[hit]
@@ -195,9 +212,11 @@ def safety_figures(supervisor: SupervisorCore, episodes: list[list[float]]) -> d
             used.add(hit)
         reattached = None if detected is None else next((r for r in reattachments if r >= detected), None)
         rows.append({"true_s": round(start, 6), "detected_s": None if detected is None else round(detected, 6),
-                     "reattached_s": None if reattached is None else round(reattached, 6)})
+                     "reattached_s": None if reattached is None else round(reattached, 6),
+                     "laser_blocked": blocked})
     faults = [t.reason for t in supervisor.history if t.state == State.FAULT and t.previous != State.FAULT]
-    return {"detachments": rows, "false_detachments": len(detections) - len(used), "faults": faults,
+    false_s = [round(d, 6) for i, d in enumerate(detections) if i not in used]
+    return {"detachments": rows, "false_detachments": len(false_s), "false_detections_s": false_s, "faults": faults,
             "transitions": len(supervisor.history)}
 
 

@@ -54,9 +54,18 @@ published by the estimator as `coupling_force_n`), with thresholds that are frac
 - pre-alarm at {prealarm_fraction:.0%} of Fp (→ `warning`: the motor slows), cleared below
   {prealarm_clear_fraction:.0%} of Fp once the force has fallen slowly;
 - confirmed detachment when the force collapses to {collapse_fraction:.0%} of the peak it reached within
-  {collapse_window_ms:.0f} ms of that peak (a voluntary push below 1.5 Hz loses at most 16 % in that time);
-- or when a healthy laser puts the offset beyond {laser_offset_factor:.1f} × the critical offset;
-- or when the force is held above the pre-alarm for {sustained_limit_s:.1f} s (a coupling at its limit).
+  {collapse_window_ms:.0f} ms of that peak (a parting collapses at 100–450 N/s, a voluntary push loses
+  < 16 % in that time),
+  the peak having reached at least {confirm_min_peak_fraction:.0%} of Fp (a real parting passes the
+  coupling's peak; an arm resisting the motion near the pre-alarm level does not);
+- or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
+  offset (the force is flat at its peak and cannot see an offset that passes it and comes back).
+
+A force that stays above the pre-alarm without collapsing is a patient resisting the motion (spasticity),
+not a parting: the warning stays on and the motor stays slowed. A strong spasm that the coupling only just
+holds can fade as fast as a slow parting; we accept that rare false alarm (a recovery that finds the
+magnets together within a second) rather than confirm a real parting late. In nominal use (no spasm) the
+shipped 48 four-minute scenarios give no false alarm.
 
 On the shipped spasm scenarios the confirmation comes 20–35 ms after the true crossing of the critical
 offset (`magrehab evaluate scenarios/spasms`).

@@ -6,7 +6,9 @@ when the magnets part (DESIGN.md §6: "|D̂| > 3.5 mm" caught 0 of 16 detachment
 detachment is the force: it climbs towards the peak (a *pre-alarm*: slow the motor) and then collapses
 within a few tens of milliseconds as the top magnet leaves (the *confirmation*). A hand's voluntary push
 (≤ 1.5 Hz) never falls that fast from that high. A healthy laser seeing the offset past the critical one
-confirms too. Thresholds are fractions of the model's peak force and critical offset, derived from the
+confirms too. A force that stays high without collapsing is a patient resisting the motion, not a parting:
+it keeps the warning (slower motion) on; a slow parting past the peak is left to the laser path.
+Thresholds are fractions of the model's peak force and critical offset, derived from the
 platform parameters (never typed in).
 """
 
@@ -30,14 +32,21 @@ class WatchdogTuning:
     prealarm_fraction: float = 0.70
     # ... and clears below 60 % (hysteresis, so the warning does not chatter).
     prealarm_clear_fraction: float = 0.60
-    # Confirmed when the force falls to 60 % of the peak it reached, within this long after that peak: a
-    # voluntary push (≤ 1.5 Hz) loses at most 16 % of its peak in 60 ms.
+    # Confirmed when the force falls to 60 % of the peak it reached within this long after that peak. A
+    # parting collapses at 100–450 N/s (the top magnet leaves at 4–50 cm/s); a voluntary push (≤ 1.5 Hz)
+    # loses < 16 % in 60 ms. A strong spasm that the coupling only just holds can fade as fast as a slow
+    # parting: we accept that rare false alarm (a short recovery that finds the magnets together) rather
+    # than confirm a real parting late.
     collapse_fraction: float = 0.6
     collapse_window_s: float = 0.060
-    # Laser path: a healthy sensor-based offset this far past the critical offset confirms by itself.
-    laser_offset_factor: float = 1.5
-    # A force held above the pre-alarm this long is a coupling at its limit: treated as detached.
-    sustained_limit_s: float = 0.5
+    # ... and only from a peak of at least 80 % of the model's: a real parting passes the coupling's peak
+    # (≥ 0.85·Fp even on a platform 15 % weaker than the model), a resisting arm hovering at the pre-alarm
+    # level does not.
+    confirm_min_peak_fraction: float = 0.80
+    # Laser path: a healthy sensor-based offset past the critical offset confirms by itself. It is what
+    # sees an offset that passes the peak and comes back (the force is flat there and cannot tell); in
+    # nominal use offsets stay below half the critical offset, so no margin is needed.
+    laser_offset_factor: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -58,7 +67,6 @@ class DetachmentWatchdog:
         self.prealarm_n = t.prealarm_fraction * limits.peak_force_n
         self.clear_n = t.prealarm_clear_fraction * limits.peak_force_n
         self.armed = False
-        self._armed_since_us = 0
         self._peak_n = 0.0
         self._peak_us = 0
         self.detections = 0
@@ -80,22 +88,18 @@ class DetachmentWatchdog:
         if not self.armed:
             if f >= self.prealarm_n:
                 self.armed = True
-                self._armed_since_us = w.device_time_us
                 self._peak_n, self._peak_us = f, w.device_time_us
                 return "prealarm", f"coupling force {f:.1f} N ≥ {self.prealarm_n:.1f} N (pre-alarm)"
             return None, ""
         if f > self._peak_n:
             self._peak_n, self._peak_us = f, w.device_time_us
         since_peak_s = (w.device_time_us - self._peak_us) * 1e-6
-        if f <= t.collapse_fraction * self._peak_n and since_peak_s <= t.collapse_window_s:
+        if (f <= t.collapse_fraction * self._peak_n and since_peak_s <= t.collapse_window_s
+                and self._peak_n >= t.confirm_min_peak_fraction * self.limits.peak_force_n):
             peak = self._peak_n
             self.detections += 1
             self.reset()
             return "detached", f"coupling force collapsed {peak:.1f} → {f:.1f} N in {since_peak_s * 1000:.0f} ms"
-        if f >= self.prealarm_n and (w.device_time_us - self._armed_since_us) * 1e-6 > t.sustained_limit_s:
-            self.detections += 1
-            self.reset()
-            return "detached", f"coupling force held at its limit ({f:.1f} N) for {t.sustained_limit_s:.1f} s"
         if f < self.clear_n and since_peak_s > t.collapse_window_s:  # fell slowly: a push, not a parting
             self.reset()
             return "prealarm_clear", f"coupling force back to {f:.1f} N"

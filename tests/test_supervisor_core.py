@@ -54,10 +54,10 @@ def test_a_strong_slow_push_is_not_a_detachment():
     assert kinds.count("prealarm") >= 4 and kinds.count("prealarm") == kinds.count("prealarm_clear")
 
 
-def test_a_force_held_at_the_limit_is_treated_as_detached():
-    verdicts = _force_trace(DetachmentWatchdog(LIMITS), [12.0] * 200)
-    assert [v for _, v in verdicts[:2]] == ["prealarm", "detached"]
-    assert verdicts[1][0] * DT_US * 1e-6 == pytest.approx(0.5, abs=0.01)
+def test_a_force_held_high_is_a_warning_not_a_detachment():
+    # A patient resisting the motion holds the force near the limit: warning (slower), no detachment.
+    verdicts = _force_trace(DetachmentWatchdog(LIMITS), [12.0] * 400 + [5.0] * 10)
+    assert [v for _, v in verdicts] == ["prealarm", "prealarm_clear"]
 
 
 def test_a_healthy_laser_past_the_critical_offset_confirms():

@@ -162,6 +162,7 @@ def test_sigkill_of_the_viz_node_keeps_the_recording_readable_and_recoverable(tm
     rec = read_recording(record)
     assert not rec.finished
     last_us = int(rec.samples["device_time_us"].max())
+    print(f"device time lost after SIGKILL of viz: {(kill_device_us - last_us) / 1e6:.3f} s")
     assert last_us >= kill_device_us - KILL_LOSS_BUDGET_US, (kill_device_us - last_us) / 1e6
     fixed = tmp_path / "K-fixed.rrd"
     out = subprocess.run([str(MAGREHAB), "recover", str(record), "-o", str(fixed)], capture_output=True, text=True,

@@ -1,0 +1,194 @@
+"""Cost of the viz node. Prints ONE JSON line.
+
+1. The real viz node process (``python -m viz.node --viewer none``) fed by this process over the bus with one
+   sample + estimate + set-point + command + truth per tick at 200 Hz and 1 kHz for ``RUN_S`` seconds: its CPU
+   share (utime+stime from /proc over wall time) and the recording's size per second.
+2. In-process, the logging cost per sample: our path (``VizMapper`` + ``RerunLogger`` into a FileSink, batches of
+   100 samples) against Rerun's own batched path (``send_columns`` of prebuilt numpy columns for the same
+   entities and values) and against ``rr.log`` per value, all in the same run (ratios are what to compare).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from supervisor.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
+from supervisor.keys import SessionKeys  # noqa: E402
+from supervisor.messages import Command, Estimate, FilterState, Sample, Setpoint, Truth  # noqa: E402
+
+RUN_S = 6.0
+WARMUP_S = 1.5
+N_INPROC = 20_000
+BATCH = 100
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def _filter(x1: float, x2: float) -> FilterState:
+    return FilterState(x1_m=x1, v1_mps=0.02, x2_m=x2, v2_mps=0.02, disturbance_n=0.1,
+                       sigma=[1e-5, 1e-3, 3e-4, 1e-3, 0.5], innovation=[1e-6, 2e-4], test_ratio=[0.1, 0.7])
+
+
+def messages(i: int, period_us: int) -> tuple[Sample, Estimate, Setpoint, Command, Truth]:
+    t = i * period_us
+    x1 = 0.3 + 1e-5 * i
+    s = Sample(seq=i, device_time_us=t, host_rx_ns=time.time_ns(), x1_m=x1, encoder_counts=i, laser_range_m=0.35,
+               laser_status=0, laser_valid=i % 30 == 0, laser_seq=i // 30, interrupters=0, motor_force_n=1.0, flags=1,
+               command_seq=i)
+    e = Estimate(seq=i, device_time_us=t, mode="sensor", sensor=_filter(x1, x1 - 2e-4),
+                 sensorless=_filter(x1, x1 - 1e-4), fused=_filter(x1, x1 - 2e-4), laser_health="ok", offset_m=2e-4,
+                 offset_sigma_m=3e-4, coupling_force_n=1.2)
+    sp = Setpoint(seq=i, device_time_us=t, velocity_mps=0.02, target_m=0.6, step_index=0, phase="move", done=False)
+    c = Command(seq=i, source_seq=i, device_time_us=t, velocity_mps=0.02, enable=True)
+    tr = Truth(seq=i, device_time_us=t, x1_m=x1, v1_mps=0.02, x2_m=x1 - 2e-4, v2_mps=0.02, hand_force_n=0.0,
+               motor_force_n=1.0, laser_blocked=False)
+    return s, e, sp, c, tr
+
+
+def _cpu_s(pid: int) -> float:
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / CLK_TCK
+
+
+def node_cpu(rate_hz: int, tmp: Path) -> dict[str, float]:
+    session = f"bench-viz-{rate_hz}"
+    keys = SessionKeys(session)
+    p_viz, p_me = free_tcp_ports(2)
+    record = tmp / f"bench-{rate_hz}.rrd"
+    viz = subprocess.Popen([sys.executable, "-m", "viz.node", "--session", session,
+                            f"--listen=tcp/127.0.0.1:{p_viz}", f"--connect=tcp/127.0.0.1:{p_me}",
+                            f"--record={record}", "--viewer=none"],
+                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    me = Node(BusConfig(listen=(f"tcp/127.0.0.1:{p_me}",), connect=(f"tcp/127.0.0.1:{p_viz}",)), keys, "bench")
+    alive: set[str] = set()
+    period_us = round(1e6 / rate_hz)
+    try:
+        me.open()
+        me.watch_liveliness(lambda n, up: alive.add(n) if up else alive.discard(n))
+        deadline = time.monotonic() + 30
+        while "viz" not in alive and time.monotonic() < deadline:
+            me.poll(0.05)
+        i = 0
+        t0 = time.monotonic()
+        cpu0 = wall0 = size0 = None
+        while True:
+            now = time.monotonic() - t0
+            if cpu0 is None and now >= WARMUP_S:
+                cpu0, wall0, size0 = _cpu_s(viz.pid), time.monotonic(), record.stat().st_size
+            if now >= WARMUP_S + RUN_S:
+                break
+            due = int(now * rate_hz)
+            while i < due:
+                for key, msg in zip((keys.sample, keys.estimate, keys.setpoint, keys.command, keys.truth),
+                                    messages(i, period_us), strict=True):
+                    me.publish(key, msg)
+                i += 1
+            time.sleep(0.001)
+        cpu = _cpu_s(viz.pid) - cpu0
+        wall = time.monotonic() - wall0
+        size = record.stat().st_size - size0
+    finally:
+        me.close()
+        viz.terminate()
+        viz.wait(10)
+    return {f"viz_node_cpu_fraction_{rate_hz}hz": round(cpu / wall, 4),
+            f"recording_bytes_per_s_{rate_hz}hz": round(size / wall)}
+
+
+def logging_cost(tmp: Path) -> dict[str, float]:
+    import rerun as rr
+
+    from supervisor.config import load_platform
+    from viz.logger import RerunLogger, file_sink, open_stream
+    from viz.mapping import DisplayLimits, RailGeometry, VizMapper
+
+    params = load_platform()
+    rail = RailGeometry(params.rail.length_m, tuple(params.rail.photo_interrupters_m), params.rail.end_stops_m,
+                        params.laser.position_m)
+    mapper = VizMapper(DisplayLimits(0.0035, 0.002, 13.8, 9.7), rail)
+    logger = RerunLogger(rail)
+    logger.attach("file", open_stream("bench-ours", file_sink(tmp / "ours.rrd")), "{}", "bench")
+    msgs = [messages(i, 1000) for i in range(N_INPROC)]
+    t0 = time.perf_counter()
+    rows = 0
+    for i, (s, e, sp, c, tr) in enumerate(msgs):
+        mapper.on_sample(s)
+        mapper.on_estimate(e)
+        mapper.on_setpoint(sp)
+        mapper.on_command(c)
+        mapper.on_truth(tr)
+        if (i + 1) % BATCH == 0:
+            b = mapper.take()
+            rows += b.rows
+            logger.write(b)
+    logger.flush("file", 30)
+    ours_s = time.perf_counter() - t0
+
+    # Rerun's own batched path: the same entities, values already in numpy columns, one send per entity+batch.
+    b = VizMapper(DisplayLimits(0.0035, 0.002, 13.8, 9.7), rail)
+    for s, e, sp, c, tr in msgs[:BATCH]:
+        b.on_sample(s)
+        b.on_estimate(e)
+        b.on_setpoint(sp)
+        b.on_command(c)
+        b.on_truth(tr)
+    template = b.take()
+    rec = open_stream("bench-raw", file_sink(tmp / "raw.rrd"))
+    seq = np.arange(BATCH, dtype=np.int64)
+    prebuilt = []
+    for entity, col in list(template.raw.items()) + list(template.scalars.items()):
+        cols = (rr.AnyValues.columns(**col.values) if entity.startswith("/raw/")
+                else rr.Scalars.columns(scalars=col.values["value"]))
+        prebuilt.append((entity, cols, len(col.seq)))
+    t0 = time.perf_counter()
+    for k in range(N_INPROC // BATCH):
+        base = k * BATCH
+        for entity, cols, n in prebuilt:
+            idx = [rr.TimeColumn("sample", sequence=seq[:n] + base),
+                   rr.TimeColumn("device_time", duration=((seq[:n] + base) * 1_000_000).astype("timedelta64[ns]"))]
+            rr.send_columns(entity, indexes=idx, columns=cols, recording=rec)
+    rec.flush(timeout_sec=30)
+    raw_s = time.perf_counter() - t0
+
+    # rr.log per value (what a naive logger would do), on a slice.
+    rec2 = open_stream("bench-log", file_sink(tmp / "log.rrd"))
+    n_log = 2000
+    t0 = time.perf_counter()
+    for i in range(n_log):
+        rec2.set_time("sample", sequence=i)
+        rec2.log("/position/x1/encoder", rr.Scalars(0.3 + i * 1e-6))
+    rec2.flush(timeout_sec=30)
+    log_s = time.perf_counter() - t0
+
+    per_sample_ours = ours_s / N_INPROC * 1e6
+    per_sample_raw = raw_s / N_INPROC * 1e6
+    return {"logged_rows_per_sample": round(rows / N_INPROC, 1),
+            "ours_us_per_sample": round(per_sample_ours, 2),
+            "send_columns_prebuilt_us_per_sample": round(per_sample_raw, 2),
+            "ratio_ours_to_send_columns": round(per_sample_ours / per_sample_raw, 2),
+            "rr_log_us_per_row": round(log_s / n_log * 1e6, 2),
+            "ours_us_per_row": round(ours_s / rows * 1e6, 3)}
+
+
+def main() -> None:
+    result: dict[str, object] = {"bench": "viz"}
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        result.update(logging_cost(tmp))
+        for rate in (200, 1000):
+            result.update(node_cpu(rate, tmp))
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -7,8 +7,10 @@ Why it looks like this (DESIGN §3.3-3.4, docs/architecture.md):
 
 * **One command per estimate** (= the sample rate): ``Command(seq=counter, source_seq=estimate.seq, ...)`` —
   these are also the driver's heartbeat. The device flags come from ``driver/sample`` (kept by seq: the
-  sample reaches us one hop before its estimate), the set-point is the latest one if it arrived within
-  ``--input-stale`` of wall time, else None.
+  sample reaches us one hop before its estimate). Estimate and set-point are **paired by the sample's seq**:
+  estimate N waits (at most ``PAIR_WAIT_S``) for set-point N, so the same samples give the same decisions
+  live and in replay, whichever of the two messages happens to arrive first. A set-point that does not
+  come in time is replaced by the latest earlier one (counted in ``unpaired``), or None once stale.
 * **Faults from outside the estimate stream** (wall clock, liveliness, link) go to ``core.set_fault`` and are
   answered at once with a zero, disabled command — the next estimate may never come: estimates silent
   → ``estimates_stale`` (a hung estimator keeps its token for the whole lease, so freshness is watched, and
@@ -62,7 +64,11 @@ WATCH_PERIOD_S = 0.020
 """Freshness check and, while estimates are stale, stop-command heartbeat: 5x inside the driver's 100 ms."""
 STATE_PERIOD_S = 0.5
 FLAGS_KEPT = 256
-"""Device flags of the last 256 samples, looked up by the estimate's seq."""
+"""Device flags and set-points of the last 256 samples, looked up by the estimate's seq."""
+PAIR_WAIT_S = 0.010
+"""How long an estimate waits for the set-point of its own sample (both leave their nodes ~together)."""
+PENDING_MAX = 64
+"""Estimates held waiting for their set-points; beyond this the oldest is decided without waiting."""
 OPERATOR_ACTIONS = ("pause", "resume", "stop", "reset")
 DRIVER_LINK_EVENTS = {"link_fault", "link_restored"}
 _LEVEL_BY_STATE: dict[State, EventLevel] = {State.FAULT: "error", State.ESTOP: "warning",
@@ -98,6 +104,9 @@ class SupervisorShell:
         self._flags: list[tuple[int, int]] = [(-1, 0)] * FLAGS_KEPT
         self._last_flags = 0
         self._setpoint: Setpoint | None = None
+        self._setpoints: list[Setpoint | None] = [None] * FLAGS_KEPT
+        self._pending: list[tuple[Estimate, float]] = []  # estimates waiting for their set-points
+        self.unpaired = 0
         self._last_est: Estimate | None = None
         self._cmd_seq = 0
         self._published = 0  # transitions of core.history already published
@@ -128,9 +137,31 @@ class SupervisorShell:
         now = time.monotonic()
         if self.fresh.arrived("estimates", now):
             self.core.clear_fault("estimates_stale")
+        self._pending.append((e, now))
+        self._decide_pending(now)
+
+    def _paired_setpoint(self, seq: int) -> Setpoint | None:
+        sp = self._setpoints[seq % FLAGS_KEPT]
+        return sp if sp is not None and sp.seq == seq else None
+
+    def _decide_pending(self, now: float) -> None:
+        """Decide every waiting estimate whose set-point is here, or has waited long enough (in seq order)."""
+        while self._pending:
+            e, arrived = self._pending[0]
+            sp = self._paired_setpoint(e.seq)
+            newest = self._setpoint
+            if sp is None:
+                overtaken = newest is not None and newest.seq > e.seq
+                if not overtaken and now - arrived < PAIR_WAIT_S and len(self._pending) <= PENDING_MAX:
+                    return
+                self.unpaired += 1
+                sp = newest if newest is not None and self.fresh.is_fresh("setpoints", now) else None
+            self._pending.pop(0)
+            self._decide(e, sp, now)
+
+    def _decide(self, e: Estimate, sp: Setpoint | None, now: float) -> None:
         self._last_est = e
         seq, flags = self._flags[e.seq % FLAGS_KEPT]
-        sp = self._setpoint if self.fresh.is_fresh("setpoints", now) else None
         step = self.core.step(supervisor_input(e, flags if seq == e.seq else self._last_flags),
                               None if sp is None else SetpointInput(sp.velocity_mps, sp.done))
         self._command(e.seq, e.device_time_us, step.command.velocity_mps, step.command.enable)
@@ -140,9 +171,12 @@ class SupervisorShell:
         self._publish_transitions()
 
     def on_setpoint(self, sp: Setpoint) -> None:
+        now = time.monotonic()
         self._setpoint = sp
-        if self.fresh.arrived("setpoints", time.monotonic()):
+        self._setpoints[sp.seq % FLAGS_KEPT] = sp
+        if self.fresh.arrived("setpoints", now):
             self.core.clear_fault("setpoints_stale")
+        self._decide_pending(now)
 
     def on_control(self, c: Control) -> None:
         if c.origin == ORIGIN or c.action not in OPERATOR_ACTIONS:
@@ -178,6 +212,7 @@ class SupervisorShell:
     # -- wall-clock watch ------------------------------------------------------------------------------
     def watch(self) -> None:
         now = time.monotonic()
+        self._decide_pending(now)
         fresh = self.fresh
         if fresh.went_stale("estimates", now):
             upstream = "" if fresh.is_fresh("samples", now) else " (no samples either: driver, link or device)"

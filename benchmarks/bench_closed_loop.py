@@ -134,7 +134,8 @@ def session_loop(rate_hz: float, duration_s: float, tmp: Path) -> tuple[list[int
     run_dir = tmp / name
     proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", "--rate", f"{rate_hz:g}", "--no-status",
                              "--session", name, "--run-dir", str(run_dir), "--protocol", str(proto),
-                             "--duration", f"{duration_s + SETTLE_S + 10:g}"],
+                             "--duration", f"{duration_s + SETTLE_S + 10:g}", "--viewer", "none",
+                             "--record", str(run_dir / "bench.rrd")],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         first = proc.stdout.readline()

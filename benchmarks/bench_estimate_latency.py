@@ -42,7 +42,8 @@ def _quantiles_ms(values_ns: list[int]) -> dict[str, float]:
 def run_once(rate_hz: int, run_dir: Path) -> dict:
     session = f"bench-{uuid.uuid4().hex[:6]}"
     proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", "--rate", str(rate_hz), "--duration",
-                             f"{RUN_S:g}", "--no-status", "--session", session, "--run-dir", str(run_dir / session)],
+                             f"{RUN_S:g}", "--no-status", "--session", session, "--run-dir", str(run_dir / session),
+                             "--viewer", "none", "--record", str(run_dir / f"{session}.rrd")],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     rx: dict[int, int] = {}
     lat: list[int] = []

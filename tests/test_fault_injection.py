@@ -67,7 +67,8 @@ class LiveSession:
         proto.write_text(PROTOCOL)
         self.proc = subprocess.Popen(
             [str(MAGREHAB), "session", "start", "--sim", "--no-status", "--session", self.name, "--run-dir",
-             str(self.run_dir), "--protocol", str(proto), "--duration", "120"],
+             str(self.run_dir), "--protocol", str(proto), "--duration", "120", "--viewer", "none",
+             "--record", str(self.run_dir / "session.rrd")],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         first = self.proc.stdout.readline()
         assert " endpoints " in first, first + self.proc.stderr.read()

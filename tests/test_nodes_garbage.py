@@ -1,6 +1,6 @@
 """Garbage on every key a node subscribes to is counted and dropped; the node keeps running and publishing.
 
-The estimator, scheduler, minimal supervisor and the simulated platform's bus node run as real processes
+The estimator, scheduler, safety supervisor and the simulated platform's bus node run as real processes
 (by module name, as the launcher starts them); the test node feeds them garbage, then good input, and reads
 their ``node_status`` Events (``malformed.<topic>`` counters) and their outputs.
 """
@@ -27,7 +27,8 @@ ROOT = Path(__file__).resolve().parent.parent
 NODES = {  # name -> (module argv, topics it subscribes to)
     "estimator": (["estimation.node"], ("sample",)),
     "scheduler": (["supervisor.scheduler_node"], ("sample", "control")),
-    "supervisor": (["supervisor.forwarder_node"], ("setpoint", "control")),
+    "supervisor": (["supervisor.supervisor_node", "--peak-force-n", "13.78", "--critical-offset-m", "0.00352",
+                    "--expect", ","], ("sample", "estimate", "setpoint", "control")),
     "sim": (["supervisor.cli", "sim"], ("inject",)),
 }
 GOOD_SAMPLES = 20
@@ -88,7 +89,7 @@ def test_garbage_is_counted_and_nodes_keep_running(tmp_path: Path) -> None:
             for seq in range(GOOD_SAMPLES):
                 node.publish(keys.sample, sample(seq))
             for seq in range(GOOD_SAMPLES):
-                node.publish(keys.setpoint, setpoint(10_000 + seq))
+                node.publish(keys.setpoint, setpoint(seq))
 
             def counted() -> bool:
                 return all(status.get(n, {}).get(f"malformed.{t}") == len(junk)
@@ -96,7 +97,7 @@ def test_garbage_is_counted_and_nodes_keep_running(tmp_path: Path) -> None:
             _poll_until(node, counted, f"malformed counts in status events: {status}")
             _poll_until(node, lambda: len(outputs["estimate"]) >= GOOD_SAMPLES
                         and len(outputs["truth"]) > truth_before + 10
-                        and sum(1 for c in outputs["command"] if c.enable and c.source_seq >= 10_000) >= GOOD_SAMPLES
+                        and len({c.source_seq for c in outputs["command"]} & set(range(GOOD_SAMPLES))) == GOOD_SAMPLES
                         and len(outputs["setpoint"]) >= 2 * GOOD_SAMPLES, "outputs after the garbage")
             assert [e.seq for e in outputs["estimate"][:GOOD_SAMPLES]] == list(range(GOOD_SAMPLES))
             assert all(p.poll() is None for p in procs.values())

@@ -39,7 +39,8 @@ def test_simulated_session_runs_and_stops_the_motor(tmp_path: Path) -> None:
     session = f"test-{uuid.uuid4().hex[:8]}"
     proc = subprocess.Popen(
         [str(MAGREHAB), "session", "start", "--sim", "--duration", f"{SESSION_S:g}", "--no-status",
-         "--session", session, "--run-dir", str(tmp_path / "run")],
+         "--session", session, "--run-dir", str(tmp_path / "run"), "--viewer", "none",
+         "--record", str(tmp_path / "session.rrd")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         first = proc.stdout.readline()

@@ -20,7 +20,7 @@ X1_LIMIT_M = 0.05e-3
 
 
 def _evaluate(*args: str) -> dict:
-    r = subprocess.run([EXE, "evaluate", *args, "--json"], capture_output=True, text=True, timeout=900)
+    r = subprocess.run([EXE, "evaluate", *args, "--jobs", "2", "--json"], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from drivers.patient import SPASM_SETTLE_S
 from drivers.scenario import load_scenario
 from drivers.scenario_gen import write_spasm_family
 from supervisor.paths import SCENARIOS_DIR
@@ -35,10 +36,10 @@ def _check_spasms(result: dict) -> None:
     for sc in result["scenarios"]:
         assert sc["end_stop_hits"] == 0, sc["name"]
         # The documented trade-off (docs/safety.md): a strong spasm the coupling only just holds may raise
-        # a false alarm — never anywhere else.
-        spasms = [p.at_s for p in load_scenario(sc["path"]).perturbations]
+        # a false alarm — during the spasm or while the tensed limb pulls back after it, never elsewhere.
+        spasms = [(p.at_s, p.at_s + p.duration_s + SPASM_SETTLE_S) for p in load_scenario(sc["path"]).perturbations]
         for t in sc["false_detections_s"]:
-            assert any(0.0 <= t - at <= 1.0 for at in spasms), (sc["name"], t)
+            assert any(start <= t <= end for start, end in spasms), (sc["name"], t)
         unconfirmed = [d for d in sc["detachments"] if d["reattached_s"] is None]
         if unconfirmed:  # where re-attachment could not be confirmed: motor stopped, fault latched
             assert sc["final_state"] == "fault" and sc["faults"], sc["name"]

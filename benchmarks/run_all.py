@@ -17,6 +17,46 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 # Per-benchmark wall-clock cap: one stuck benchmark must not hang the suite.
 TIMEOUT_S = 300
+# Arguments that keep `make bench` within 10 minutes on 2 cores (each script's own default may be longer).
+ARGS: dict[str, list[str]] = {
+    "bench_driver": ["--duration", "30"],
+    "bench_closed_loop": ["--duration", "15"],
+}
+
+
+def _ms(stats: dict | None) -> dict[str, float | None] | None:
+    """{p50_us, p99_us, p99_9_us} → {p50, p99, p999} in milliseconds."""
+    if not stats:
+        return None
+    return {k: (None if stats.get(f"{k2}_us") is None else round(stats[f"{k2}_us"] / 1000, 4))
+            for k, k2 in (("p50", "p50"), ("p99", "p99"), ("p999", "p99_9"))}
+
+
+def summary(results: dict[str, dict]) -> dict[str, object]:
+    """The headline figures (issue 6's keys), each taken from the benchmark that measures it."""
+    loop = results.get("bench_closed_loop", {})
+    driver = results.get("bench_driver", {})
+    sustained = driver.get("rate_hz_requested") if driver.get("bus_seq_gaps") == 0 else None
+    cpu = {
+        "sim_200hz": results.get("bench_sim", {}).get("sim_cpu_fraction_200hz"),
+        "sim_1000hz": results.get("bench_sim", {}).get("sim_cpu_fraction_1000hz"),
+        "driver_1000hz": None if driver.get("driver_cpu_pct") is None else driver["driver_cpu_pct"] / 100,
+        "estimator_200hz": results.get("bench_estimator", {}).get("estimator_cpu_fraction_200hz"),
+        "estimator_1000hz": results.get("bench_estimator", {}).get("estimator_cpu_fraction_1000hz"),
+        **{f"viz_{k.removeprefix('viz_node_cpu_fraction_')}": v for k, v in results.get("bench_viz", {}).items()
+           if k.startswith("viz_node_cpu_fraction_")},
+    }
+    return {
+        "closed_loop_latency_ms": {r: _ms(loop.get(r, {}).get("closed_loop")) for r in ("200hz", "1000hz")},
+        "zenoh_roundtrip_ms": {r: _ms(loop.get(r, {}).get("raw_zenoh_3hop")) for r in ("200hz", "1000hz")},
+        # The highest rate measured without a sequence gap (the simulated platform tops out at its 1 kHz physics).
+        "max_sustained_rate_hz": sustained,
+        "replay_speed_x": results.get("bench_replay", {}).get("replay_speed_x"),
+        "evaluate_speed_x": results.get("bench_evaluate", {}).get("evaluate_speed_x"),
+        "cpu_fraction_per_process": cpu,
+        "ekf_step_us": {k: results.get("bench_estimator", {}).get(k)
+                        for k in ("ekf_step_us", "minimal_numpy_step_us", "ratio_ours_to_minimal")},
+    }
 
 
 def main() -> int:
@@ -25,7 +65,8 @@ def main() -> int:
     for bench in sorted(HERE.glob("bench_*.py")):
         t0 = time.monotonic()
         try:
-            r = subprocess.run([sys.executable, str(bench)], capture_output=True, text=True, timeout=TIMEOUT_S)
+            r = subprocess.run([sys.executable, str(bench), *ARGS.get(bench.stem, [])], capture_output=True,
+                               text=True, timeout=TIMEOUT_S)
         except subprocess.TimeoutExpired:
             results[bench.stem] = {"error": f"timed out after {TIMEOUT_S} s"}
             failures += 1
@@ -43,6 +84,7 @@ def main() -> int:
         "machine": {"python": platform.python_version(), "platform": platform.platform(),
                     "cpus": os.cpu_count(), "processor": platform.processor() or platform.machine()},
         "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **summary({k: v for k, v in results.items() if isinstance(v, dict)}),
         "benchmarks": results,
     }
     text = json.dumps(doc, indent=2)

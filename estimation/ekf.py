@@ -26,6 +26,7 @@ N_STATES = 5
 H_ENCODER = np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
 H_LASER = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
 _EYE = np.eye(N_STATES)
+_HALF_EYE = 0.5 * _EYE
 
 
 @dataclass(frozen=True)
@@ -122,15 +123,16 @@ class CouplingEKF(ExtendedKalmanFilter):
 
         The coupling mode has ω·dt ≈ 0.7 at 200 Hz, so a second-order series would be 8 % off.
         """
-        j = np.zeros((N_STATES, N_STATES))
-        j[:4, :4] = self.model.jacobian((s[X1], s[V1], s[X2], s[V2]), self.tuning.friction_smoothing_mps)
+        r0, r1, r2, r3 = self.model.jacobian((s[X1], s[V1], s[X2], s[V2]), self.tuning.friction_smoothing_mps)
         if self.detached:
-            j[V2, V2] -= 1.0 / self.tuning.detached_velocity_decay_s
+            r3 = (*r3[:3], r3[3] - 1.0 / self.tuning.detached_velocity_decay_s)
+            dist_gain = 0.0
         else:
-            j[V2, DIST] = 1.0 / self.model.m2_kg
-        a = j * dt
+            dist_gain = 1.0 / self.model.m2_kg
+        # One array built from Python floats (numpy's per-call overhead dominates at 5×5).
+        a = np.array(((*r0, 0.0), (*r1, 0.0), (*r2, 0.0), (*r3, dist_gain), (0.0, 0.0, 0.0, 0.0, 0.0))) * dt
         a2 = a @ a
-        return _EYE + a + a2 @ (_EYE / 2.0 + a / 6.0 + a2 / 24.0)
+        return _EYE + a + a2 @ (_HALF_EYE + a * (1.0 / 6.0) + a2 * (1.0 / 24.0))
 
     def predict_x(self, u: float = 0.0) -> None:
         """Integrate the model over the pending interval with RK4 sub-steps; also builds ``self.F``."""

@@ -10,7 +10,6 @@ the scenario: same file, same bytes on the serial line.
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ from supervisor.config import (
     MassParams,
     MotorParams,
     PlatformParams,
+    is_finite_number,
     read_toml,
 )
 from supervisor.errors import UserInputError
@@ -268,7 +268,7 @@ def _array(p: Path, where: str, doc: dict[str, Any]) -> list[Any]:
 
 def _number(p: Path, where: str, value: Any, rng: tuple[float, float], unit: str) -> float:
     lo, hi = rng
-    if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+    if not is_finite_number(value):
         raise UserInputError(f"{p}: {where}: expected a number in [{lo}, {hi}] ({unit}), got {value!r}")
     if not lo <= value <= hi:
         raise UserInputError(f"{p}: {where}: expected a value in [{lo}, {hi}] ({unit}), got {value!r}")

@@ -183,12 +183,36 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
         raise UserInputError(f"{p}: is a directory, expected a {what} TOML file") from None
     except OSError as e:
         raise UserInputError(f"{p}: cannot read {what} file: {e.strerror}") from None
+    except ValueError as e:  # e.g. a path with a NUL byte (a scenario's protocol = "\u0000")
+        raise UserInputError(f"{str(p)!r}: cannot read {what} file: {e}") from None
     try:
-        return tomllib.loads(raw.decode("utf-8"))
+        doc = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as e:
         raise UserInputError(f"{p}: not UTF-8 text at byte {e.start}") from None
     except tomllib.TOMLDecodeError as e:
         raise UserInputError(f"{p}: invalid TOML: {e}") from None
+    except RecursionError:  # arrays / inline tables nested ~1000 deep exhaust tomllib's recursive parser
+        raise UserInputError(f"{p}: invalid TOML: nested too deeply") from None
+    _check_depth(p, doc)
+    return doc
+
+
+MAX_TOML_DEPTH = 16
+"""Deepest nesting of tables and arrays accepted in any file (the shipped formats need 3)."""
+
+
+def _check_depth(p: Path, doc: dict[str, Any]) -> None:
+    """Reject absurd nesting (``a.a.a…= 1`` parses fine) before anything recurses into it or repr()s it."""
+    stack: list[tuple[Any, str, int]] = [(doc, "", 0)]
+    while stack:
+        node, where, depth = stack.pop()
+        if depth > MAX_TOML_DEPTH:
+            raise UserInputError(f"{p}: {where}: expected at most {MAX_TOML_DEPTH} levels of nested tables/arrays")
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        for k, v in items:
+            if isinstance(v, dict | list):
+                key = f"{where}[{k}]" if isinstance(k, int) else f"{where}.{k}" if where else str(k)
+                stack.append((v, key, depth + 1))
 
 
 def _check_value(path: Path, key: str, meta: dict[str, Any], value: Any) -> Any:
@@ -196,7 +220,7 @@ def _check_value(path: Path, key: str, meta: dict[str, Any], value: Any) -> Any:
     rng = f"in {'(' if meta['open_lo'] else '['}{lo}, {hi}]"
     if kind is tuple:
         n = meta["length"]
-        if not isinstance(value, list) or len(value) != n or not all(_is_number(v) for v in value):
+        if not isinstance(value, list) or len(value) != n or not all(is_finite_number(v) for v in value):
             raise UserInputError(f"{path}: {key}: expected a list of {n} numbers ({meta['unit']}), got {value!r}")
         items = tuple(float(v) for v in value)
         for v in items:
@@ -209,15 +233,21 @@ def _check_value(path: Path, key: str, meta: dict[str, Any], value: Any) -> Any:
             raise UserInputError(f"{path}: {key}: expected an integer ({meta['unit']}) {rng}, got {value!r}")
         _check_range(path, key, meta, value, rng)
         return value
-    if not _is_number(value):
+    if not is_finite_number(value):
         raise UserInputError(f"{path}: {key}: expected a number ({meta['unit']}) {rng}, got {value!r}")
     value = float(value)
     _check_range(path, key, meta, value, rng)
     return value
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+def is_finite_number(v: Any) -> bool:
+    """An int or float (not a bool) that is finite as a float: ints beyond ±1.8e308 are not (OverflowError)."""
+    if not isinstance(v, int | float) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
 
 
 def _check_range(path: Path, key: str, meta: dict[str, Any], v: float, rng: str) -> None:

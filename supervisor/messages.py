@@ -12,7 +12,7 @@ only and never drive estimation, detection or control.
 
 from __future__ import annotations
 
-from typing import Generic, Literal, TypeVar
+from typing import Any, Generic, Literal, TypeVar
 
 import msgspec
 
@@ -251,9 +251,15 @@ class Codec(Generic[M]):
         """The message, or ``None`` for garbage, a schema violation or another type's tag."""
         try:
             return self._dec.decode(payload)
-        except (msgspec.DecodeError, msgspec.ValidationError, TypeError, ValueError):
+        except _DECODE_ERRORS:
             return None
+        except BufferError:  # a non-contiguous memoryview: decode a contiguous copy
+            return _safe_decode(self._dec, bytes(payload))
 
+
+_DECODE_ERRORS = (msgspec.DecodeError, msgspec.ValidationError, TypeError, ValueError, RecursionError)
+"""What a malformed payload can make msgspec raise; RecursionError: a value nested ~1000 deep under an
+unknown key (msgspec skips it recursively)."""
 
 _ENCODER = msgspec.msgpack.Encoder()
 _CODECS: dict[type, Codec] = {t: Codec(t) for t in MESSAGE_TYPES}
@@ -275,7 +281,17 @@ def decode(payload: bytes | bytearray | memoryview, type_: type[M]) -> M | None:
 
 def decode_any(payload: bytes | bytearray | memoryview) -> Message | None:
     """Decode a payload of any known message type (recorders, viz); ``None`` if malformed."""
+    return _safe_decode(_ANY, payload)
+
+
+def _safe_decode(dec: msgspec.msgpack.Decoder, payload: bytes | bytearray | memoryview) -> Any:
+    """``dec.decode(payload)``, or ``None`` whatever is wrong with the payload.
+
+    A non-contiguous memoryview (BufferError in msgspec) is decoded from a contiguous copy.
+    """
     try:
-        return _ANY.decode(payload)
-    except (msgspec.DecodeError, msgspec.ValidationError, TypeError, ValueError):
+        return dec.decode(payload)
+    except _DECODE_ERRORS:
         return None
+    except BufferError:
+        return _safe_decode(dec, bytes(payload))

@@ -8,12 +8,11 @@ documented in docs/protocols.md.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
-from supervisor.config import PlatformParams, read_toml
+from supervisor.config import PlatformParams, is_finite_number, read_toml
 from supervisor.errors import UserInputError
 from supervisor.motion_profile import planning_accel_mps2, rest_to_rest_duration_s
 
@@ -139,7 +138,7 @@ class _Validator:
         if key not in table:
             raise UserInputError(f"{self.path}: {prefix}{key}: missing key, expected a number ({unit})")
         value = table[key]
-        if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+        if not is_finite_number(value):
             self.fail(prefix + key, f"a finite number ({unit})", value)
         return float(value)
 

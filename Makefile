@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint bench clean sample-recording
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -28,6 +28,10 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py
+
+# Regenerate the committed sample recording (recordings/sample-spasm-laser.rrd; docs/replay.md).
+sample-recording: $(STAMP)
+	$(BIN)/python scripts/make_sample_recording.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

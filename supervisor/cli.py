@@ -80,6 +80,8 @@ def sim(
                        ] = None,
     link: Annotated[Path | None, typer.Option(
         "--link", help="Keep a symlink to the current pty here (survives unplug_serial).")] = None,
+    bus_credentials: Annotated[Path | None, typer.Option(
+        "--bus-credentials", help="0600 file with the bus identity (sessions: written by the launcher).")] = None,
 ) -> None:
     """The simulated platform behind a pseudo-terminal: prints the device path, then speaks the serial protocol."""
     from drivers.scenario import Scenario, load_scenario
@@ -93,10 +95,12 @@ def sim(
         from supervisor.node_args import node_parser, parse_node_args
 
         argv = ["--session", session, *(f"--listen={e}" for e in listen or ()),
-                *(f"--connect={e}" for e in connect or ())]
+                *(f"--connect={e}" for e in connect or ()),
+                *([f"--bus-credentials={bus_credentials}"] if bus_credentials is not None else [])]
         bus_args = parse_node_args(node_parser("magrehab sim", "sim bus flags"), argv)
-    elif listen or connect:
-        raise UserInputError("--listen/--connect: need --session (the bus is optional for the simulator)")
+    elif listen or connect or bus_credentials:
+        raise UserInputError("--listen/--connect/--bus-credentials: need --session (the bus is optional for the "
+                             "simulator)")
     raise SystemExit(run_sim(params, scen, truth_path=truth, duration_s=duration, bus_args=bus_args,
                              link_path=link))
 
@@ -306,6 +310,68 @@ def recover_cmd(
     from viz.recordings import recover
 
     typer.echo(str(recover(file, out)))
+
+
+@app.command("replay")
+def replay_cmd(
+    file: Annotated[Path, typer.Argument(help="The recording (.rrd) to replay.")],
+    speed: Annotated[str, typer.Option("--speed", help="Multiple of real time (device time), or 'max'.")] = "1",
+    loop: Annotated[bool, typer.Option("--loop", help="Start over at the end (needs a finite --speed).")] = False,
+    from_s: Annotated[float, typer.Option("--from", help="Start S seconds of device time after the first sample.")
+                      ] = 0.0,
+    to_s: Annotated[float | None, typer.Option("--to", help="End S seconds of device time after the first sample.")
+                    ] = None,
+    record: Annotated[Path | None, typer.Option(
+        "--record", help="The new recording (default: recordings/<name>-replay-<UTC timestamp>.rrd).")] = None,
+    viewer: Annotated[str, typer.Option(
+        "--viewer", help="Live Rerun viewer: auto | spawn | web | none | connect=URL.")] = "none",
+    bind: Annotated[str, typer.Option("--bind", help="Address the viewer's servers listen on.")] = "127.0.0.1",
+    session: Annotated[str | None, typer.Option("--session", help="Session name (default: r-<UTC timestamp>).")
+                       ] = None,
+    run_dir: Annotated[Path | None, typer.Option(
+        "--run-dir", help="Where endpoints.json and the node logs go (default: recordings/<session>/).")] = None,
+    no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bar (auto when not a TTY).")
+                           ] = False,
+) -> None:
+    """Replay a recording through the current estimator and supervisor (open loop), recording the result."""
+    import math
+
+    from supervisor.paths import RECORDINGS_DIR
+    from supervisor.replay_session import prepare_replay, run_replay
+    from supervisor.session import default_session_name
+    from viz.replay_node import parse_speed
+
+    opts = prepare_replay(
+        file, session=session or "r" + default_session_name()[1:], speed=parse_speed(speed), from_s=from_s,
+        to_s=math.inf if to_s is None else to_s, loop=loop, record=record, viewer=viewer, bind=bind,
+        run_dir=run_dir, status_panel=not no_progress and sys.stdout.isatty(), recordings_dir=RECORDINGS_DIR)
+    raise SystemExit(run_replay(opts))
+
+
+@app.command("report")
+def report_cmd(
+    file: Annotated[Path, typer.Argument(help="A session recording (.rrd).")],
+    json_out: JsonOpt = False,
+    plots: Annotated[Path | None, typer.Option("--plots", help="Write the paper-style figures (PNG) here.")] = None,
+) -> None:
+    """A recorded session's figures: duration, distance, repetitions, RMSE (with truth), detachments, faults."""
+    from viz.recordings import read_recording
+    from viz.report import report
+    from viz.report_text import render_report
+
+    rec = read_recording(file)
+    try:
+        result = report(rec)
+    except ValueError as e:
+        raise UserInputError(f"{file}: {e}") from None
+    if plots is not None:
+        from viz.report_plots import write_plots
+
+        result["plots"] = [str(p) for p in write_plots(rec, result, plots)]
+    if json_out:
+        _emit_json(result)
+    else:
+        render_report(result)
 
 
 @app.command("node", context_settings={"allow_extra_args": True, "ignore_unknown_options": True,

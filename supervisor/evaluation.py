@@ -14,8 +14,6 @@ what an estimator of a coupled platform is judged on). ``follow_baseline`` is th
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from drivers.firmware import SimulatedFirmware
@@ -32,43 +30,18 @@ from estimation.estimator import (
 )
 from supervisor.config import PlatformParams
 from supervisor.errors import UserInputError
+from supervisor.metrics import FILTERS, CoupledTracker, match_detachments
+from supervisor.metrics import RmseAccumulator as _Rmse
 from supervisor.protocol_file import TrajectoryProtocol, load_protocol
 from supervisor.safety_states import State, Trigger
 from supervisor.scheduler import TrajectoryScheduler
 from supervisor.supervisor_core import SetpointInput, SupervisorCore, SupervisorInput
 from supervisor.watchdog import SafetyLimits
 
-COUPLED_SETTLE_S = 1.0
-FILTERS = ("sensor", "sensorless", "fused")
 # After the protocol ends, keep running briefly so the last move's settling is part of the run.
 END_MARGIN_S = 1.0
 # Longest the run is extended, past the protocol's nominal end, waiting for the protocol to report done.
 END_CAP_S = 30.0
-# A supervisor detection counts for a true detachment if it comes at most this long before the true
-# crossing (the force peaks at the crossing, so nothing sound fires much earlier) ...
-DETECTION_EARLY_S = 0.05
-# ... or before the magnets are back together plus this long.
-DETECTION_LATE_S = 1.0
-
-
-@dataclass
-class _Rmse:
-    """Running sums of squared errors."""
-
-    n: int = 0
-    sums: dict[str, float] = field(default_factory=dict)
-
-    def add(self, key: str, err: float) -> None:
-        self.sums[key] = self.sums.get(key, 0.0) + err * err
-
-    def value(self, key: str) -> float | None:
-        return math.sqrt(self.sums[key] / self.n) if self.n else None
-
-    def table(self) -> dict[str, dict[str, float | None]]:
-        out: dict[str, dict[str, float | None]] = {
-            f: {"x1": self.value(f"{f}.x1"), "x2": self.value(f"{f}.x2")} for f in FILTERS}
-        out["follow_baseline"] = {"x2": self.value("follow_baseline.x2")}
-        return out
 
 
 def scenario_files(paths: list[Path]) -> list[Path]:
@@ -96,18 +69,16 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     scheduler = TrajectoryScheduler(protocol, params)
     estimator = DualEstimator(params, estimator_tuning)
     supervisor = SupervisorCore(params, SafetyLimits(estimator.model.peak_force_n, estimator.model.critical_offset_m))
-    episodes: list[list] = []  # [true crossing s, back together s, laser blocked at any time] per detachment
     end_stop_hits = 0
     duration_s = scenario.duration_s or protocol.nominal_duration_s(params) + END_MARGIN_S
     sample_period_s = 1.0 / params.firmware.sample_rate_hz
     whole, coupled = _Rmse(), _Rmse()
-    last_detached_s = -math.inf
     max_switch_jump_sigma = 0.0
     prev_mode: str | None = None
     mode_switches = 0
     command_seq = 0
     samples = 0
-    critical = estimator.model.critical_offset_m
+    tracker = CoupledTracker(estimator.model.critical_offset_m)  # definitions shared with `magrehab report`
     n_ticks = round(duration_s * params.firmware.physics_rate_hz)
     # Without a fixed duration, run until the protocol is done (its last move may settle late), within a cap.
     cap_ticks = n_ticks if scenario.duration_s else round((duration_s + END_CAP_S) * params.firmware.physics_rate_hz)
@@ -136,15 +107,7 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
             fw.handle(Command(command_seq, step.command.velocity_mps, step.command.enable))
             truth = fw.truth()
             assert truth is not None
-            if abs(truth.x1_m - truth.x2_m) >= critical:
-                # A new true detachment only after the magnets were together for COUPLED_SETTLE_S: the
-                # armrest swinging back and forth over the bottom magnet while recaptured is the same one.
-                if not episodes or episodes[-1][1] < t_s - COUPLED_SETTLE_S:
-                    episodes.append([t_s, t_s, False])
-                episodes[-1][1] = t_s
-                episodes[-1][2] = episodes[-1][2] or truth.laser_blocked
-                last_detached_s = t_s
-            is_coupled = t_s - last_detached_s > COUPLED_SETTLE_S
+            is_coupled = tracker.step(t_s, truth.x1_m - truth.x2_m, truth.laser_blocked)
             for acc in (whole, coupled) if is_coupled else (whole,):
                 acc.n += 1
                 for name in FILTERS:
@@ -172,7 +135,7 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
         "mode_switches": mode_switches,
         "max_switch_jump_sigma": max_switch_jump_sigma,  # over switches while coupled
         "laser_resets": estimator.resets,
-        **safety_figures(supervisor, episodes),
+        **safety_figures(supervisor, tracker.episodes),
         "end_stop_hits": end_stop_hits,
         "final_state": str(supervisor.state),
     }
@@ -202,21 +165,8 @@ def safety_figures(supervisor: SupervisorCore, episodes: list[list]) -> dict:
     """Match the supervisor's detections to the true detachments (offset past the critical offset)."""
     detections = [t.device_time_us * 1e-6 for t in supervisor.history if t.trigger == Trigger.DETACHED]
     reattachments = [t.device_time_us * 1e-6 for t in supervisor.history if t.trigger == Trigger.REATTACHED]
-    used: set[int] = set()
-    rows = []
-    for start, end, blocked in episodes:
-        hit = next((i for i, d in enumerate(detections)
-                    if i not in used and start - DETECTION_EARLY_S <= d <= end + DETECTION_LATE_S), None)
-        detected = None if hit is None else detections[hit]
-        if hit is not None:
-            used.add(hit)
-        reattached = None if detected is None else next((r for r in reattachments if r >= detected), None)
-        rows.append({"true_s": round(start, 6), "detected_s": None if detected is None else round(detected, 6),
-                     "reattached_s": None if reattached is None else round(reattached, 6),
-                     "laser_blocked": blocked})
     faults = [t.reason for t in supervisor.history if t.state == State.FAULT and t.previous != State.FAULT]
-    false_s = [round(d, 6) for i, d in enumerate(detections) if i not in used]
-    return {"detachments": rows, "false_detachments": len(false_s), "false_detections_s": false_s, "faults": faults,
+    return {**match_detachments(episodes, detections, reattachments), "faults": faults,
             "transitions": len(supervisor.history)}
 
 

@@ -14,6 +14,7 @@ NODE_MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
     "scheduler": ("supervisor.scheduler_node", ()),
     "supervisor": ("supervisor.supervisor_node", ()),
     "viz": ("viz.node", ()),
+    "replay": ("viz.replay_node", ()),
 }
 """Node name → (module, leading arguments)."""
 

@@ -72,6 +72,11 @@ class NodeProcess:
                     return None
                 self._stdout_cv.wait(min(left, 0.05))
 
+    def last_stdout_line(self, prefix: str) -> str | None:
+        """The latest stdout line starting with ``prefix`` (progress reports), or None."""
+        with self._stdout_cv:
+            return next((ln for ln in reversed(self._stdout_lines) if ln.startswith(prefix)), None)
+
     def terminate(self) -> None:
         """Ask the node to stop (SIGTERM); its exit is then expected."""
         self.stop_requested = True

@@ -67,6 +67,9 @@ FLAGS_KEPT = 256
 """Device flags and set-points of the last 256 samples, looked up by the estimate's seq."""
 PAIR_WAIT_S = 0.010
 """How long an estimate waits for the set-point of its own sample (both leave their nodes ~together)."""
+EARLIER_SETPOINT_SPAN = 128
+"""How far back an unpaired estimate looks for an earlier set-point (half the ring: slots a replay window ahead
+may overwrite are never searched)."""
 PENDING_MAX = 64
 """Estimates held waiting for their set-points; beyond this the oldest is decided without waiting."""
 OPERATOR_ACTIONS = ("pause", "resume", "stop", "reset")
@@ -144,6 +147,18 @@ class SupervisorShell:
         sp = self._setpoints[seq % FLAGS_KEPT]
         return sp if sp is not None and sp.seq == seq else None
 
+    def _earlier_setpoint(self, seq: int) -> Setpoint | None:
+        """The latest set-point of an earlier sample still in the ring, or None.
+
+        Never a later one: which later set-points have arrived depends on timing (a replay runs up to its
+        window ahead), which of the earlier ones are here does not (they were published before this sample).
+        """
+        for s in range(seq - 1, max(seq - EARLIER_SETPOINT_SPAN, -1), -1):
+            sp = self._setpoints[s % FLAGS_KEPT]
+            if sp is not None and sp.seq == s:
+                return sp
+        return None
+
     def _decide_pending(self, now: float) -> None:
         """Decide every waiting estimate whose set-point is here, or has waited long enough (in seq order)."""
         while self._pending:
@@ -155,7 +170,7 @@ class SupervisorShell:
                 if not overtaken and now - arrived < PAIR_WAIT_S and len(self._pending) <= PENDING_MAX:
                     return
                 self.unpaired += 1
-                sp = newest if newest is not None and self.fresh.is_fresh("setpoints", now) else None
+                sp = self._earlier_setpoint(e.seq) if self.fresh.is_fresh("setpoints", now) else None
             self._pending.pop(0)
             self._decide(e, sp, now)
 

@@ -1,0 +1,81 @@
+"""Figures shared by ``magrehab evaluate`` (in-process runs) and ``magrehab report`` (recordings): pure.
+
+Why one file: the paper's RMSE table and the detachment rows must mean the same thing whether they come from
+a simulation run in one process or from a recorded session's truth, so both use these definitions:
+
+* **coupled**: the true |x1 − x2| below the critical offset and more than ``COUPLED_SETTLE_S`` after it was
+  last above (a detachment and its recapture are not what an estimator of a coupled platform is judged on);
+* **a true detachment** (episode): from the first sample past the critical offset until the magnets have been
+  together again for ``COUPLED_SETTLE_S`` (the armrest swinging over the bottom magnet while recaptured is
+  the same one);
+* **a detection** counts for an episode if it comes at most ``DETECTION_EARLY_S`` before the true crossing
+  or at most ``DETECTION_LATE_S`` after the magnets are back together; any other detection is false.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+COUPLED_SETTLE_S = 1.0
+FILTERS = ("sensor", "sensorless", "fused")
+DETECTION_EARLY_S = 0.05
+DETECTION_LATE_S = 1.0
+
+
+@dataclass
+class RmseAccumulator:
+    """Running sums of squared errors, ``table()`` in the ``evaluate --json`` shape."""
+
+    n: int = 0
+    sums: dict[str, float] = field(default_factory=dict)
+
+    def add(self, key: str, err: float) -> None:
+        self.sums[key] = self.sums.get(key, 0.0) + err * err
+
+    def value(self, key: str) -> float | None:
+        return math.sqrt(self.sums[key] / self.n) if self.n else None
+
+    def table(self) -> dict[str, dict[str, float | None]]:
+        out: dict[str, dict[str, float | None]] = {
+            f: {"x1": self.value(f"{f}.x1"), "x2": self.value(f"{f}.x2")} for f in FILTERS}
+        out["follow_baseline"] = {"x2": self.value("follow_baseline.x2")}
+        return out
+
+
+@dataclass
+class CoupledTracker:
+    """Feed the truth sample by sample: whether it counts as coupled, and the true detachment episodes."""
+
+    critical_offset_m: float
+    episodes: list[list] = field(default_factory=list)
+    """[true crossing s, last sample past the critical offset s, laser blocked at any time] per episode."""
+    last_detached_s: float = -math.inf
+
+    def step(self, t_s: float, true_offset_m: float, laser_blocked: bool) -> bool:
+        """True if this sample is a coupled one (counts in ``rmse_coupled_m``)."""
+        if abs(true_offset_m) >= self.critical_offset_m:
+            if not self.episodes or self.episodes[-1][1] < t_s - COUPLED_SETTLE_S:
+                self.episodes.append([t_s, t_s, False])
+            self.episodes[-1][1] = t_s
+            self.episodes[-1][2] = self.episodes[-1][2] or laser_blocked
+            self.last_detached_s = t_s
+        return t_s - self.last_detached_s > COUPLED_SETTLE_S
+
+
+def match_detachments(episodes: list[list], detections_s: list[float], reattachments_s: list[float]) -> dict:
+    """Rows ``{true_s, detected_s, reattached_s, laser_blocked}`` per episode, and the false detections."""
+    used: set[int] = set()
+    rows = []
+    for start, end, blocked in episodes:
+        hit = next((i for i, d in enumerate(detections_s)
+                    if i not in used and start - DETECTION_EARLY_S <= d <= end + DETECTION_LATE_S), None)
+        detected = None if hit is None else detections_s[hit]
+        if hit is not None:
+            used.add(hit)
+        reattached = None if detected is None else next((r for r in reattachments_s if r >= detected), None)
+        rows.append({"true_s": round(start, 6), "detected_s": None if detected is None else round(detected, 6),
+                     "reattached_s": None if reattached is None else round(reattached, 6),
+                     "laser_blocked": blocked})
+    false_s = [round(d, 6) for i, d in enumerate(detections_s) if i not in used]
+    return {"detachments": rows, "false_detachments": len(false_s), "false_detections_s": false_s}

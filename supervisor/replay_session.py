@@ -1,0 +1,232 @@
+"""``magrehab replay``: a recording through the current estimator and supervisor, recorded again.
+
+Why a SessionLauncher subclass (supervisor/session.py does the process management: ports, endpoints.json,
+pids.json, logs, SIGTERM-then-SIGKILL, exit codes): a replay is a session with the replay node
+(viz/replay_node.py) in place of the simulator, the driver and the scheduler. What differs:
+
+* nodes: viz (recording to OUT.rrd) first, estimator, supervisor, then the replay node (liveliness
+  ``driver`` and ``scheduler``); no sim, no driver, no scheduler, no motor — open loop;
+* the recorded platform, protocol and scenario files (their text is in the recording's ``/meta``) are
+  written to the run dir and used, so the replay computes with the parameters the session had;
+* the supervisor gets ``--input-stale=REPLAY_INPUT_STALE_S``: wall-clock staleness is meaningless when
+  the inputs come from a file (a busy machine stalling 100 ms would otherwise put a fault in one replay
+  and not the next);
+* the end is the replay node's ``done`` line (every sample estimated and commanded); then the nodes stop
+  supervisor → estimator → replay → viz, so no "driver vanished" fault is recorded and the viz node
+  writes everything and the footer last;
+* a progress bar (device time, samples/s) from the replay node's ``progress`` lines.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from supervisor.errors import UserInputError
+from supervisor.session import POLL_S, SessionLauncher, SessionOptions
+
+REPLAY_INPUT_STALE_S = 3600.0
+REPLAY_LINE_PREFIX = "magrehab-replay: "
+DONE_TIMEOUT_PAD_S = 60.0
+"""Beyond the recording's span / speed, how long the launcher waits for the replay node to be done."""
+_KV = re.compile(r"(\w+)=(\S+)")
+
+
+@dataclass(frozen=True)
+class ReplayOptions(SessionOptions):
+    """``magrehab replay`` flags (``protocol``/``platform``/``scenario`` come from the recording)."""
+
+    recording: Path = Path()
+    speed: float = 1.0
+    from_s: float = 0.0
+    to_s: float = math.inf
+    loop: bool = False
+    span_s: float = 0.0
+    """Device time the replay covers (for the progress bar)."""
+
+    @property
+    def mode(self) -> str:
+        return "replay"
+
+    @property
+    def local_nodes(self) -> list[str]:
+        return ["viz", "estimator", "supervisor", "replay"]
+
+    @property
+    def expected_nodes(self) -> tuple[str, ...]:
+        return ("viz", "estimator", "supervisor", "driver", "scheduler")
+
+
+def default_replay_path(folder: Path, recording: Path, now: datetime | None = None) -> Path:
+    stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
+    return folder / f"{recording.stem}-replay-{stamp}.rrd"
+
+
+def prepare_replay(recording: Path, *, session: str, speed: float, from_s: float, to_s: float, loop: bool,
+                   record: Path | None, viewer: str, bind: str, run_dir: Path | None, status_panel: bool,
+                   recordings_dir: Path) -> ReplayOptions:
+    """Read the recording (bad file: UserInputError, exit 2), write its files to the run dir, check flags."""
+    from supervisor.viz_launch import check_recording_options
+    from viz.recordings import read_recording
+    from viz.replay import build_schedule
+
+    if not (from_s >= 0 and to_s > from_s):
+        raise UserInputError(f"--from {from_s:g} --to {to_s:g}: expected 0 ≤ from < to")
+    if loop and math.isinf(speed):
+        raise UserInputError("--loop with --speed max: a loop must be paced (give --speed X)")
+    rec = read_recording(recording)
+    try:
+        schedule = build_schedule(rec, from_s, to_s)
+    except ValueError as e:
+        raise UserInputError(f"{recording}: {e}") from None
+    meta = rec.meta
+    participant = str(meta.get("participant") or "anonymous")
+    record = record or default_replay_path(recordings_dir, recording)
+    check_recording_options(record, participant, viewer)
+    if record.resolve() == recording.resolve():
+        raise UserInputError(f"--record {record}: must differ from the recording replayed")
+    run = run_dir or recordings_dir / session
+    run.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Path | None] = {}
+    for name in ("platform", "protocol", "scenario"):
+        text = (meta.get(name) or {}).get("toml") or ""
+        files[name] = None
+        if text:
+            files[name] = run / f"recorded-{name}.toml"
+            files[name].write_text(text, encoding="utf-8")
+    from supervisor.config import load_platform
+    from supervisor.paths import DEFAULT_PROTOCOL
+
+    load_platform(files["platform"])
+    return ReplayOptions(
+        session=session, protocol=files["protocol"] or DEFAULT_PROTOCOL, sim=bool(meta.get("sim")),
+        scenario=files["scenario"], platform=files["platform"], status_panel=status_panel, run_dir=run,
+        viewer=viewer, bind=bind, record=record, participant=participant, recording=recording, speed=speed,
+        from_s=from_s, to_s=to_s, loop=loop, span_s=schedule.span_s)
+
+
+class ReplayLauncher(SessionLauncher):
+    """A session whose samples come from a recording (see the module docstring)."""
+
+    opts: ReplayOptions
+
+    def __init__(self, opts: ReplayOptions, out: Any = None) -> None:
+        super().__init__(opts, out)
+        self.done_line: str | None = None
+        self.started_s = 0.0
+
+    def _subscribe(self) -> None:
+        self.node.watch_liveliness(self.status.on_alive)  # no samples here: the launcher stays light
+
+    def _supervisor_args(self) -> list[str]:
+        return [*super()._supervisor_args(), f"--input-stale={REPLAY_INPUT_STALE_S:g}"]
+
+    def _start_nodes(self) -> bool:
+        opts = self.opts
+        if not self._start_viz():
+            return False
+        self._launch("estimator", [])
+        self._launch("supervisor", self._supervisor_args())
+        if not self._wait_alive(["estimator", "supervisor"]):
+            return False
+        speed = "max" if math.isinf(opts.speed) else f"{opts.speed!r}"
+        extra = [f"--recording={opts.recording}", f"--speed={speed}", f"--from={opts.from_s!r}"]
+        if math.isfinite(opts.to_s):
+            extra.append(f"--to={opts.to_s!r}")
+        if opts.loop:
+            extra.append("--loop")
+        self._launch("replay", extra)
+        if not self._wait_alive(["driver", "scheduler"]):
+            return False
+        self.started_s = time.monotonic()
+        self._say(f"replaying {opts.recording} at {'max speed' if speed == 'max' else speed + 'x'} into "
+                  f"{self.record_path}")
+        return True
+
+    def _watch(self) -> None:
+        opts = self.opts
+        replay = next(p for p in self.procs if p.name == "replay")
+        bar = _ProgressBar(opts.span_s, opts.status_panel)
+        budget_s = (opts.span_s / opts.speed if math.isfinite(opts.speed) else opts.span_s) + DONE_TIMEOUT_PAD_S
+        try:
+            while True:
+                self.node.poll(POLL_S)
+                line = replay.last_stdout_line(REPLAY_LINE_PREFIX + "progress ")
+                if line is not None:
+                    bar.update(_fields(line))
+                done = replay.last_stdout_line(REPLAY_LINE_PREFIX + "done ")
+                if done is not None:
+                    self.done_line = done[len(REPLAY_LINE_PREFIX):]
+                    bar.update(_fields(done))
+                    self.outcome.reason = "replay done"
+                    if "drained=False" in done:
+                        self.outcome.failures.append(f"replay incomplete: {self.done_line}")
+                    return
+                if self._signals:
+                    self.outcome.reason = "interrupted by the operator"
+                    return
+                if self._check_processes():
+                    return
+                if not opts.loop and time.monotonic() - self.started_s > budget_s:
+                    self.outcome.reason = "the replay node did not finish in time"
+                    self.outcome.failures.append(self.outcome.reason)
+                    return
+        finally:
+            bar.close()
+
+    def _stop_motor(self) -> None:
+        """Open loop: there is no motor."""
+
+    def _stop_nodes(self) -> None:
+        """Supervisor, estimator, replay, viz (``_stop_nodes`` stops in reverse list order)."""
+        rank = {"viz": 0, "replay": 1, "estimator": 2, "supervisor": 3}
+        self.procs.sort(key=lambda p: rank.get(p.name, 4))
+        super()._stop_nodes()
+
+    def _report(self) -> int:
+        if self.done_line:
+            self._say(self.done_line)
+        return super()._report()
+
+
+class _ProgressBar:
+    """rich progress: device time replayed of the span, samples per second; silent when not a TTY."""
+
+    def __init__(self, span_s: float, enabled: bool) -> None:
+        self.progress = None
+        if not enabled:
+            return
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.progress = Progress(TextColumn("replay"), BarColumn(), TextColumn("{task.fields[device]}"),
+                                 TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), transient=False)
+        self.task = self.progress.add_task("replay", total=max(span_s, 1e-6), device="", rate="")
+        self.progress.start()
+        self.span_s = span_s
+
+    def update(self, f: dict[str, str]) -> None:
+        if self.progress is None:
+            return
+        device_s = float(f.get("device_s", 0))
+        wall_s = max(float(f.get("wall_s", 0)), 1e-9)
+        samples = int(f.get("samples", 0))
+        self.progress.update(self.task, completed=min(device_s, self.span_s),
+                             device=f"{device_s:7.2f} / {self.span_s:.2f} s device time",
+                             rate=f"{samples / wall_s:6.0f} samples/s")
+
+    def close(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+
+def _fields(line: str) -> dict[str, str]:
+    return dict(_KV.findall(line))
+
+
+def run_replay(opts: ReplayOptions) -> int:
+    return ReplayLauncher(opts).run()

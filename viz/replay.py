@@ -1,0 +1,173 @@
+"""The replay schedule: what a replay publishes, in which order, and when (pure: no bus, no clock).
+
+Why this order (docs/replay.md): the replay node stands in for the driver and the scheduler, so downstream
+cannot tell the difference (DESIGN §5). For every recorded sample N, in seq order: the recorded set-point(s)
+of seq N first (the supervisor pairs estimate N with set-point N, so it must be there before estimate N
+can be), then sample N, then the other inputs the recording's viz node saw while N was the latest sample
+(truth, device events, link status, the driver's and simulator's events, operator controls, injections),
+in logging order within a kind (kinds in ``EXTRA_KINDS`` order: the recording keeps no order across
+entities). Outputs of the nodes that run again (estimates, commands, supervisor states, their
+events) are never republished: they are what the replay recomputes.
+
+Operator controls and the driver's link events change the supervisor's decisions, so they are
+**barriers**: the shell publishes one only once the supervisor has decided every sample published before
+it, and before the next sample — the same control lands between the same two estimates on every replay.
+
+Pacing is by device time: item i is due ``(t_i − t_first) / speed`` wall seconds after the start
+(``speed = inf``: as fast as the pipeline allows). ``--loop`` shifts each further pass by the recording's
+span in seq and device time, so downstream sees one monotonic stream.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import msgspec
+
+from viz.raw_messages import MESSAGE_OF_KIND, message_from_row, without_log_columns
+from viz.recordings import Recording
+
+RECOMPUTED_SOURCES = frozenset({"estimator", "supervisor", "viz"})
+"""Event sources that run again in a replay: their recorded events are not republished."""
+PERIODIC_EVENT_KINDS = frozenset({"node_status"})
+"""Housekeeping events (once a second of wall time, per node): meaningless in a replay."""
+DRIVER_DECISION_EVENTS = frozenset({"link_fault", "link_restored"})
+"""Driver events the supervisor acts on (``supervisor_node.DRIVER_LINK_EVENTS``): barriers."""
+EXTRA_KINDS = ("truth", "device_event", "link_status", "event", "control", "inject")
+
+
+@dataclass(frozen=True)
+class ReplayItem:
+    """One message to publish: ``topic`` is a ``SessionKeys`` attribute (``sample``, ``setpoint``…)."""
+
+    topic: str
+    message: msgspec.Struct
+    seq: int
+    """The sample this item goes with (its own seq for samples and set-points)."""
+    device_time_us: int
+    """Device time that paces it (the sample's)."""
+    barrier: bool = False
+    """Publish only once the supervisor has decided every sample published before it."""
+
+
+@dataclass(frozen=True)
+class ReplaySchedule:
+    """One pass of a recording, in publishing order, plus what a loop needs to shift further passes."""
+
+    items: tuple[ReplayItem, ...]
+    first_seq: int
+    last_seq: int
+    first_time_us: int
+    last_time_us: int
+    samples: int
+
+    @property
+    def span_s(self) -> float:
+        return (self.last_time_us - self.first_time_us) * 1e-6
+
+    def passes(self, loop: bool) -> Iterator[tuple[int, ReplayItem]]:
+        """(pass index, item) for one pass, or forever with ``loop`` (each pass shifted past the previous)."""
+        k = 0
+        while True:
+            for item in self.items:
+                yield k, item if k == 0 else shifted(item, k * self.seq_period, k * self.time_period_us)
+            k += 1
+            if not loop or not self.items:
+                return
+
+    @property
+    def seq_period(self) -> int:
+        return self.last_seq - self.first_seq + 1
+
+    @property
+    def time_period_us(self) -> int:
+        """The span plus one sample period, so the next pass's first sample follows the last one."""
+        period_us = (self.last_time_us - self.first_time_us) // max(self.samples - 1, 1)
+        return self.last_time_us - self.first_time_us + max(period_us, 1)
+
+
+def due_s(device_time_us: int, first_time_us: int, speed: float) -> float:
+    """Wall seconds after the start at which an item of this device time is due (0 for ``speed = inf``)."""
+    if math.isinf(speed):
+        return 0.0
+    return (device_time_us - first_time_us) * 1e-6 / speed
+
+
+def shifted(item: ReplayItem, seq_shift: int, time_shift_us: int) -> ReplayItem:
+    """The item of a later loop pass: seq and device time moved on (``-1`` "no device time" stays)."""
+    msg = item.message
+    changes: dict[str, int] = {}
+    if hasattr(msg, "seq"):
+        changes["seq"] = msg.seq + seq_shift  # type: ignore[attr-defined]
+    t = getattr(msg, "device_time_us", None)
+    if t is not None and t >= 0:
+        changes["device_time_us"] = t + time_shift_us
+    return ReplayItem(item.topic, msgspec.structs.replace(msg, **changes) if changes else msg,
+                      item.seq + seq_shift, item.device_time_us + time_shift_us, item.barrier)
+
+
+def _topic(kind: str) -> str:
+    return "events" if kind == "event" else kind
+
+
+def _is_republished(kind: str, msg: msgspec.Struct) -> tuple[bool, bool]:
+    """(republish it, it is a barrier)."""
+    if kind == "event":
+        src, ev_kind = msg.source, msg.kind  # type: ignore[attr-defined]
+        if src in RECOMPUTED_SOURCES or ev_kind in PERIODIC_EVENT_KINDS:
+            return False, False
+        return True, src == "driver" and ev_kind in DRIVER_DECISION_EVENTS
+    if kind == "control":
+        operator = msg.origin == "operator"  # type: ignore[attr-defined]
+        return operator, operator  # the supervisor's own orders to the scheduler are outputs
+    return True, False
+
+
+def build_schedule(rec: Recording, from_s: float = 0.0, to_s: float = math.inf) -> ReplaySchedule:
+    """The items of ``rec`` whose sample lies in [from_s, to_s] seconds of device time after the first sample.
+
+    ValueError when the recording has no samples in that window.
+    """
+    samples = rec.sample_messages()
+    if not samples:
+        raise ValueError("the recording holds no samples")
+    t0 = samples[0].device_time_us
+    lo_us, hi_us = t0 + round(from_s * 1e6), t0 + (round(to_s * 1e6) if math.isfinite(to_s) else 1 << 62)
+    chosen = [s for s in samples if lo_us <= s.device_time_us <= hi_us]
+    if not chosen:
+        raise ValueError(f"no samples between --from {from_s:g} s and --to {to_s:g} s "
+                         f"(the recording spans {(samples[-1].device_time_us - t0) * 1e-6:.3f} s)")
+    seqs = [s.seq for s in chosen]
+    before: dict[int, list[ReplayItem]] = {}
+    after: dict[int, list[ReplayItem]] = {}
+    for row in rec.messages("setpoint"):
+        sp = message_from_row(MESSAGE_OF_KIND["setpoint"], without_log_columns(row))
+        before.setdefault(sp.seq, []).append(ReplayItem("setpoint", sp, sp.seq, sp.device_time_us))  # type: ignore[attr-defined]
+    all_seqs = [s.seq for s in samples]
+    head: list[ReplayItem] = []
+    for kind in EXTRA_KINDS:
+        for row in rec.messages(kind):
+            msg = message_from_row(MESSAGE_OF_KIND[kind], without_log_columns(row))
+            keep, barrier = _is_republished(kind, msg)
+            if not keep:
+                continue
+            # After the latest sample at or before the one the viz node had seen last (logging order kept).
+            i = bisect.bisect_right(all_seqs, int(row["log_sample"])) - 1
+            if i < 0:
+                if chosen[0] is samples[0]:
+                    head.append(ReplayItem(_topic(kind), msg, seqs[0], chosen[0].device_time_us, barrier))
+                continue
+            s = samples[i]
+            if lo_us <= s.device_time_us <= hi_us:
+                after.setdefault(s.seq, []).append(
+                    ReplayItem(_topic(kind), msg, s.seq, s.device_time_us, barrier))
+    items: list[ReplayItem] = [*head]
+    for s in chosen:
+        items += before.get(s.seq, [])
+        items.append(ReplayItem("sample", s, s.seq, s.device_time_us))
+        items += after.get(s.seq, [])
+    return ReplaySchedule(tuple(items), seqs[0], seqs[-1], chosen[0].device_time_us, chosen[-1].device_time_us,
+                          len(chosen))

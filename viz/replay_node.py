@@ -1,0 +1,226 @@
+"""The replay node: a recording's samples and set-points back on the bus, in place of the driver and scheduler.
+
+``python -m viz.replay_node --session S --recording FILE [--speed X|max] [--from S] [--to S] [--loop]
+[--window N] [--drain-timeout S] [common node flags]``
+
+A thin shell around ``viz.replay.ReplaySchedule`` (what, in which order, when). Why it behaves like this
+(docs/replay.md):
+
+* liveliness ``driver`` (the node's own token) and ``scheduler`` (a second token): the supervisor watches
+  both, and downstream cannot tell a replay from a session (DESIGN §5). Open loop: commands are watched,
+  never applied;
+* **flow control by the supervisor's commands**: at most ``--window`` samples (64) are published beyond the
+  last one the supervisor has commanded. Zenoh's BLOCK congestion control only pushes back when a socket is
+  full, and every node queues what it receives; without a window a ``--speed max`` flood would run
+  thousands of samples ahead and the supervisor's 256-sample set-point ring (``supervisor_node.FLAGS_KEPT``)
+  would pair estimates with the wrong set-points. With it, the decisions are the same on every replay;
+* **barriers** (operator controls, the driver's link events) wait until every sample published before them
+  has been commanded, so they land between the same two estimates every time;
+* at the end it waits (at most ``--drain-timeout``) until the last sample's estimate and command have been
+  seen, prints ``magrehab-replay: done ...`` and stays up (tokens alive) until told to stop, so the launcher
+  can stop the supervisor first and no "driver vanished" fault enters the recording.
+
+Stdout lines: ``magrehab-replay: schedule ...``, ``start``, ``progress ...`` (5 a second), ``done ...``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+from supervisor.errors import UserInputError
+from supervisor.messages import Command, Estimate
+from supervisor.node_args import node_main, node_parser, open_node, parse_node_args
+from supervisor.node_status import final_status_line
+from viz.raw_messages import MESSAGE_OF_KIND
+from viz.recordings import read_recording
+from viz.replay import ReplaySchedule, build_schedule, due_s
+
+NODE_NAME = "driver"
+"""The replay node's liveliness name: it publishes the samples the driver would."""
+SCHEDULER_TOKEN = "scheduler"
+LINE_PREFIX = "magrehab-replay: "
+WINDOW_SAMPLES = 64
+"""Samples published beyond the last commanded one: well inside the supervisor's 256-sample pairing ring."""
+DRAIN_TIMEOUT_S = 30.0
+PEERS = ("estimator", "supervisor", "viz")
+PEERS_TIMEOUT_S = 20.0
+SETTLE_S = 0.5
+"""After the peers' tokens are seen: time for their subscriber declarations to reach this node."""
+POLL_S = 0.002
+TOPICS = {("events" if k == "event" else k): t for k, t in MESSAGE_OF_KIND.items()}
+BARRIER_SETTLE_S = 0.02
+"""After a barrier, before the next sample: the control reaches the supervisor before that sample's estimate."""
+PROGRESS_PERIOD_S = 0.2
+"""A ``progress`` stdout line this often: the launcher draws the progress bar from it."""
+
+
+def _say(text: str) -> None:
+    print(LINE_PREFIX + text, flush=True)
+
+
+def parse_speed(text: str) -> float:
+    """``max`` → inf, else a finite number > 0 (a multiple of real time)."""
+    if text.strip().lower() == "max":
+        return math.inf
+    try:
+        v = float(text)
+    except ValueError:
+        raise UserInputError(f"--speed {text!r}: expected a number > 0 or 'max'") from None
+    if not (math.isfinite(v) and v > 0):
+        raise UserInputError(f"--speed {text!r}: expected a number > 0 or 'max'")
+    return v
+
+
+class _Progress:
+    """What the supervisor and estimator have done so far (fed by the node's handler thread)."""
+
+    def __init__(self) -> None:
+        self.commanded_seq = -1
+        self.estimated_seq = -1
+        self.estimates = 0
+
+    def on_command(self, c: Command) -> None:
+        self.commanded_seq = max(self.commanded_seq, c.source_seq)
+
+    def on_estimate(self, e: Estimate) -> None:
+        self.estimated_seq = max(self.estimated_seq, e.seq)
+        self.estimates += 1
+
+
+def _wait(node: Any, until: Any, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not until():
+        if node.stopping or time.monotonic() > deadline:
+            return False
+        node.poll(POLL_S)
+    return True
+
+
+def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window: int,
+           drain_timeout_s: float) -> int:
+    """Publish the schedule; returns the exit code (0: every sample estimated and commanded)."""
+    keys = node.keys
+    progress = _Progress()
+    node.subscribe(keys.command, Command, progress.on_command)
+    node.subscribe(keys.estimate, Estimate, progress.on_estimate)
+    for topic in TOPICS:  # declared now, not on first use: a fresh publisher's first put can lag (seen)
+        node.publisher(getattr(keys, topic), TOPICS[topic])
+    alive: set[str] = set()
+    node.watch_liveliness(lambda name, up: alive.add(name) if up else alive.discard(name))
+    if not _wait(node, lambda: all(p in alive for p in PEERS), PEERS_TIMEOUT_S):
+        _say(f"error: peers not up: {', '.join(p for p in PEERS if p not in alive)}")
+        return 1
+    _wait(node, lambda: False, SETTLE_S)
+    in_flight: deque[int] = deque()
+    published = 0
+    last_seq = -1
+    _say("start")
+    t_start = time.monotonic()
+    next_report = t_start + PROGRESS_PERIOD_S
+    barrier_settle = False
+    for _k, item in schedule.passes(loop):
+        if node.stopping:
+            break
+        if item.topic == "sample":
+            due = t_start + due_s(item.device_time_us, schedule.first_time_us, speed)
+            while time.monotonic() < due and not node.stopping:
+                node.poll(min(POLL_S, max(0.0, due - time.monotonic())))
+
+            def room() -> bool:
+                while in_flight and in_flight[0] <= progress.commanded_seq:
+                    in_flight.popleft()
+                return len(in_flight) < window
+            while not room() and not node.stopping:
+                node.poll(POLL_S)
+        elif item.barrier:
+            decided = last_seq
+            _wait(node, lambda d=decided: progress.commanded_seq >= d, drain_timeout_s)
+            barrier_settle = True
+        if barrier_settle and item.topic == "sample":
+            _wait(node, lambda: False, BARRIER_SETTLE_S)  # the barrier reaches the supervisor before this sample
+            barrier_settle = False
+        node.publish(getattr(keys, item.topic), item.message)
+        if item.topic == "sample":
+            in_flight.append(item.seq)
+            last_seq = item.seq
+            published += 1
+            if published % 16 == 0:
+                node.poll(0.0)
+            now = time.monotonic()
+            if now >= next_report:
+                _say(f"progress samples={published} device_s={_device_span_s(schedule, published):.3f} "
+                     f"wall_s={now - t_start:.3f}")
+                next_report = now + PROGRESS_PERIOD_S
+    t_published = time.monotonic()
+    drained = _wait(node, lambda: progress.commanded_seq >= last_seq and progress.estimated_seq >= last_seq,
+                    drain_timeout_s)
+    t_end = time.monotonic()
+    wall_s = max(t_end - t_start, 1e-9)
+    device_s = _device_span_s(schedule, published)
+    _say(f"done samples={published} estimates={progress.estimates} last_seq={last_seq} "
+         f"commanded_seq={progress.commanded_seq} estimated_seq={progress.estimated_seq} "
+         f"publish_s={t_published - t_start:.3f} wall_s={wall_s:.3f} device_s={device_s:.3f} "
+         f"speed_x={device_s / wall_s:.2f} samples_per_s={published / wall_s:.0f} drained={drained}")
+    ok = drained and progress.estimates >= published
+    if not ok:
+        _say("warning: not every published sample was estimated and commanded in time")
+    return 0 if ok else 1
+
+
+def _device_span_s(schedule: ReplaySchedule, published: int) -> float:
+    """Device time covered by ``published`` samples (whole passes included)."""
+    if schedule.samples <= 1:
+        return 0.0
+    period_s = schedule.time_period_us * 1e-6 / schedule.samples
+    return published * period_s
+
+
+def _parser() -> Any:
+    p = node_parser("viz.replay_node", "Replay a recording's samples and set-points on a session's bus.")
+    p.add_argument("--recording", type=Path, required=True, metavar="FILE", help="The .rrd to replay.")
+    p.add_argument("--speed", default="1", help="Multiple of real time, or 'max' (default 1).")
+    p.add_argument("--from", dest="from_s", type=float, default=0.0, metavar="S",
+                   help="Start this many seconds of device time after the first sample.")
+    p.add_argument("--to", dest="to_s", type=float, default=math.inf, metavar="S",
+                   help="End this many seconds of device time after the first sample.")
+    p.add_argument("--loop", action="store_true", help="Start over at the end (each pass shifted in time).")
+    p.add_argument("--window", type=int, default=WINDOW_SAMPLES, help="Samples ahead of the commands (1-200).")
+    p.add_argument("--drain-timeout", type=float, default=DRAIN_TIMEOUT_S, metavar="S",
+                   help="Longest wait at the end for the last estimate and command.")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = parse_node_args(_parser(), argv)
+    ns = args.extra
+    speed = parse_speed(ns.speed)
+    if not 1 <= ns.window <= 200:
+        raise UserInputError(f"--window {ns.window}: expected 1-200 (the supervisor keeps 256 set-points)")
+    if not (ns.from_s >= 0 and ns.to_s > ns.from_s):
+        raise UserInputError(f"--from {ns.from_s:g} --to {ns.to_s:g}: expected 0 ≤ from < to")
+    rec = read_recording(ns.recording)
+    try:
+        schedule = build_schedule(rec, ns.from_s, ns.to_s)
+    except ValueError as e:
+        raise UserInputError(f"{ns.recording}: {e}") from None
+    _say(f"schedule samples={schedule.samples} items={len(schedule.items)} seq={schedule.first_seq}.."
+         f"{schedule.last_seq} span_s={schedule.span_s:.3f}")
+    node = open_node(args, NODE_NAME)
+    token = node.session.liveliness().declare_token(node.keys.alive(SCHEDULER_TOKEN))
+    code = 1
+    try:
+        code = replay(node, schedule, speed, ns.loop, ns.window, ns.drain_timeout)
+        node.run()  # stay up (tokens alive) until the launcher stops us
+    finally:
+        final_status_line(node)
+        token.undeclare()
+        node.close()
+    return code
+
+
+if __name__ == "__main__":
+    node_main(main, "viz.replay_node")

@@ -31,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 from supervisor.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
 from supervisor.keys import SessionKeys  # noqa: E402
 from supervisor.messages import LinkStatus  # noqa: E402
+from supervisor.session_credentials import join_auth  # noqa: E402
 
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 RATES_HZ = (200.0, 1000.0)
@@ -147,8 +148,9 @@ def session_loop(rate_hz: float, duration_s: float, tmp: Path) -> tuple[list[int
         (port,) = free_tcp_ports(1)
         latencies: list[int] = []
         stats = {"commands_rejected": 0, "stale_stops": 0}
-        node = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values())),
-                    SessionKeys(name), "bench").open()
+        run = Path(first.split(" endpoints ", 1)[1].strip()).parent
+        node = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
+                              auth=join_auth(run, SessionKeys(name))), SessionKeys(name), "bench").open()
         collecting = False
 
         def on_status(m: LinkStatus) -> None:

@@ -34,6 +34,7 @@ from supervisor.bus import BusConfig, Node, endpoints
 from supervisor.config import PlatformParams, load_platform
 from supervisor.errors import UserInputError
 from supervisor.keys import SessionKeys, check_name
+from supervisor.node_args import add_security_flags, security_options
 
 log = logging.getLogger("magrehab.driver")
 
@@ -311,6 +312,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    "(default tcp/127.0.0.1:0)")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint(s) of other nodes")
     p.add_argument("--platform", type=Path, default=None, help="platform parameter file")
+    add_security_flags(p)
     p.add_argument("--name", default="driver", help="this node's name (liveliness token)")
     p.add_argument("--supervisor", default="supervisor", help="node name of the only command authority")
     p.add_argument("--command-stale", type=_positive_s, default=DEFAULT_COMMAND_STALE_S,
@@ -336,7 +338,7 @@ def run(argv: list[str]) -> int:
         except ValueError as e:
             raise UserInputError(f"--port {args.port!r}: {e}") from None
     listen = endpoints(args.listen) or ("tcp/127.0.0.1:0",)
-    cfg = BusConfig(listen=listen, connect=endpoints(args.connect))
+    cfg = BusConfig(listen=listen, connect=endpoints(args.connect), **security_options(args, keys))
     node = Node(cfg, keys, name)
     try:
         node.open()

@@ -31,6 +31,7 @@ from typing import Any, Literal
 import msgspec
 import zenoh
 
+from supervisor.bus_security import BusAuth, BusTls, dial_targets
 from supervisor.keys import SessionKeys, check_name
 from supervisor.messages import Codec
 
@@ -55,14 +56,22 @@ class BusConfig:
     lease_ms: int = DEFAULT_LEASE_MS
     retry_ms: int = DEFAULT_RETRY_MS
     extra: dict[str, Any] = field(default_factory=dict)
-    """Further raw Zenoh settings, ``{"path/in/config": value}`` (e.g. auth, TLS)."""
+    """Further raw Zenoh settings, ``{"path/in/config": value}``."""
+    auth: BusAuth | None = None
+    """User/password identity, dictionary and ACL (supervisor/bus_security.py); None = an open bus."""
+    tls: BusTls | None = None
+    """Certificates for ``tls/`` endpoints (mTLS by default)."""
 
     @classmethod
-    def loopback_mesh(cls, ports: dict[str, int], node: str, **kw: Any) -> BusConfig:
-        """A node of a local session: listen on ``ports[node]``, connect to every other node's port."""
+    def loopback_mesh(cls, ports: dict[str, int], node: str, oriented: bool = False, **kw: Any) -> BusConfig:
+        """A node of a local session: listen on ``ports[node]``, connect to every other node's port.
+
+        ``oriented``: connect only to the nodes after this one in the dialling order, so each pair is
+        dialled once, by the sender of restricted keys (required by the ACL: bus_security.dial_targets).
+        """
         own = ports[node]
-        return cls(listen=(f"tcp/127.0.0.1:{own}",),
-                   connect=tuple(f"tcp/127.0.0.1:{p}" for n, p in sorted(ports.items()) if n != node),
+        peers = dial_targets(node, ports) if oriented else [n for n in sorted(ports) if n != node]
+        return cls(listen=(f"tcp/127.0.0.1:{own}",), connect=tuple(f"tcp/127.0.0.1:{ports[n]}" for n in peers),
                    **kw)
 
     def to_zenoh_config(self) -> zenoh.Config:
@@ -85,9 +94,17 @@ class BusConfig:
         if self.lowlatency:
             settings["transport/unicast/lowlatency"] = True
             settings["transport/unicast/qos/enabled"] = False
+        for secured in (self.tls, self.auth):  # auth last: its ACL (usernames) wins over a certificate one
+            if secured is not None:
+                settings.update(secured.settings())
         settings.update(self.extra)
         for key, value in settings.items():
-            c.insert_json5(key, json.dumps(value))
+            try:
+                c.insert_json5(key, json.dumps(value))
+            except zenoh.ZError:
+                if key.startswith("transport/auth"):  # Zenoh's message may quote the value: never a password
+                    raise ValueError(f"Zenoh refused the setting {key!r}") from None
+                raise
         return c
 
 

@@ -1,4 +1,5 @@
-"""The command line every node process shares: ``--session``, ``--listen``, ``--connect``, ``--platform``.
+"""The command line every node process shares: ``--session``, ``--listen``, ``--connect``, ``--platform``,
+and the bus security flags ``--bus-credentials FILE`` and ``--tls-ca/--tls-cert/--tls-key FILE``.
 
 Why one helper: the session launcher starts each node as ``python -m <module> <these flags>``, and an operator
 runs the same flags by hand on another host (``magrehab node NAME ...``); both must mean the same thing for
@@ -14,7 +15,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from supervisor.bus import BusConfig, Node, endpoints
 from supervisor.errors import UserInputError
@@ -43,7 +44,36 @@ def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
                    help="Zenoh endpoint of another node to connect to (repeatable, or comma-separated).")
     p.add_argument("--platform", type=Path, default=None, metavar="FILE",
                    help="Platform parameter file (default: the shipped one).")
+    add_security_flags(p)
     return p
+
+
+def add_security_flags(p: argparse.ArgumentParser) -> None:
+    """``--bus-credentials`` (a path: the password itself never goes on a command line) and the TLS files."""
+    p.add_argument("--bus-credentials", type=Path, default=None, metavar="FILE",
+                   help="0600 JSON file with this node's bus user/password and the dictionary path "
+                   "(supervisor/session_credentials.py); default: an open bus.")
+    p.add_argument("--tls-ca", type=Path, default=None, metavar="FILE", help="CA certificate (tls/ endpoints).")
+    p.add_argument("--tls-cert", type=Path, default=None, metavar="FILE", help="This node's certificate.")
+    p.add_argument("--tls-key", type=Path, default=None, metavar="FILE", help="This node's private key.")
+
+
+def security_options(ns: argparse.Namespace, keys: SessionKeys) -> dict[str, Any]:
+    """``BusConfig`` keyword arguments (``auth``, ``tls``) from the security flags."""
+    from supervisor.bus_security import AccessPolicy, BusTls
+    from supervisor.session_credentials import load_auth
+
+    out: dict[str, Any] = {}
+    if ns.bus_credentials is not None:
+        out["auth"] = load_auth(ns.bus_credentials, keys)
+    tls_files = (ns.tls_ca, ns.tls_cert, ns.tls_key)
+    if any(f is not None for f in tls_files):
+        if not all(f is not None and f.is_file() for f in tls_files):
+            raise UserInputError("--tls-ca, --tls-cert, --tls-key: give all three existing files")
+        # Without user/password the ACL matches senders by certificate common name (CN = node name).
+        policy = None if "auth" in out else AccessPolicy(keys, by_cert=True)
+        out["tls"] = BusTls(ca=ns.tls_ca, certificate=ns.tls_cert, private_key=ns.tls_key, policy=policy)
+    return out
 
 
 @dataclass(frozen=True)
@@ -70,7 +100,7 @@ def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None 
     ns = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     keys = SessionKeys(ns.session)
     listen = check_endpoints(ns.listen, "--listen") or DEFAULT_LISTEN
-    bus = BusConfig(listen=listen, connect=check_endpoints(ns.connect, "--connect"))
+    bus = BusConfig(listen=listen, connect=check_endpoints(ns.connect, "--connect"), **security_options(ns, keys))
     if ns.platform is not None and not ns.platform.is_file():
         raise UserInputError(f"--platform {ns.platform}: file not found")
     return NodeArgs(keys=keys, bus=bus, platform=ns.platform, extra=ns)

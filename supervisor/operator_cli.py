@@ -51,7 +51,7 @@ SIM_ONLY = ("spasm", "unplug_serial")
 def join(info: RunningSession, wait_for: tuple[str, ...]) -> Node:
     """A bus peer connected to every endpoint of the session, once ``wait_for``'s tokens are seen."""
     keys = SessionKeys(info.session)
-    node = Node(BusConfig(connect=tuple(info.endpoints.values())), keys, f"{CLI_NODE_PREFIX}-{os.getpid()}")
+    node = Node(_bus(info, keys), keys, f"{CLI_NODE_PREFIX}-{os.getpid()}")
     alive: dict[str, bool] = {}
     node.open()
     node.watch_liveliness(lambda n, a: alive.__setitem__(n, a))
@@ -61,9 +61,18 @@ def join(info: RunningSession, wait_for: tuple[str, ...]) -> Node:
         if time.monotonic() > deadline:
             node.close()
             missing = ", ".join(n for n in wait_for if not alive.get(n))
-            raise SessionUnreachable(f"session {info.session}: {missing} not reachable within {JOIN_TIMEOUT_S:g} s")
+            hint = "" if node.config.auth is None else " (or the cli credentials in the run dir do not match)"
+            raise SessionUnreachable(f"session {info.session}: {missing} not reachable within {JOIN_TIMEOUT_S:g} s"
+                                     + hint)
     node.poll(DECLARATIONS_GRACE_S)
     return node
+
+
+def _bus(info: RunningSession, keys: SessionKeys) -> BusConfig:
+    """Connect to every node as identity ``cli``, with the credentials the launcher left in the run dir."""
+    from supervisor.session_credentials import join_auth
+
+    return BusConfig(connect=tuple(info.endpoints.values()), auth=join_auth(info.run_dir, keys))
 
 
 class SessionUnreachable(UserInputError):
@@ -130,7 +139,7 @@ def status_text(st: SessionStatus, now_s: float) -> str:
 def status(info: RunningSession, watch: bool = False, out: TextIO = sys.stdout) -> int:
     """Listen one rate window and print the session's state; with ``watch`` every second until interrupted."""
     keys = SessionKeys(info.session)
-    node = Node(BusConfig(connect=tuple(info.endpoints.values())), keys, f"{CLI_NODE_PREFIX}-{os.getpid()}")
+    node = Node(_bus(info, keys), keys, f"{CLI_NODE_PREFIX}-{os.getpid()}")
     st = SessionStatus(info.session, _expected(info))
     now = time.monotonic
     node.open()

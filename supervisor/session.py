@@ -97,6 +97,9 @@ class SessionOptions:
     """Repair footer-less recordings found in the recordings folder at start (else: one line suggesting it)."""
     allow_fault_injection: bool = False
     """Real hardware only: accept software-side fault injection (always possible on the simulated platform)."""
+    credentials: Path | None = None
+    """Bus credentials directory as ``session_credentials.generate`` writes it (multi-host: shared with the
+    remote nodes); default: fresh random ones in ``<run dir>/credentials/``."""
 
     @property
     def mode(self) -> str:
@@ -196,9 +199,10 @@ class SessionLauncher:
         ports = dict(zip(names, free_tcp_ports(len(names)), strict=True))
         self.endpoints = {n: f"tcp/127.0.0.1:{p}" for n, p in ports.items()}
         self.ports = ports
+        self.credentials = self._credentials(names)
         endpoints_file = self.run_dir / "endpoints.json"
         endpoints_file.write_text(json.dumps({"session": opts.session, "endpoints": self.endpoints,
-                                              "remote": list(opts.connect)}, indent=2) + "\n")
+                                              "remote": list(opts.connect), "auth": "usrpwd"}, indent=2) + "\n")
         self._write_run_file("session.json", {
             "session": opts.session, "mode": opts.mode, "allow_fault_injection": opts.sim or
             opts.allow_fault_injection, "launcher_pid": os.getpid(), "started_ns": time.time_ns()})
@@ -224,14 +228,35 @@ class SessionLauncher:
         return self._report()
 
     # -- start -----------------------------------------------------------------------------------------
+    def _credentials(self, names: list[str]) -> Path:
+        """The configured credentials directory, else fresh per-session ones (0600 files, never printed)."""
+        from supervisor.session_credentials import credentials_dir, generate, identity_file
+
+        if self.opts.credentials is not None:
+            missing = [n for n in names if not identity_file(self.opts.credentials, n).is_file()]
+            if missing:
+                raise UserInputError(f"credentials {self.opts.credentials}: no identity file for {', '.join(missing)}")
+            return self.opts.credentials
+        return generate(credentials_dir(self.run_dir), names)
+
     def _bus(self, name: str) -> BusConfig:
-        mesh = BusConfig.loopback_mesh(self.ports, name)
-        return BusConfig(listen=mesh.listen, connect=mesh.connect + self.opts.connect)
+        """Oriented loopback mesh (the ACL needs it: bus_security.py) plus the remote endpoints; the launcher's
+        own node authenticates as ``cli``."""
+        mesh = BusConfig.loopback_mesh(self.ports, name, oriented=True)
+        auth = None
+        if name == CLI_NODE:
+            from supervisor.session_credentials import identity_file, load_auth
+
+            auth = load_auth(identity_file(self.credentials, name), self.keys)
+        return BusConfig(listen=mesh.listen, connect=mesh.connect + self.opts.connect, auth=auth)
 
     def _node_args(self, name: str) -> list[str]:
+        from supervisor.session_credentials import identity_file
+
         bus = self._bus(name)
         args = ["--session", self.opts.session, *(f"--listen={e}" for e in bus.listen),
-                *(f"--connect={e}" for e in bus.connect)]
+                *(f"--connect={e}" for e in bus.connect),
+                f"--bus-credentials={identity_file(self.credentials, name)}"]  # a path: never the password
         if self.opts.platform is not None:
             args.append(f"--platform={self.opts.platform}")
         return args

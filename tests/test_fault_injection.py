@@ -28,6 +28,7 @@ from drivers.protocol import FLAG_MOTOR_ENABLED
 from supervisor.bus import BusConfig, Node, free_tcp_ports
 from supervisor.keys import SessionKeys
 from supervisor.messages import Command, Estimate, Event, LinkStatus, Sample, SupervisorState, Truth
+from supervisor.session_credentials import join_auth
 
 pytestmark = pytest.mark.integration
 
@@ -80,7 +81,8 @@ class LiveSession:
         info = json.loads(self.endpoints.read_text())
         self.keys = SessionKeys(self.name)
         (port,) = free_tcp_ports(1)
-        self.node = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values())),
+        self.node = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
+                                   auth=join_auth(self.run_dir, self.keys)),
                          self.keys, "observer").open()
         self.samples: list[Sample] = []
         self.truth: list[Truth] = []
@@ -344,7 +346,10 @@ def _rogue_commands(live: LiveSession) -> None:
     n_links, n_samples, n_ev = len(live.link), len(live.samples), len(live.events)
     (port,) = free_tcp_ports(1)
     info = json.loads(live.endpoints.read_text())
-    rogue = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values())),
+    # With the supervisor's own credentials (a stranger's commands never reach the driver: test_bus_security),
+    # so what stops these is the driver's own checks.
+    rogue = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
+                           auth=join_auth(live.run_dir, live.keys, "supervisor")),
                  live.keys, "rogue").open()
     sent = 0
     try:

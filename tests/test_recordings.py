@@ -21,6 +21,7 @@ import pytest
 from supervisor.bus import BusConfig, Node, free_tcp_ports
 from supervisor.keys import SessionKeys
 from supervisor.messages import Sample
+from supervisor.session_credentials import join_auth
 from viz.recordings import has_footer, read_recording, verify
 
 pytestmark = pytest.mark.integration
@@ -63,8 +64,8 @@ class Session:
             t.start()
         (port,) = free_tcp_ports(1)
         self.keys = SessionKeys(self.name)
-        self.observer = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",),
-                                       connect=tuple(info["endpoints"].values())), self.keys, "observer")
+        self.observer = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
+                                       auth=join_auth(self.run_dir, self.keys)), self.keys, "observer")
         self.samples: dict[int, Sample] = {}
         self.observer.open()
         self.observer.subscribe(self.keys.sample, Sample, lambda s: self.samples.__setitem__(s.seq, s))

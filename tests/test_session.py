@@ -17,6 +17,7 @@ from drivers.protocol import FLAG_MOTOR_ENABLED
 from supervisor.bus import BusConfig, Node, free_tcp_ports
 from supervisor.keys import SessionKeys
 from supervisor.messages import Estimate, Sample
+from supervisor.session_credentials import join_auth
 
 pytestmark = pytest.mark.integration
 
@@ -56,8 +57,8 @@ def test_simulated_session_runs_and_stops_the_motor(tmp_path: Path) -> None:
 
         keys = SessionKeys(session)
         (port,) = free_tcp_ports(1)
-        observer = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values())),
-                        keys, "observer")
+        observer = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
+                                  auth=join_auth(tmp_path / "run", keys)), keys, "observer")
         seen_alive: set[str] = set()
         samples: list[Sample] = []
         estimate_seqs: set[int] = set()

@@ -1,0 +1,209 @@
+"""A launched simulated session plus a test-side observer node: shared by tests/test_soak.py and tests/test_chaos.py.
+
+``magrehab session start --sim`` runs as a subprocess (``--viewer none --record <run dir>/session.rrd``); the
+observer joins through the run dir's endpoints.json and keeps what the tests check, with the wall time each
+message arrived. Estimates are decoded into a two-field struct (seq, mode): at 1 kHz the observer must stay
+cheap on a 2-core machine, and nothing else of an estimate is checked here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+import msgspec
+
+from supervisor.bus import BusConfig, Node, free_tcp_ports
+from supervisor.keys import SessionKeys
+from supervisor.messages import Event, LinkStatus, Sample, SupervisorState, Truth
+
+ROOT = Path(__file__).resolve().parent.parent
+MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
+START_TIMEOUT_S = 60.0
+CLI_TIMEOUT_S = 30.0
+
+
+class EstimateSeq(msgspec.Struct, frozen=True, tag="estimate"):
+    """The two fields of an ``Estimate`` the observer keeps (msgspec skips the rest while decoding)."""
+
+    seq: int
+    mode: str
+
+
+def join_auth(run_dir: Path, keys: SessionKeys) -> object | None:
+    """The run dir's ``cli`` credentials when the launcher secured the bus (None: an open bus)."""
+    try:
+        from supervisor.session_credentials import join_auth as _join
+    except ImportError:
+        return None
+    return _join(run_dir, keys)
+
+
+def py_spy_dump(pid: int) -> str:
+    """Thread stacks of a hung process (py-spy, if installed: ``MAGREHAB_PY_SPY`` or on PATH), for the report."""
+    exe = os.environ.get("MAGREHAB_PY_SPY", "py-spy")
+    try:
+        r = subprocess.run([exe, "dump", "--pid", str(pid)], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"(no py-spy dump: {e})"
+    return r.stdout + r.stderr
+
+
+def rss_kib(pid: int) -> int | None:
+    """VmRSS of ``pid`` in KiB (None once the process is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def cpu_s(pid: int) -> float | None:
+    """utime + stime of ``pid`` in seconds (None once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class LiveSession:
+    def __init__(self, tmp: Path, prefix: str, protocol: str, *, rate_hz: int | None = None,
+                 duration_s: float = 600.0, keep_samples: bool = True, keep_truth: bool = False) -> None:
+        self.name = f"{prefix}-{uuid.uuid4().hex[:8]}"
+        self.run_dir = tmp / self.name
+        self.record = self.run_dir / "session.rrd"
+        proto = tmp / f"{prefix}-protocol.toml"
+        proto.write_text(protocol)
+        argv = [str(MAGREHAB), "session", "start", "--sim", "--no-status", "--session", self.name, "--run-dir",
+                str(self.run_dir), "--protocol", str(proto), "--duration", f"{duration_s:g}", "--viewer", "none",
+                "--record", str(self.record)]
+        if rate_hz is not None:
+            argv += ["--rate", str(rate_hz)]
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        first = self.proc.stdout.readline()
+        assert " endpoints " in first, first + self.proc.stderr.read()
+        self.out: list[str] = [first.rstrip("\n")]
+        self.err: list[str] = []
+        self._pumps = [threading.Thread(target=self._pump, args=(s, into), daemon=True)
+                       for s, into in ((self.proc.stdout, self.out), (self.proc.stderr, self.err))]
+        for t in self._pumps:
+            t.start()
+        self.endpoints = self.run_dir / "endpoints.json"
+        info = json.loads(self.endpoints.read_text())
+        self.keys = SessionKeys(self.name)
+        (port,) = free_tcp_ports(1)
+        bus = BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()))
+        auth = join_auth(self.run_dir, self.keys)
+        if auth is not None:  # a secured session bus: join as the run dir's ``cli`` identity, as the CLI does
+            bus = dataclasses.replace(bus, auth=auth)
+        self.node = Node(bus, self.keys, "observer").open()
+        self.samples: list[Sample] = []
+        self.sample_seqs: list[int] = []
+        self.estimates: list[EstimateSeq] = []
+        self.truth: list[Truth] = []
+        self.states: list[tuple[int, SupervisorState]] = []
+        self.events: list[Event] = []
+        self.link: list[tuple[float, LinkStatus]] = []
+        k, now = self.keys, time.monotonic
+        if keep_samples:
+            self.node.subscribe(k.sample, Sample, self._on_sample)
+        else:
+            self.node.subscribe(k.sample, Sample, lambda s: self.sample_seqs.append(s.seq))
+        if keep_truth:
+            self.node.subscribe(k.truth, Truth, self.truth.append)
+        self.node.subscribe(k.estimate, EstimateSeq, self.estimates.append)
+        self.node.subscribe(k.supervisor_state, SupervisorState, lambda m: self.states.append((time.time_ns(), m)))
+        self.node.subscribe(k.events, Event, lambda e: self.events.append(e) if e.kind != "node_status" else None)
+        self.node.subscribe(k.link_status, LinkStatus, lambda m: self.link.append((now(), m)))
+        self._stop = threading.Event()
+        self._poller = threading.Thread(target=self._poll, daemon=True)
+        self._poller.start()
+        self.wait_for(lambda: any("all nodes up" in line for line in self.out), START_TIMEOUT_S, "nodes up")
+        self.up_s = time.monotonic()
+        self.pids: dict[str, int] = json.loads((self.run_dir / "pids.json").read_text())
+        self.launcher_pid = self.proc.pid
+        self.extra_procs: list[subprocess.Popen] = []
+
+    def _on_sample(self, s: Sample) -> None:
+        self.samples.append(s)
+        self.sample_seqs.append(s.seq)
+
+    @staticmethod
+    def _pump(stream, into: list[str]) -> None:
+        for line in stream:
+            into.append(line.rstrip("\n"))
+
+    def _poll(self) -> None:
+        while not self._stop.is_set():
+            self.node.poll(0.01)
+
+    # -- helpers ---------------------------------------------------------------------------------------
+    def log(self, n: int = 12) -> list[str]:
+        return [f"{e.source}:{e.kind}:{e.text}" for e in self.events[-n:]]
+
+    def wait_for(self, cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            assert self.proc.poll() is None, f"session ended while waiting for {what}: {self.out[-3:]} {self.err}"
+            assert time.monotonic() < deadline, f"timed out waiting for {what}; events {self.log()}"
+            time.sleep(0.01)
+
+    def state(self) -> SupervisorState | None:
+        return self.states[-1][1] if self.states else None
+
+    def cli(self, *args: str, expect: int | None = 0) -> str:
+        self.cli_started_ns = time.time_ns()
+        # Niced: a CLI's start-up (~1 s of imports) must not starve the session's nodes on a 2-core machine.
+        p = subprocess.Popen(["nice", "-n", "19", str(MAGREHAB), *args, "--endpoints", str(self.endpoints)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            out, err = p.communicate(timeout=CLI_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            stacks = py_spy_dump(p.pid)
+            p.kill()
+            out, err = p.communicate()
+            raise AssertionError(f"{args}: no exit within {CLI_TIMEOUT_S:g} s; stacks:\n{stacks}\n{out}{err}") from None
+        assert expect is None or p.returncode == expect, (args, p.returncode, out, err)
+        return out
+
+    def stop(self, timeout_s: float = 60.0) -> int:
+        """SIGTERM the launcher (a clean stop: motor, nodes, recording footer) and wait for it."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        for t in self._pumps:
+            t.join(2)
+        return self.proc.returncode
+
+    def close(self) -> None:
+        self.stop()
+        for p in self.extra_procs:  # nodes the test restarted (not the launcher's children)
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        for pid in self.pids.values():  # nothing of ours left behind
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        self._stop.set()
+        self._poller.join(2)
+        self.node.close()

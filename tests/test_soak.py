@@ -1,0 +1,168 @@
+"""Soak: one simulated session at 1 kHz SAMPLE rate for minutes, every process of it plus the recording viz node.
+
+``MAGREHAB_SOAK_S`` (default 180) sets the soak's length after all nodes are up; ``MAGREHAB_SOAK_RATE`` (default
+1000) the SAMPLE rate. The long run (docs/performance.md, "Soak and chaos")::
+
+    MAGREHAB_SOAK_S=1800 .venv/bin/python -m pytest tests/test_soak.py -s
+
+The protocol loops (short strokes with dwells, repeated 1000 times: far longer than any soak). Asserted:
+
+* **no sequence gap anywhere** — the driver (every ``LinkStatus.seq_gaps`` == 0, always connected), the
+  estimator (the observer sees exactly one estimate per sample seq, contiguous) and the recording
+  (``read_recording``: every sample seq from the first to the last, and an estimate for each);
+* **no latched fault** during the soak (a stall long enough to latch ``estimates_stale`` is a gap in the
+  closed loop too);
+* **flat resident memory**: ``VmRSS`` of every node process (pids.json) and of the launcher, sampled every
+  ``RSS_PERIOD_S``; least-squares slope over the samples after ``warm-up``; ``|slope| < RSS_SLOPE_MAX_MIB_MIN``;
+* **no latency growth**: the driver's closed-loop latencies (``LinkStatus.loop_latency_us``: sample received →
+  its command written) after warm-up, split in thirds by arrival; median of the last third
+  < 2 × median of the first + 1 ms.
+
+The figures are printed as one ``soak: {json}`` line (run with ``-s``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from session_harness import LiveSession, cpu_s, rss_kib
+
+SOAK_S = float(os.environ.get("MAGREHAB_SOAK_S", "180"))
+RATE_HZ = int(os.environ.get("MAGREHAB_SOAK_RATE", "1000"))
+WARMUP_S = min(60.0, SOAK_S / 3)
+"""RSS and latency are judged after this: imports, Zenoh buffers, the EKF's and Rerun's first allocations."""
+RSS_PERIOD_S = 3.0
+RSS_SLOPE_MAX_MIB_MIN = 1.0
+LATENCY_GROWTH_FACTOR = 2.0
+LATENCY_GROWTH_SLACK_US = 1000
+PROTOCOL = """name = "soak: short strokes, looped"
+repeat = 1000
+start_m = 0.30
+
+[[step]]
+kind = "move"
+to_m = 0.40
+speed_mps = 0.03
+
+[[step]]
+kind = "dwell"
+duration_s = 0.5
+
+[[step]]
+kind = "move"
+to_m = 0.30
+speed_mps = 0.03
+
+[[step]]
+kind = "dwell"
+duration_s = 0.5
+"""
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+
+def slope_mib_per_min(points: list[tuple[float, int]]) -> float:
+    """Least-squares slope of (seconds, KiB) points, in MiB per minute."""
+    t = np.array([p[0] for p in points])
+    kib = np.array([p[1] for p in points], dtype=float)
+    return float(np.polyfit(t, kib, 1)[0]) * 60.0 / 1024.0
+
+
+def gaps(seqs: list[int]) -> list[tuple[int, int]]:
+    """(after, before) for every hole in a sorted seq list."""
+    return [(a, b) for a, b in itertools.pairwise(seqs) if b != a + 1]
+
+
+@pytest.mark.timeout(SOAK_S + 420)
+def test_soak(tmp_path: Path) -> None:
+    live = LiveSession(tmp_path, "soak", PROTOCOL, rate_hz=RATE_HZ, duration_s=SOAK_S + 120, keep_samples=False)
+    procs = {**live.pids, "launcher": live.launcher_pid}
+    rss: dict[str, list[tuple[float, int]]] = {n: [] for n in procs}
+    cpu0 = {n: cpu_s(p) for n, p in procs.items()}
+    try:
+        end = live.up_s + SOAK_S
+        next_rss = time.monotonic()
+        while time.monotonic() < end:
+            assert live.proc.poll() is None, f"session ended early: {live.out[-3:]} {live.err[-3:]}"
+            now = time.monotonic()
+            if now >= next_rss:
+                for n, pid in procs.items():
+                    v = rss_kib(pid)
+                    assert v is not None, f"{n} (pid {pid}) is gone: {live.out[-3:]}"
+                    rss[n].append((now - live.up_s, v))
+                next_rss = now + RSS_PERIOD_S
+            time.sleep(0.2)
+        cpu = {n: (cpu_s(p) or 0.0) - (cpu0[n] or 0.0) for n, p in procs.items()}
+        wall = time.monotonic() - live.up_s
+        time.sleep(1.5)  # the last LinkStatus of the soak window
+        seen_samples, seen_estimates = list(live.sample_seqs), [e.seq for e in live.estimates]
+        links = list(live.link)
+        faults = [(st.state, st.reason) for _t, st in live.states if st.state == "fault"]
+        code = live.stop()
+    finally:
+        live.close()
+
+    # -- gaps: driver, estimator (observer), recording --------------------------------------------------
+    assert links, "no LinkStatus heard"
+    driver_gaps = max(ls.seq_gaps for _t, ls in links)
+    disconnected = sum(1 for _t, ls in links if not ls.connected)
+    sample_holes = gaps(seen_samples)
+    est_sorted = sorted(seen_estimates)
+    est_holes = gaps(est_sorted)
+    est_dups = len(est_sorted) - len(set(est_sorted))
+    missing_est = sorted(set(seen_samples) - set(est_sorted))
+    from viz.recordings import read_recording
+
+    t0 = time.monotonic()
+    rec = read_recording(live.record)
+    read_s = time.monotonic() - t0
+    rec_seqs = [int(s) for s in rec.samples["seq"]]
+    rec_est = [int(s) for s in rec.estimates["seq"]]
+    rec_holes = gaps(rec_seqs)
+    not_recorded = sorted(set(seen_samples) - set(rec_seqs))
+    est_not_recorded = sorted(set(rec_seqs) - set(rec_est))
+
+    # -- RSS slopes after warm-up ---------------------------------------------------------------------
+    slopes = {n: slope_mib_per_min([p for p in pts if p[0] >= WARMUP_S]) for n, pts in rss.items()}
+    rss_mib = {n: (round(pts[0][1] / 1024, 1), round(pts[-1][1] / 1024, 1)) for n, pts in rss.items()}
+
+    # -- latency: thirds of the soak after warm-up (by arrival) ---------------------------------------
+    lat = [(t - live.up_s, ls.loop_latency_us) for t, ls in links if t - live.up_s >= WARMUP_S]
+    span = (WARMUP_S, max(t for t, _ in lat)) if lat else (0.0, 0.0)
+    third = (span[1] - span[0]) / 3
+    first = [v for t, vs in lat if t < span[0] + third for v in vs]
+    last = [v for t, vs in lat if t >= span[1] - third for v in vs]
+    med_first, med_last = (statistics.median(x) if x else None for x in (first, last))
+
+    figures = {
+        "soak_s": round(wall, 1), "rate_hz": RATE_HZ, "samples_seen": len(seen_samples),
+        "estimates_seen": len(seen_estimates), "driver_seq_gaps": driver_gaps, "link_disconnected": disconnected,
+        "observer_sample_holes": len(sample_holes), "estimate_holes": len(est_holes), "estimate_dups": est_dups,
+        "samples_without_estimate": len(missing_est), "recorded_samples": len(rec_seqs),
+        "recording_holes": len(rec_holes), "seen_not_recorded": len(not_recorded),
+        "recorded_without_estimate": len(est_not_recorded), "recording_mb": round(live.record.stat().st_size / 1e6, 1),
+        "read_recording_s": round(read_s, 1), "faults": faults[:5], "launcher_exit": code,
+        "rss_slope_mib_per_min": {n: round(s, 3) for n, s in slopes.items()},
+        "rss_mib_first_last": rss_mib, "cpu_pct": {n: round(100 * c / wall, 1) for n, c in cpu.items()},
+        "loop_latency_median_us_first_last_third": [med_first, med_last],
+        "loop_latency_p99_us_first_last_third": [
+            float(np.percentile(x, 99)) if x else None for x in (first, last)],
+    }
+    print("soak: " + json.dumps(figures))
+
+    assert driver_gaps == 0 and disconnected == 0, figures
+    assert not sample_holes, sample_holes[:10]
+    assert not est_holes and not est_dups and not missing_est, (est_holes[:10], missing_est[:10])
+    assert not rec_holes and not not_recorded and not est_not_recorded, (rec_holes[:10], not_recorded[:10])
+    assert not faults, faults
+    for n, s in slopes.items():
+        assert abs(s) < RSS_SLOPE_MAX_MIB_MIN, f"{n}: RSS slope {s:.3f} MiB/min ({rss[n][::10]})"
+    assert med_first is not None and med_last is not None, "no closed-loop latencies after warm-up"
+    assert med_last < LATENCY_GROWTH_FACTOR * med_first + LATENCY_GROWTH_SLACK_US, figures

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import queue
 import sys
 import threading
 import time
@@ -109,6 +110,11 @@ class SerialDriverNode:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._reader = threading.Thread(target=self._read_loop, name="serial-reader", daemon=True)
+        # Samples go out through a queue and a thread of their own: a Zenoh put with BLOCK congestion
+        # control waits for slow subscribers, and if the reader waited with it the pty would not be drained,
+        # the device's output buffer would overflow and whole frames would be lost (seen at 1 kHz under load).
+        self._outbox: queue.SimpleQueue[tuple[str, object] | None] = queue.SimpleQueue()
+        self._publisher = threading.Thread(target=self._publish_loop, name="sample-publisher", daemon=True)
         self._pending_rejects = 0
         self._last_reject_event_s = -1e9
 
@@ -125,7 +131,14 @@ class SerialDriverNode:
         node.watch_liveliness(self._on_liveliness, prefix=keys.alive(self.supervisor))
         node.every(TICK_PERIOD_S, self._tick)
         node.every(STATUS_PERIOD_S, self._publish_status)
+        self._publisher.start()
         self._reader.start()
+
+    def _publish_loop(self) -> None:
+        publish = self.node.publish
+        while (item := self._outbox.get()) is not None:
+            with contextlib.suppress(Exception):  # the bus going away at shutdown must not kill the thread
+                publish(*item)
 
     def shutdown(self) -> None:
         """STOP to the device first, then stop reading, close the port, say goodbye on the bus."""
@@ -134,6 +147,8 @@ class SerialDriverNode:
         self._write(frame)
         self._stop.set()
         self._reader.join(READER_JOIN_S)
+        self._outbox.put(None)  # after the last sample read: everything read is still published
+        self._publisher.join(READER_JOIN_S)
         self.link.close()
         with self._lock:
             self.core.on_disconnected()
@@ -191,9 +206,9 @@ class SerialDriverNode:
             self._write(frame)
             self._event("travel_stop", "warning", "x1 reached a soft travel limit: driver stopped the motor",
                         {"x1_m": self.core.last_x1_m or 0.0})
-        sample_key, event_key, publish = self.keys.sample, self.keys.device_event, self.node.publish
+        sample_key, event_key, put = self.keys.sample, self.keys.device_event, self._outbox.put
         for m in msgs:
-            publish(sample_key if isinstance(m, bus.Sample) else event_key, m)
+            put((sample_key if isinstance(m, bus.Sample) else event_key, m))
         if mismatch:
             self._event("config_mismatch", "error", "firmware counts_per_rev differs from the platform file: "
                         "x1 is wrong", {"platform_counts_per_rev": self.core.params.encoder.counts_per_rev})

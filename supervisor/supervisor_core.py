@@ -24,6 +24,9 @@ from supervisor.safety_states import LATCHED_STATES, SafetyStateMachine, State, 
 from supervisor.watchdog import DetachmentWatchdog, SafetyLimits, WatchdogInput, WatchdogTuning
 
 DEVICE_LATCH_FAULTS = frozenset({"device_end_stop", "device_timeout_stop"})
+# Causes that are events, not conditions: nothing can "clear" them but the operator's reset itself (after a
+# failed recovery the operator puts the armrest back over the magnet and resets).
+RESET_CLEARS = DEVICE_LATCH_FAULTS | {"recovery"}
 
 
 @dataclass(frozen=True)
@@ -115,12 +118,12 @@ class SupervisorCore:
             if tr:
                 self._actions.append(("pause", None))
         elif action == "reset":
-            blocking = {k: v for k, v in self.active_faults.items() if k not in DEVICE_LATCH_FAULTS}
+            blocking = {k: v for k, v in self.active_faults.items() if k not in RESET_CLEARS}
             if blocking:
                 key, why = next(iter(blocking.items()))
                 self.refusal = f"reset refused: {key} still active ({why})"
                 return None
-            for k in DEVICE_LATCH_FAULTS:
+            for k in RESET_CLEARS:
                 self.active_faults.pop(k, None)
             self.watchdog.reset()
             tr = self._fire(Trigger.RESET, t_us, "operator reset")

@@ -180,3 +180,19 @@ def test_core_non_finite_estimate_is_a_fault():
     core = SupervisorCore(PARAMS, LIMITS)
     core.step(_inp(0), SetpointInput(0.02, False))
     assert core.step(_inp(1, sensor_x2_m=math.nan), SetpointInput(0.02, False)).state == State.FAULT
+
+
+def test_a_failed_recovery_latches_until_reset_and_reset_clears_it():
+    core = SupervisorCore(PARAMS, LIMITS)
+    sp = SetpointInput(0.02, False)
+    core.step(_inp(0), sp)
+    # Detached (laser-confirmed), then the laser goes away: the top position is unknown → fault.
+    step = core.step(_inp(1, sensor_offset_m=2 * LIMITS.critical_offset_m), sp)
+    assert step.state == State.RECOVERING
+    i = 2
+    while core.state == State.RECOVERING and i < 1000:
+        core.step(_inp(i, laser_health="invalid"), sp)
+        i += 1
+    assert core.state == State.FAULT and "recovery" in core.active_faults
+    tr = core.operator("reset")
+    assert tr is not None and tr.state == State.RUNNING and "recovery" not in core.active_faults

@@ -48,6 +48,10 @@ KILL_ANNOUNCE_S = 0.2
 SIM_ONLY = ("spasm", "unplug_serial")
 
 
+JOIN_CONNECT_TIMEOUT_MS = 5000
+"""How long ``zenoh.open`` may try to reach the session's nodes before the CLI reports them unreachable."""
+
+
 def join(info: RunningSession, wait_for: tuple[str, ...]) -> Node:
     """A bus peer connected to every endpoint of the session, once ``wait_for``'s tokens are seen."""
     keys = SessionKeys(info.session)
@@ -72,7 +76,9 @@ def _bus(info: RunningSession, keys: SessionKeys) -> BusConfig:
     """Connect to every node as identity ``cli``, with the credentials the launcher left in the run dir."""
     from supervisor.session_credentials import join_auth
 
-    return BusConfig(connect=tuple(info.endpoints.values()), auth=join_auth(info.run_dir, keys))
+    # A bounded connect: the nodes' own "retry forever" (-1) would let a CLI command hang in zenoh.open().
+    return BusConfig(connect=tuple(info.endpoints.values()), auth=join_auth(info.run_dir, keys),
+                     extra={"connect/timeout_ms": JOIN_CONNECT_TIMEOUT_MS})
 
 
 class SessionUnreachable(UserInputError):

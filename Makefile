@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench clean sample-recording
+.PHONY: run test soak lint bench clean sample-recording
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -22,6 +22,10 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# Whole-session soak and chaos (docs/performance.md): minutes each, on an otherwise idle machine.
+soak: $(STAMP)
+	$(BIN)/python -m pytest -q -s -m soak
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -48,7 +48,7 @@ from session_harness import LiveSession
 
 from drivers.protocol import FLAG_MOTOR_ENABLED
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.soak]
 
 SEED = int(os.environ.get("MAGREHAB_CHAOS_SEED", "20261212"))
 N_FAULTS = int(os.environ.get("MAGREHAB_CHAOS_FAULTS", "20"))

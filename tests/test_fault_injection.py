@@ -415,6 +415,7 @@ def _operator_actions(live: LiveSession) -> None:
     assert "→ paused" in live.cli("session", "reset")
     assert live.cli("session", "status").splitlines()[1].split()[1] == "paused"
     assert "refused" in live.cli("session", "reset", expect=1)  # nothing to reset in paused
+    assert "→ running" in live.cli("session", "resume")  # the steps after this one start from motion
 
 
 def test_injection_refused_on_real_hardware_unless_allowed(tmp_path: Path) -> None:

@@ -65,7 +65,7 @@ kind = "dwell"
 duration_s = 0.5
 """
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.soak]
 
 
 def slope_mib_per_min(points: list[tuple[float, int]]) -> float:

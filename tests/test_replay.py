@@ -127,7 +127,16 @@ def test_replaying_the_sample_twice_gives_identical_estimates_and_decisions(tmp_
     assert decision_differences(a, b) == []
     d = decisions(a)
     assert [t[2] for t in d["transitions"]][:4] == ["start", "prealarm", "detached", "reattached"]
-    assert decision_differences(sample_rec, a) == []  # the sample itself is a replay output: same decisions
+    # The sample is a live session: the replay takes the same decisions as the live supervisor did, up to
+    # the operator's stop that ended the session (the launcher's, after the protocol finished).
+    live = decisions(sample_rec)
+    stop_us = next((t[0] for t in live["transitions"] if t[2] == "stop"), None)
+    before = [t for t in live["transitions"] if stop_us is None or t[0] < stop_us or t[2] != "stop"]
+    assert d["transitions"] == before
+    stop_seq = next((int(q) for q, t in zip(sample_rec.samples["seq"], sample_rec.samples["device_time_us"],
+                                            strict=True) if stop_us is not None and t >= stop_us), None)
+    n = len([c for c in live["commands"] if stop_seq is None or c[0] < stop_seq])
+    assert d["commands"][:n] == live["commands"][:n]
     first, last = int(a.samples["seq"][0]), int(a.samples["seq"][-1])
     assert {c[0] for c in d["commands"]} == set(range(first, last + 1))  # one command per sample, at least
 

@@ -66,7 +66,7 @@ def main(argv: list[str]) -> int:
         node.publish(keys.estimate, estimate_message(estimator.step(estimator_input(params, s))))
 
     try:
-        node.subscribe(keys.sample, Sample, on_sample)
+        node.subscribe(keys.sample, Sample, on_sample, bundled=True)
         report_status_every(node)
         node.run()
     finally:

@@ -31,6 +31,7 @@ from typing import Any, Literal
 import msgspec
 import zenoh
 
+from supervisor.bundle import BUNDLED_TOPICS, BUNDLERS, BundleWriter, admitted, decode_bundle, sender_of
 from supervisor.bus_security import BusAuth, BusTls, dial_targets
 from supervisor.keys import SessionKeys, check_name
 from supervisor.messages import Codec
@@ -171,6 +172,12 @@ class Node:
         self._timers: list[list[Any]] = []
         self._session: zenoh.Session | None = None
         self._token: Any = None
+        self._bundled: dict[str, str] = {}
+        """Topic → key of the subscriptions that also take that topic's messages out of bundles."""
+        self._bundle_key = keys.bundle(self.name)
+        self._bundle_keys: set[str] = set()
+        self._bundle_out: BundleWriter | None = None
+        """Set while a bundle is handled: outputs on ``BUNDLED_TOPICS`` are collected into bundles too."""
 
     # -- lifecycle -----------------------------------------------------------------------------------
     def open(self) -> Node:
@@ -236,19 +243,55 @@ class Node:
         return pub
 
     def publish(self, key: str, msg: msgspec.Struct) -> None:
-        """Encode and put ``msg`` on ``key`` (declaring its publisher on first use)."""
+        """Encode and put ``msg`` on ``key`` (declaring its publisher on first use); while bundling, a
+        message of a bundled topic is collected instead (``flush_bundle`` puts it)."""
         pub = self._publishers.get(key)
         if pub is None:
             pub = self.publisher(key, type(msg))
-        pub.put(self._codecs[key].encode(msg))
+        payload = self._codecs[key].encode(msg)
+        out = self._bundle_out
+        if out is not None:
+            topic = self._topic_of.get(key)
+            if topic in BUNDLED_TOPICS:
+                out.add(topic, payload)
+                return
+            self.flush_bundle()  # what was collected goes first: receivers see our messages in order
+        pub.put(payload)
+
+    def bundle_as(self, sender: str) -> None:
+        """Put bundles under ``sender`` instead of the node's name (the replay node is ``driver`` by liveliness
+        but ``replay`` by identity); before the first bundle."""
+        self._bundle_key = self.keys.bundle(sender)
+
+    def start_bundle(self) -> None:
+        """From now on collect bundled-topic outputs into bundles (supervisor/bundle.py)."""
+        if self._bundle_out is None:
+            self._bundle_publisher()
+            self._bundle_out = BundleWriter()
+
+    def flush_bundle(self, keep_bundling: bool = True) -> int:
+        """Put what has been collected as bundles on this node's bundle key; returns the puts made."""
+        out = self._bundle_out
+        if out is None:
+            return 0
+        if not keep_bundling:
+            self._bundle_out = None
+        if out.empty:
+            return 0
+        pub = self._bundle_publisher()
+        payloads = out.take()
+        for payload in payloads:
+            pub.put(payload)
+        return len(payloads)
 
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Put raw bytes (tests and fault injection: deliberately malformed payloads)."""
         self.session.put(key, payload, congestion_control=_BLOCK)
 
     # -- receiving -----------------------------------------------------------------------------------
-    def subscribe(self, key: str, type_: type[msgspec.Struct], handler: Handler) -> None:
-        """Call ``handler(msg)`` on the handler thread for each well-formed ``type_`` message on ``key``."""
+    def subscribe(self, key: str, type_: type[msgspec.Struct], handler: Handler, bundled: bool = False) -> None:
+        """Call ``handler(msg)`` on the handler thread for each well-formed ``type_`` message on ``key``;
+        ``bundled``: also for those that come in other nodes' bundles (supervisor/bundle.py)."""
         self._handlers[key] = (Codec(type_), handler)
         self.dropped_malformed.setdefault(key, 0)
         self.received.setdefault(key, 0)
@@ -258,6 +301,35 @@ class Node:
             put((_key, sample.payload.to_bytes()))
 
         self._subscribers.append(self.session.declare_subscriber(key, self._wrap(on_sample)))
+        topic = self._topic_of.get(key)
+        if bundled and topic in BUNDLED_TOPICS:
+            self._bundled[topic] = key
+            for sender in BUNDLERS[topic]:
+                self._subscribe_bundles(self.keys.bundle(sender))
+
+    def _bundle_publisher(self) -> zenoh.Publisher:
+        """This node's bundle publisher, declared once (early: a fresh publisher's first put can lag)."""
+        pub = self._publishers.get(self._bundle_key)
+        if pub is None:
+            pub = self.session.declare_publisher(self._bundle_key, congestion_control=_BLOCK,
+                                                 priority=zenoh.Priority.DATA_HIGH, express=True)
+            self._publishers[self._bundle_key] = pub
+        return pub
+
+    def _subscribe_bundles(self, key: str) -> None:
+        """Take the bundles put on ``key`` (once per key; never our own)."""
+        if key == self._bundle_key or key in self._bundle_keys:
+            return
+        self._bundle_keys.add(key)
+        self._bundle_publisher()  # a node that takes bundles answers with bundles
+        self.dropped_malformed.setdefault("bundle", 0)
+        self.received.setdefault("bundle", 0)
+        put = self._inbox.put
+
+        def on_bundle(sample: zenoh.Sample, _key: str = key) -> None:
+            put(("\0bundle", _key, sample.payload.to_bytes()))
+
+        self._subscribers.append(self.session.declare_subscriber(key, self._wrap(on_bundle)))
 
     def watch_liveliness(self, on_change: LivelinessHandler, prefix: str | None = None) -> None:
         """Call ``on_change(node, alive)`` for tokens under ``prefix`` (default: every node of the session).
@@ -317,6 +389,9 @@ class Node:
             node = self.keys.node_of(key) or key
             self._call("liveliness", on_change, node, alive)
             return
+        if item[0] == "\0bundle":
+            self._dispatch_bundle(item[1], item[2])
+            return
         key, payload = item
         codec, handler = self._handlers[key]
         msg = codec.decode(payload)
@@ -325,6 +400,35 @@ class Node:
             return
         self.received[key] += 1
         self._call(key, handler, msg)
+
+    def _dispatch_bundle(self, key: str, payload: bytes) -> None:
+        """Each item as if it had come alone, in order; our outputs meanwhile go out bundled too."""
+        items = decode_bundle(payload)
+        if items is None:
+            self.dropped_malformed["bundle"] += 1
+            return
+        self.received["bundle"] += 1
+        sender = sender_of(key)
+        bundling = self._bundle_out is not None
+        self.start_bundle()
+        try:
+            for topic, raw in items:
+                sub_key = self._bundled.get(topic)
+                if sub_key is None:
+                    continue  # a topic this node does not take (or not from bundles)
+                if not admitted(topic, sender):
+                    self.dropped_malformed["bundle"] += 1
+                    continue
+                codec, handler = self._handlers[sub_key]
+                msg = codec.decode(raw)
+                if msg is None:
+                    self.dropped_malformed[sub_key] += 1
+                    continue
+                self.received[sub_key] += 1
+                self._call(sub_key, handler, msg)
+        finally:
+            if not bundling:  # else the node bundles its own outputs and flushes them when it chooses
+                self._call("bundle", self.flush_bundle, False)
 
     def _call(self, what: str, fn: Callable[..., None], *args: Any) -> None:
         try:

@@ -41,6 +41,10 @@ SENDERS: Mapping[str, tuple[str, ...]] = {
 }
 """Topic (``SessionKeys`` attribute) → the only identities whose puts on it a receiving node accepts."""
 
+OPEN_BUNDLES = ("estimator",)
+"""Nodes whose bundles (supervisor/bundle.py) anyone may put; a restricted sender's own bundle key (it may carry
+its restricted topics) is accepted only from that sender, like its topics."""
+
 REPLAY_OPEN_TOPICS = ("command",)
 """Restricted topics the replay node itself accepts from anyone: it dials the supervisor (to be a known sender
 of Controls), so the supervisor's commands reach it on a link it dialled — and it only counts them (open loop)."""
@@ -60,11 +64,13 @@ class AccessPolicy:
     senders: Mapping[str, tuple[str, ...]] = field(default_factory=lambda: dict(SENDERS))
     by_cert: bool = False
     """Match senders by ``cert_common_names`` (mTLS without user/password) instead of ``usernames``."""
+    open_bundles: tuple[str, ...] = OPEN_BUNDLES
 
     def to_json(self) -> dict[str, Any]:
         """The ``access_control`` block."""
         keys = self.keys
         open_keys = [k for t, k in sorted(keys.topics().items()) if t not in self.senders]
+        open_keys += [keys.bundle(n) for n in sorted(self.open_bundles)]
         rules: list[dict[str, Any]] = [
             {"id": "declarations", "permission": "allow", "flows": FLOWS, "messages": list(DECLARATIONS),
              "key_exprs": [keys.everything]},
@@ -79,8 +85,9 @@ class AccessPolicy:
         field_name = "cert_common_names" if self.by_cert else "usernames"
         for who in sorted({u for users in self.senders.values() for u in users}):
             topics = sorted(t for t, users in self.senders.items() if who in users)
+            own_bundle = [] if who in self.open_bundles else [keys.bundle(who)]
             rules.append({"id": f"puts-in-{who}", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-                          "key_exprs": [getattr(keys, t) for t in topics]})
+                          "key_exprs": [getattr(keys, t) for t in topics] + own_bundle})
             subjects.append({"id": f"id-{who}", field_name: [who]})
             policies.append({"id": f"id-{who}", "rules": [f"puts-in-{who}"], "subjects": [f"id-{who}"]})
         return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,

@@ -84,6 +84,10 @@ class SessionKeys:
         """Topic attribute name → key expression (excludes the liveliness prefix)."""
         return {name: getattr(self, name) for name in _TOPIC_NAMES}
 
+    def bundle(self, node: str) -> str:
+        """Key of ``node``'s bundles (many messages in one put: supervisor/bundle.py)."""
+        return f"{self.prefix}/bundle/{check_name(node, 'node name')}"
+
     def node_of(self, alive_key: str) -> str | None:
         """The node name of a liveliness key of this session, or None if it is not one."""
         head = self.alive_prefix + "/"

@@ -4,8 +4,9 @@ Why a SessionLauncher subclass (supervisor/session.py does the process managemen
 pids.json, logs, SIGTERM-then-SIGKILL, exit codes): a replay is a session with the replay node
 (viz/replay_node.py) in place of the simulator, the driver and the scheduler. What differs:
 
-* nodes: viz (recording to OUT.rrd) first, estimator, supervisor, then the replay node (liveliness
-  ``driver`` and ``scheduler``); no sim, no driver, no scheduler, no motor — open loop;
+* nodes: viz (recording to OUT.rrd), estimator, supervisor and the replay node (liveliness ``driver`` and
+  ``scheduler``), started together (the replay node waits for the others' tokens); no sim, no driver, no
+  scheduler, no motor — open loop;
 * the recorded platform, protocol and scenario files (their text is in the recording's ``/meta``) are
   written to the run dir and used, so the replay computes with the parameters the session had;
 * the supervisor gets ``--input-stale=REPLAY_INPUT_STALE_S``: wall-clock staleness is meaningless when
@@ -135,12 +136,11 @@ class ReplayLauncher(SessionLauncher):
 
     def _start_nodes(self) -> bool:
         opts = self.opts
-        if not self._start_viz():
-            return False
+        # All at once (start-up is most of a short replay's time): the replay node publishes nothing before
+        # the estimator's, the supervisor's and the viz node's tokens are up.
+        viz = self._launch_viz()
         self._launch("estimator", [])
         self._launch("supervisor", self._supervisor_args())
-        if not self._wait_alive(["estimator", "supervisor"]):
-            return False
         speed = "max" if math.isinf(opts.speed) else f"{opts.speed!r}"
         extra = [f"--recording={opts.recording}", f"--speed={speed}", f"--from={opts.from_s!r}"]
         if math.isfinite(opts.to_s):
@@ -148,7 +148,7 @@ class ReplayLauncher(SessionLauncher):
         if opts.loop:
             extra.append("--loop")
         self._launch("replay", extra)
-        if not self._wait_alive(["driver", "scheduler"]):
+        if not self._viz_ready(viz) or not self._wait_alive(["estimator", "supervisor", "driver", "scheduler"]):
             return False
         self.started_s = time.monotonic()
         self._say(f"replaying {opts.recording} at {'max speed' if speed == 'max' else speed + 'x'} into "

@@ -331,14 +331,22 @@ class SessionLauncher:
 
     def _start_viz(self) -> bool:
         """The recorder first (viewer line echoed), so it is alive before any sample flows."""
+        return self._viz_ready(self._launch_viz())
+
+    def _launch_viz(self) -> Any:
         from supervisor.config import load_platform
-        from supervisor.viz_launch import VIEWER_LINE_PREFIX, display_limits, viz_args
+        from supervisor.viz_launch import display_limits, viz_args
 
         opts = self.opts
-        viz = self._launch("viz", viz_args(
+        return self._launch("viz", viz_args(
             record=self.record_path, viewer=opts.viewer, bind=opts.bind, participant=opts.participant,
             protocol=opts.protocol, scenario=opts.scenario, sim=opts.sim,
             limits=display_limits(load_platform(opts.platform)), viewer_log=self.run_dir / "viewer.log"))
+
+    def _viz_ready(self, viz: Any) -> bool:
+        """Its viewer line echoed and its token up."""
+        from supervisor.viz_launch import VIEWER_LINE_PREFIX
+
         line = viz.wait_stdout_line(VIEWER_LINE_PREFIX, SIM_START_TIMEOUT_S)
         if line is None:
             self.outcome.reason = "the viz node did not start (see viz.log)"

@@ -126,9 +126,9 @@ class SupervisorShell:
         for key, type_ in ((k.command, Command), (k.supervisor_state, SupervisorState), (k.events, Event),
                            (k.control, Control)):
             node.publisher(key, type_)
-        node.subscribe(k.sample, Sample, self.on_sample)
-        node.subscribe(k.estimate, Estimate, self.on_estimate)
-        node.subscribe(k.setpoint, Setpoint, self.on_setpoint)
+        node.subscribe(k.sample, Sample, self.on_sample, bundled=True)
+        node.subscribe(k.estimate, Estimate, self.on_estimate, bundled=True)
+        node.subscribe(k.setpoint, Setpoint, self.on_setpoint, bundled=True)
         node.subscribe(k.control, Control, self.on_control)
         node.subscribe(k.events, Event, self.on_event)
         node.watch_liveliness(self.on_alive)

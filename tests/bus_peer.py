@@ -6,6 +6,8 @@ Roles:
   sink  count Samples on the sample key (checking seq order); publish a report Event every 0.1 s.
   idle  only hold the liveliness token.
   echo  republish every Control received on the control key as an Event (ping-pong benchmark).
+  relay an estimator stand-in (name it ``estimator``): an Estimate per Sample, Samples also out of bundles
+        (supervisor/bundle.py); a report Event every 0.1 s like ``sink``.
 Prints "ready" once its subscriptions are declared; exits 0 on SIGTERM after closing cleanly.
 """
 
@@ -16,7 +18,14 @@ import time
 
 from supervisor.bus import BusConfig, Node, endpoints
 from supervisor.keys import SessionKeys
-from supervisor.messages import Control, Event, Sample
+from supervisor.messages import Control, Estimate, Event, FilterState, Sample
+
+
+def estimate_of(s: Sample) -> Estimate:
+    f = FilterState(x1_m=s.x1_m, v1_mps=0.0, x2_m=s.x1_m, v2_mps=0.0, disturbance_n=0.0, sigma=[0.0] * 5,
+                    innovation=[], test_ratio=[])
+    return Estimate(seq=s.seq, device_time_us=s.device_time_us, mode="sensor", sensor=f, sensorless=f, fused=f,
+                    laser_health="ok", offset_m=0.0, offset_sigma_m=0.0, coupling_force_n=0.0)
 
 
 def main(argv: list[str]) -> int:
@@ -29,20 +38,24 @@ def main(argv: list[str]) -> int:
     node.open()
     state = {"received": 0, "in_order": True, "last_seq": -1}
 
-    if role == "sink":
+    if role in ("sink", "relay"):
         def on_sample(s: Sample) -> None:
             if s.seq != state["last_seq"] + 1:
                 state["in_order"] = False
             state["last_seq"] = s.seq
             state["received"] += 1
+            if role == "relay":
+                node.publish(keys.estimate, estimate_of(s))
 
         def report() -> None:
             node.publish(keys.events, Event(
                 device_time_us=-1, wall_ns=time.time_ns(), source=name, kind="report", level="info",
                 text="", data={"received": state["received"], "in_order": state["in_order"],
-                               "malformed": node.dropped_malformed[keys.sample]}))
+                               "malformed": node.dropped_malformed[keys.sample],
+                               "malformed_bundles": node.dropped_malformed.get("bundle", 0),
+                               "bundles": node.received.get("bundle", 0)}))
 
-        node.subscribe(keys.sample, Sample, on_sample)
+        node.subscribe(keys.sample, Sample, on_sample, bundled=role == "relay")
         node.every(0.1, report)
     elif role == "echo":
         def on_control(c: Control) -> None:

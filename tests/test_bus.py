@@ -98,7 +98,8 @@ def test_flood_in_order_garbage_counted_and_sigterm_clean(mesh):
         node.publish(keys.sample, _sample(i))
     _wait(node, lambda: reports[-1]["received"] >= n, 20)
     last = reports[-1]
-    assert last == {"received": n, "in_order": True, "malformed": 1}
+    assert {k: last[k] for k in ("received", "in_order", "malformed")} == {"received": n, "in_order": True,
+                                                                        "malformed": 1}
     assert p.poll() is None  # still running after the garbage
 
     assert _terminate(p) == 0

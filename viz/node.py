@@ -299,7 +299,7 @@ def main(argv: list[str]) -> int:
     ]
     try:
         for key, type_, handler in handlers:
-            node.subscribe(key, type_, handler)
+            node.subscribe(key, type_, handler, bundled=True)
         node.every(ns.flush_period, flush)
         node.every(ns.file_flush_period, flush_file)
         node.every(VIEWER_CHECK_PERIOD_S, check_viewer)

@@ -7,6 +7,7 @@ JSON text, ``None`` floats as NaN and ``Inject.target=None`` as ``""`` (docs/rec
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import typing
@@ -24,28 +25,42 @@ MESSAGE_OF_KIND: dict[str, type[msgspec.Struct]] = {
 _LOG_COLUMNS = ("log_sample", "log_device_time_ns")
 
 
-def _optional(annotation: Any) -> bool:
-    return type(None) in typing.get_args(annotation)
+_PLAIN, _JSON, _OPTIONAL_FLOAT, _OPTIONAL_STR = range(4)
 
 
-def _stored_none(value: Any, annotation: Any) -> bool:
-    """How the recording wrote ``None``: NaN for an optional float, ``""`` for an optional string."""
-    return (isinstance(value, float) and math.isnan(value)) or (value == "" and str in typing.get_args(annotation))
+@functools.cache
+def _plan(type_: type[msgspec.Struct]) -> tuple[tuple[str, int], ...]:
+    """How each field of ``type_`` was stored (once per type: ``get_type_hints`` is slow, a replay has
+    ~10⁴ rows)."""
+    hints = typing.get_type_hints(type_)
+    plan = []
+    for name in type_.__struct_fields__:
+        hint = hints.get(name)
+        args = typing.get_args(hint)
+        if typing.get_origin(hint) in (list, dict):
+            how = _JSON
+        elif type(None) in args:
+            how = _OPTIONAL_STR if str in args else _OPTIONAL_FLOAT
+        else:
+            how = _PLAIN
+        plan.append((name, how))
+    return tuple(plan)
 
 
 def message_from_row(type_: type[msgspec.Struct], row: dict[str, Any]) -> msgspec.Struct:
-    """One recorded row (``Recording.messages(kind)``) as the message it was; ValueError if it does not fit."""
-    hints = typing.get_type_hints(type_)
+    """One recorded row (``Recording.messages(kind)``) as the message it was; ValueError if it does not fit.
+
+    Lists and dicts were stored as JSON text; ``None`` as NaN (an optional float) or ``""`` (an optional
+    string)."""
     fields: dict[str, Any] = {}
-    for name in type_.__struct_fields__:
+    for name, how in _plan(type_):
         if name not in row:
             continue  # a field added to the message after this recording: its default
         v = row[name]
-        hint = hints.get(name)
-        origin = typing.get_origin(hint)
-        if origin in (list, dict) and isinstance(v, str):
-            v = json.loads(v)
-        elif _optional(hint) and _stored_none(v, hint):
+        if how == _JSON:
+            if isinstance(v, str):
+                v = json.loads(v)
+        elif how != _PLAIN and ((isinstance(v, float) and math.isnan(v)) or (v == "" and how == _OPTIONAL_STR)):
             v = None
         fields[name] = v
     try:

@@ -9,7 +9,7 @@ A thin shell around ``viz.replay.ReplaySchedule`` (what, in which order, when). 
 * liveliness ``driver`` (the node's own token) and ``scheduler`` (a second token): the supervisor watches
   both, and downstream cannot tell a replay from a session (DESIGN §5). Open loop: commands are watched,
   never applied;
-* **flow control by the supervisor's commands**: at most ``--window`` samples (64) are published beyond the
+* **flow control by the supervisor's commands**: at most ``--window`` samples (128) are published beyond the
   last one the supervisor has commanded. Zenoh's BLOCK congestion control only pushes back when a socket is
   full, and every node queues what it receives; without a window a ``--speed max`` flood would run
   thousands of samples ahead and the supervisor's 256-sample set-point ring (``input_pairing.KEPT``)
@@ -37,6 +37,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from supervisor.bundle import BUNDLE_MAX_SAMPLES
 from supervisor.bus_security import REPLAY_OPEN_TOPICS
 from supervisor.errors import UserInputError
 from supervisor.messages import NO_DEVICE_TIME_US, Command, Event, SupervisorState
@@ -49,8 +50,10 @@ from viz.replay import ReplaySchedule, build_schedule, due_s
 NODE_NAME = "driver"
 """The replay node's liveliness name: it publishes the samples the driver would."""
 SCHEDULER_TOKEN = "scheduler"
+BUNDLE_SENDER = "replay"
+"""Bundles go under the node's bus identity (the ACL accepts ``bundle/replay`` only from ``replay``)."""
 LINE_PREFIX = "magrehab-replay: "
-WINDOW_SAMPLES = 64
+WINDOW_SAMPLES = 128
 """Samples published beyond the last commanded one: well inside the supervisor's 256-sample pairing ring."""
 DRAIN_TIMEOUT_S = 30.0
 PEERS = ("estimator", "supervisor", "viz")
@@ -115,8 +118,9 @@ def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window
            drain_timeout_s: float) -> int:
     """Publish the schedule; returns the exit code (0: every sample estimated and commanded)."""
     keys = node.keys
+    node.bundle_as(BUNDLE_SENDER)
     progress = _Progress()
-    node.subscribe(keys.command, Command, progress.on_command)
+    node.subscribe(keys.command, Command, progress.on_command, bundled=True)
     # Not the estimates: a command per estimate says as much, and each subscription costs the pipeline CPU.
     node.subscribe(keys.supervisor_state, SupervisorState, progress.on_state)
     for topic in TOPICS:  # declared now, not on first use: a fresh publisher's first put can lag (seen)
@@ -146,6 +150,8 @@ def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window
             in_flight.popleft()
         return len(in_flight) < window
 
+    node.start_bundle()  # samples, set-points and truth go out BUNDLE_MAX_SAMPLES samples to a put
+    bundled = 0
     _say("start")
     t_start = time.monotonic()
     next_report = t_start + PROGRESS_PERIOD_S
@@ -154,12 +160,17 @@ def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window
             break
         if item.topic == "sample":
             due = t_start + due_s(item.device_time_us, schedule.first_time_us, speed)
+            if bundled >= BUNDLE_MAX_SAMPLES or (bundled and (time.monotonic() < due or not room())):
+                node.flush_bundle()  # full, or about to wait: what is collected must be out first
+                bundled = 0
             while time.monotonic() < due and not node.stopping:
                 node.poll(min(POLL_S, max(0.0, due - time.monotonic())))
             if not room() and not _wait(node, room, BLOCKED_HINT_S):
                 say_through()
                 _wait(node, room, math.inf)
         elif item.barrier:
+            node.flush_bundle()
+            bundled = 0
             say_through()
             decided = last_seq
             _wait(node, lambda d=decided: progress.commanded_seq >= d, drain_timeout_s)
@@ -172,6 +183,7 @@ def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window
             in_flight.append(item.seq)
             last_seq = item.seq
             published += 1
+            bundled += 1
             if published % 16 == 0:
                 node.poll(0.0)
             now = time.monotonic()
@@ -179,6 +191,7 @@ def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window
                 _say(f"progress samples={published} device_s={_device_span_s(schedule, published):.3f} "
                      f"wall_s={now - t_start:.3f}")
                 next_report = now + PROGRESS_PERIOD_S
+    node.flush_bundle(keep_bundling=False)
     t_published = time.monotonic()
     say_through()
     drained = _wait(node, lambda: progress.commanded_seq >= last_seq,
@@ -210,7 +223,8 @@ def _accepting_commands(args: Any) -> Any:
     if auth is None or auth.policy is None:
         return args
     senders = {t: who for t, who in auth.policy.senders.items() if t not in REPLAY_OPEN_TOPICS}
-    policy = dataclasses.replace(auth.policy, senders=senders)
+    policy = dataclasses.replace(auth.policy, senders=senders,
+                                 open_bundles=(*auth.policy.open_bundles, "supervisor"))
     return dataclasses.replace(args, bus=dataclasses.replace(args.bus, auth=dataclasses.replace(auth, policy=policy)))
 
 

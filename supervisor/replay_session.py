@@ -79,15 +79,15 @@ def prepare_replay(recording: Path, *, session: str, speed: float, from_s: float
     """Read the recording (bad file: UserInputError, exit 2), write its files to the run dir, check flags."""
     from supervisor.viz_launch import check_recording_options
     from viz.recordings import read_recording
-    from viz.replay import build_schedule
+    from viz.replay import window_span_s
 
     if not (from_s >= 0 and to_s > from_s):
         raise UserInputError(f"--from {from_s:g} --to {to_s:g}: expected 0 ≤ from < to")
     if loop and math.isinf(speed):
         raise UserInputError("--loop with --speed max: a loop must be paced (give --speed X)")
-    rec = read_recording(recording)
+    rec = read_recording(recording, kinds=("sample",))  # the replay node reads the rest
     try:
-        schedule = build_schedule(rec, from_s, to_s)
+        span_s = window_span_s(rec.samples.get("device_time_us", ()).tolist(), from_s, to_s)
     except ValueError as e:
         raise UserInputError(f"{recording}: {e}") from None
     meta = rec.meta
@@ -113,7 +113,7 @@ def prepare_replay(recording: Path, *, session: str, speed: float, from_s: float
         session=session, protocol=files["protocol"] or DEFAULT_PROTOCOL, sim=bool(meta.get("sim")),
         scenario=files["scenario"], platform=files["platform"], status_panel=status_panel, run_dir=run,
         viewer=viewer, bind=bind, record=record, participant=participant, recording=recording, speed=speed,
-        from_s=from_s, to_s=to_s, loop=loop, span_s=schedule.span_s)
+        from_s=from_s, to_s=to_s, loop=loop, span_s=span_s)
 
 
 class ReplayLauncher(SessionLauncher):

@@ -162,8 +162,11 @@ def is_finished(path: Path) -> bool:
     return has_footer(path) or closed_cleanly(path)
 
 
-def read_recording(path: str | Path) -> Recording:
-    """Read a .rrd (finished or footer-less) into arrays; UserInputError if it is missing or not a recording."""
+def read_recording(path: str | Path, kinds: tuple[str, ...] | None = None) -> Recording:
+    """Read a .rrd (finished or footer-less) into arrays; UserInputError if it is missing or not a recording.
+
+    ``kinds``: convert only these ``/raw/<kind>`` entities (the others stay out of ``raw``; ``/meta`` and the
+    text log always come)."""
     import rerun as rr
 
     p = Path(path)
@@ -188,7 +191,9 @@ def read_recording(path: str | Path) -> Recording:
                 if name.endswith("TextDocument:text"):
                     meta_text = rb.column(name)[0].as_py()[0]
         elif entity.startswith("/raw/"):
-            per_entity.setdefault(entity[len("/raw/"):], []).append(c.to_record_batch())
+            kind = entity[len("/raw/"):]
+            if kinds is None or kind in kinds:
+                per_entity.setdefault(kind, []).append(c.to_record_batch())
         elif entity.startswith("/events"):
             texts.append((entity, c.to_record_batch()))
     rec = Recording(path=p, meta=json.loads(meta_text) if meta_text else {}, finished=closed or has_footer(p))

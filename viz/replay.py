@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import msgspec
@@ -37,6 +37,8 @@ PERIODIC_EVENT_KINDS = frozenset({"node_status"})
 DRIVER_DECISION_EVENTS = frozenset({"link_fault", "link_restored"})
 """Driver events the supervisor acts on (``supervisor_node.DRIVER_LINK_EVENTS``): barriers."""
 EXTRA_KINDS = ("truth", "device_event", "link_status", "event", "control", "inject")
+REPLAYED_KINDS = ("sample", "setpoint", *EXTRA_KINDS)
+"""The ``/raw/<kind>`` entities ``build_schedule`` reads."""
 
 
 @dataclass(frozen=True)
@@ -126,20 +128,33 @@ def _is_republished(kind: str, msg: msgspec.Struct) -> tuple[bool, bool]:
     return True, False
 
 
+def sample_window(device_times_us: Sequence[int], from_s: float, to_s: float) -> tuple[int, int]:
+    """The device-time window [lo, hi] (µs) of ``--from``/``--to``; ValueError when no sample lies in it."""
+    if not len(device_times_us):
+        raise ValueError("the recording holds no samples")
+    t0 = int(device_times_us[0])
+    lo_us, hi_us = t0 + round(from_s * 1e6), t0 + (round(to_s * 1e6) if math.isfinite(to_s) else 1 << 62)
+    if not any(lo_us <= t <= hi_us for t in device_times_us):
+        raise ValueError(f"no samples between --from {from_s:g} s and --to {to_s:g} s "
+                         f"(the recording spans {(int(device_times_us[-1]) - t0) * 1e-6:.3f} s)")
+    return lo_us, hi_us
+
+
+def window_span_s(device_times_us: Sequence[int], from_s: float, to_s: float) -> float:
+    """Device time the replay of ``--from``/``--to`` covers (what ``build_schedule(...).span_s`` gives)."""
+    lo_us, hi_us = sample_window(device_times_us, from_s, to_s)
+    inside = [int(t) for t in device_times_us if lo_us <= t <= hi_us]
+    return (inside[-1] - inside[0]) * 1e-6
+
+
 def build_schedule(rec: Recording, from_s: float = 0.0, to_s: float = math.inf) -> ReplaySchedule:
     """The items of ``rec`` whose sample lies in [from_s, to_s] seconds of device time after the first sample.
 
     ValueError when the recording has no samples in that window.
     """
     samples = rec.sample_messages()
-    if not samples:
-        raise ValueError("the recording holds no samples")
-    t0 = samples[0].device_time_us
-    lo_us, hi_us = t0 + round(from_s * 1e6), t0 + (round(to_s * 1e6) if math.isfinite(to_s) else 1 << 62)
+    lo_us, hi_us = sample_window([s.device_time_us for s in samples], from_s, to_s)
     chosen = [s for s in samples if lo_us <= s.device_time_us <= hi_us]
-    if not chosen:
-        raise ValueError(f"no samples between --from {from_s:g} s and --to {to_s:g} s "
-                         f"(the recording spans {(samples[-1].device_time_us - t0) * 1e-6:.3f} s)")
     seqs = [s.seq for s in chosen]
     before: dict[int, list[ReplayItem]] = {}
     after: dict[int, list[ReplayItem]] = {}

@@ -45,7 +45,7 @@ from supervisor.node_args import node_main, node_parser, open_node, parse_node_a
 from supervisor.node_status import final_status_line
 from viz.raw_messages import MESSAGE_OF_KIND
 from viz.recordings import read_recording
-from viz.replay import ReplaySchedule, build_schedule, due_s
+from viz.replay import REPLAYED_KINDS, ReplaySchedule, build_schedule, due_s
 
 NODE_NAME = "driver"
 """The replay node's liveliness name: it publishes the samples the driver would."""
@@ -251,7 +251,7 @@ def main(argv: list[str]) -> int:
         raise UserInputError(f"--window {ns.window}: expected 1-200 (the supervisor keeps 256 set-points)")
     if not (ns.from_s >= 0 and ns.to_s > ns.from_s):
         raise UserInputError(f"--from {ns.from_s:g} --to {ns.to_s:g}: expected 0 ≤ from < to")
-    rec = read_recording(ns.recording)
+    rec = read_recording(ns.recording, kinds=REPLAYED_KINDS)  # not the outputs the replay recomputes
     try:
         schedule = build_schedule(rec, ns.from_s, ns.to_s)
     except ValueError as e:

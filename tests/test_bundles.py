@@ -117,3 +117,40 @@ def test_the_acl_guards_the_bundle_keys_like_their_topics() -> None:
     assert keys.bundle("supervisor") not in rules["puts-in-replay"]
     opened = AccessPolicy(keys, open_bundles=("estimator", "supervisor")).to_json()["rules"]
     assert keys.bundle("supervisor") in next(r for r in opened if r["id"] == "puts-in")["key_exprs"]
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(60)
+def test_a_drained_node_gets_singles_and_bundles_in_arrival_order() -> None:
+    """The viz node's mode (bus.Node ``drained``): one session-wide FIFO channel, no callback per message."""
+    keys = _session()
+    ports = free_tcp_ports(2)
+    sender = Node(BusConfig(listen=(f"tcp/127.0.0.1:{ports[0]}",)), keys, "driver")
+    recorder = Node(BusConfig(listen=(f"tcp/127.0.0.1:{ports[1]}",), connect=(f"tcp/127.0.0.1:{ports[0]}",)),
+                    keys, "viz", drained=True)
+    try:
+        sender.open()
+        sender.bundle_as("replay")
+        recorder.open()
+        seen: list[tuple[str, int]] = []
+        recorder.subscribe(keys.sample, type(_sample(0)), lambda s: seen.append(("sample", s.seq)), bundled=True)
+        recorder.subscribe(keys.events, Event, lambda e: seen.append(("event", e.data["n"])))
+        pub = sender.publisher(keys.sample, type(_sample(0)))
+        _wait(recorder, lambda: pub.matching_status.matching, 10)
+        expected = []
+        sender.start_bundle()
+        for seq in range(100):
+            sender.publish(keys.sample, _sample(seq))  # collected
+            expected.append(("sample", seq))
+            if seq % 30 == 29:  # an Event: flushes the bundle first, so it comes after those samples
+                sender.publish(keys.events, Event(device_time_us=-1, wall_ns=0, source="t", kind="k", level="info",
+                                                  text="", data={"n": seq}))
+                expected.append(("event", seq))
+        sender.flush_bundle(keep_bundling=False)
+        sender.publish_raw(keys.sample, b"\x00garbage")
+        _wait(recorder, lambda: len(seen) >= len(expected) and recorder.dropped_malformed[keys.sample] == 1, 20)
+        assert seen == expected
+        assert recorder.received["bundle"] >= 4 and recorder.received[keys.sample] == 100
+    finally:
+        recorder.close()
+        sender.close()

@@ -137,12 +137,6 @@ QOS_BY_TOPIC: dict[str, KeyQos] = {
 }
 DEFAULT_QOS = KeyQos(_BLOCK, zenoh.Priority.DATA, express=False)
 
-DRAIN_PERIOD_S = 0.010
-"""Drained mode: the drain channel is emptied at least this often (a recorder's view lags ≤ ~10 ms)."""
-DRAIN_CAPACITY = 1 << 20
-"""Drained mode: puts the FIFO channel holds. Effectively unbounded: a full channel would block Zenoh's
-receiving thread, and with it every publisher's BLOCK puts to this node (5 minutes of 1 kHz traffic)."""
-
 Handler = Callable[[Any], None]
 LivelinessHandler = Callable[[str, bool], None]
 _STOP = object()
@@ -155,21 +149,11 @@ class Node:
     (or ``poll()``), in arrival order. Malformed payloads are counted in ``dropped_malformed`` and dropped.
     """
 
-    def __init__(self, config: BusConfig, keys: SessionKeys, name: str, ordered: bool = True,
-                 drained: bool = False) -> None:
+    def __init__(self, config: BusConfig, keys: SessionKeys, name: str, ordered: bool = True) -> None:
         """``ordered``: callbacks on Zenoh's receiving thread (``direct``: one sender's messages in the order
         sent, what the session's nodes need); False for short-lived joiners (the CLI), which use zenoh-python's
-        default relay threads.
-
-        ``drained`` (recorders: the viz node): no Python callback per message at all. One subscriber on the
-        whole session (``keys.everything``) queues every put in a Zenoh FIFO channel, in arrival order, and
-        the handler thread drains it every ``DRAIN_PERIOD_S``. Why: a callback makes Zenoh's receiving thread
-        take the GIL for every message — at 1 kHz samples (5 000 messages/s) that cost the viz node a quarter
-        of a core on those threads alone (docs/performance.md); a drain costs ~5 µs a message. For a node
-        that can wait a few ms, never for the safety path."""
+        default relay threads."""
         self.config = config
-        self.drained = drained
-        self._drain_sub: Any = None
         self._wrap = direct if ordered else (lambda fn: fn)
         self.keys = keys
         self.name = check_name(name, "node name")
@@ -316,10 +300,7 @@ class Node:
         def on_sample(sample: zenoh.Sample, _key: str = key) -> None:  # Zenoh's thread: copy and queue only
             put((_key, sample.payload.to_bytes()))
 
-        if self.drained:
-            self._declare_drain()
-        else:
-            self._subscribers.append(self.session.declare_subscriber(key, self._wrap(on_sample)))
+        self._subscribers.append(self.session.declare_subscriber(key, self._wrap(on_sample)))
         topic = self._topic_of.get(key)
         if bundled and topic in BUNDLED_TOPICS:
             self._bundled[topic] = key
@@ -343,38 +324,12 @@ class Node:
         self._bundle_publisher()  # a node that takes bundles answers with bundles
         self.dropped_malformed.setdefault("bundle", 0)
         self.received.setdefault("bundle", 0)
-        if self.drained:
-            return  # the session-wide drain subscriber gets them
         put = self._inbox.put
 
         def on_bundle(sample: zenoh.Sample, _key: str = key) -> None:
             put(("\0bundle", _key, sample.payload.to_bytes()))
 
         self._subscribers.append(self.session.declare_subscriber(key, self._wrap(on_bundle)))
-
-    def _declare_drain(self) -> None:
-        if self._drain_sub is None:
-            self._drain_sub = self.session.declare_subscriber(self.keys.everything,
-                                                              zenoh.handlers.FifoChannel(DRAIN_CAPACITY))
-            self._subscribers.append(self._drain_sub)
-
-    def _drain(self) -> int:
-        """Handle every put queued in the drain channel (drained mode); returns how many were handled."""
-        sub = self._drain_sub
-        if sub is None:
-            return 0
-        n = 0
-        handlers, bundle_keys = self._handlers, self._bundle_keys
-        while (sample := sub.try_recv()) is not None:
-            key = str(sample.key_expr)
-            if key in handlers:
-                self._dispatch((key, sample.payload.to_bytes()))
-            elif key in bundle_keys:
-                self._dispatch_bundle(key, sample.payload.to_bytes())
-            else:
-                continue  # a topic this node does not take
-            n += 1
-        return n
 
     def watch_liveliness(self, on_change: LivelinessHandler, prefix: str | None = None) -> None:
         """Call ``on_change(node, alive)`` for tokens under ``prefix`` (default: every node of the session).
@@ -400,14 +355,7 @@ class Node:
         n = 0
         deadline = time.monotonic() + timeout_s
         while True:
-            if self.drained:
-                drained = self._drain()
-                if drained:
-                    n += drained
-                    deadline = 0.0
             wait = self._run_timers(deadline)
-            if self.drained:
-                wait = min(wait, DRAIN_PERIOD_S)
             try:
                 item = self._inbox.get(timeout=wait) if wait > 0 else self._inbox.get_nowait()
             except queue.Empty:

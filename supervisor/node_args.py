@@ -107,10 +107,9 @@ def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None 
     return NodeArgs(keys=keys, bus=bus, platform=ns.platform, extra=ns)
 
 
-def open_node(args: NodeArgs, name: str, *, signals: bool = True, drained: bool = False) -> Node:
-    """Open the node's bus session (and, from the main thread, make SIGINT/SIGTERM end ``run()``);
-    ``drained``: see ``Node`` (recorders)."""
-    node = Node(args.bus, args.keys, name, drained=drained)
+def open_node(args: NodeArgs, name: str, *, signals: bool = True) -> Node:
+    """Open the node's bus session (and, from the main thread, make SIGINT/SIGTERM end ``run()``)."""
+    node = Node(args.bus, args.keys, name)
     if signals:
         node.install_signal_handlers()
     try:

@@ -250,7 +250,7 @@ def main(argv: list[str]) -> int:
         logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint), meta, name)
     _say(f"viewer {viewer.describe()}")
 
-    node = open_node(args, NODE_NAME, drained=True)  # no GIL hop per message: bus.Node docstring
+    node = open_node(args, NODE_NAME)
     keys = node.keys
 
     def warn(kind: str, text: str) -> None:

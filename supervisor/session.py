@@ -188,6 +188,8 @@ class SessionLauncher:
         self._last_sample_seq: int | None = None
         self._reported_dead: set[str] = set()
         self._injected_kills: set[str] = set()
+        self._device_ended = False
+        """The simulator exited at its scenario's end: nothing left to stop."""
         self._bus_open = False
         from supervisor.viz_launch import default_recording_path
 
@@ -442,11 +444,18 @@ class SessionLauncher:
                 live.stop()
 
     def _check_processes(self) -> bool:
-        """True if a node died without being asked to (recorded as a failure)."""
+        """True if a node died without being asked to (recorded as a failure), or the simulated device
+        stopped at the end of its scenario (``duration_s``: the session ends normally)."""
         for p in self.procs:
             if p.died_unexpectedly and p.name in self._injected_kills:
                 p.stop_requested = True
                 self._say(f"node {p.name} killed by fault injection (exit code {p.returncode}); session kept up")
+            if p.died_unexpectedly and p.name == "sim" and p.returncode == 0:
+                p.stop_requested = True  # it exits 0 only at its scenario's (or --duration's) end
+                self._device_ended = True
+                self.outcome.reason = self.outcome.reason or (
+                    f"the scenario ended ({p.last_stderr_line or 'the simulator stopped'})")
+                return True
         dead = [p for p in self.procs if p.died_unexpectedly and p.name not in self._reported_dead]
         for p in dead:
             self._reported_dead.add(p.name)
@@ -465,6 +474,9 @@ class SessionLauncher:
             return
         self._stop_sent_s = time.monotonic()
         self.node.publish(self.keys.control, Control(action="stop", wall_ns=time.time_ns()))
+        if self._device_ended:
+            self._say("the simulated device has stopped: no motor left to stop")
+            return
         stop_seq = self._last_sample_seq
         deadline = time.monotonic() + MOTOR_STOP_TIMEOUT_S
         while time.monotonic() < deadline and self._signals < 2:

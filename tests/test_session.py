@@ -118,3 +118,16 @@ def test_bad_protocol_file_is_one_line_and_exit_2(tmp_path: Path) -> None:
 def test_sim_and_port_together_is_refused(tmp_path: Path) -> None:
     r = _start("--sim", "--port", "/dev/null", "--run-dir", str(tmp_path / "run"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_scenario_shorter_than_the_session_ends_it_normally(tmp_path: Path) -> None:
+    """The simulator stops at its scenario's ``duration_s``: that ends the session (exit 0), not a failure."""
+    scenario = tmp_path / "short.toml"
+    scenario.write_text((ROOT / "scenarios" / "nominal.toml").read_text().replace(
+        'name = "nominal"', 'name = "short"\nduration_s = 12.0', 1))
+    r = subprocess.run([str(MAGREHAB), "session", "start", "--sim", "--scenario", str(scenario), "--duration", "60",
+                        "--no-status", "--run-dir", str(tmp_path / "run"), "--viewer", "none",
+                        "--record", str(tmp_path / "s.rrd")], capture_output=True, text=True, timeout=90)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "ended: the scenario ended (magrehab-sim: stopped at device time 12.000 s" in r.stdout, r.stdout[-2000:]
+    assert "died unexpectedly" not in r.stdout + r.stderr

@@ -39,6 +39,8 @@ ROOT = Path(__file__).resolve().parent.parent
 PYTHON = ROOT / ".venv" / "bin" / "python"
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 START_TIMEOUT_S = 40.0
+TOKEN_TIMEOUT_S = 15.0
+"""A joiner's token reaching the driver: ~0.2 s idle; seen over 5 s once with two sessions on the 2 cores."""
 FLOOD_S = 0.6
 FLOOD_MPS = 0.03
 STILL_SPAN_M = 5e-4
@@ -246,7 +248,8 @@ def _as_supervisor(rig: Rig, identity: str | None) -> tuple[float, int]:
     """Join as node ``supervisor`` (token included) with ``identity``'s credentials and flood: x1 moved, enabled."""
     with Node(rig.config(identity), rig.keys, "supervisor") as sup:
         n = len(rig.watch.events)
-        wait_for(lambda: any(e.kind == "supervisor_alive" for e in rig.watch.events[n:]), 5, "supervisor token")
+        wait_for(lambda: any(e.kind == "supervisor_alive" for e in rig.watch.events[n:]), TOKEN_TIMEOUT_S,
+                 "supervisor token")
         time.sleep(0.2)
         t0 = time.time_ns()
         flood(sup, rig.keys, seq0=int(time.time()))
@@ -293,7 +296,8 @@ def test_open_bus_driver_still_checks_commands(tmp_path: Path) -> None:
             print(f"no token: {n} rejected {reasons}")
             assert n >= 20 and "supervisor_absent" in reasons and on == 0
         with Node(rig.config(None), keys, "supervisor") as sup:
-            wait_for(lambda: any(e.kind == "supervisor_alive" for e in rig.watch.events), 5, "supervisor token")
+            wait_for(lambda: any(e.kind == "supervisor_alive" for e in rig.watch.events), TOKEN_TIMEOUT_S,
+                     "supervisor token")
             time.sleep(1.0)  # the driver reports at most one command_rejected Event per second
             n, reasons, on = rejected_after(lambda nd: [nd.publish(keys.command, cmd(100 + i, 5.0)) for i in range(20)],
                                             sup)

@@ -1,7 +1,7 @@
 """Bundles: many per-sample messages in one Zenoh put, for a replay at ``--speed max``.
 
 Why: on this 2-core machine every put and every delivery costs 30-170 µs of wakeups and GIL hand-offs, far
-more than the work a message asks for (docs/performance.md, "Replay"): a replay spent half its estimator's
+more than the work a message asks for (docs/performance.md, "Where the CPU goes"): a replay spent half its estimator's
 time inside ``put``. A bundle carries the messages of up to ``BUNDLE_MAX_SAMPLES`` samples, each still
 encoded with its own topic's schema, in publishing order, so a receiver handles them exactly as if they had
 come one by one.
@@ -33,7 +33,8 @@ BUNDLERS: Mapping[str, tuple[str, ...]] = {
 exactly those bundle keys (no wildcard: a node gets no bundle it has no use for, nor its own)."""
 BUNDLED_TOPICS = frozenset(BUNDLERS)
 BUNDLE_MAX_SAMPLES = 16
-"""Samples per replay bundle: 16 cut the puts and deliveries 16-fold; more only lengthens the pipeline."""
+"""Samples per replay bundle: puts and deliveries cut 16-fold (replay 8-13x -> ~20x real time); the replay's
+window (128 samples) keeps several bundles in flight."""
 BUNDLE_MAX_BYTES = 32 * 1024
 """Encoded bytes per bundle put, well under the lowlatency transport's 64 KB message limit."""
 

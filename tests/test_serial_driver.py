@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PYTHON = ROOT / ".venv" / "bin" / "python"
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 COMMAND_PERIOD_S = 0.02
+HOST_STALL_S = 0.15
 STALE_S = 0.100
 STOP_MARGIN_S = 0.05
 """Tick (10 ms), bus latency and the probe's view of device time lagging the device's."""
@@ -204,7 +205,12 @@ def test_garbage_and_out_of_limit_commands_rejected_and_stopped(rig) -> None:
     sup.send(float("nan"))
     wait_for(lambda: probe.event("command_rejected", ev0), 2, "command_rejected event")
     stopped = wait_for(lambda: first_disabled_after(probe.samples, t_bad_us), 2, "stop after a bad command")
-    assert (stopped.device_time_us - t_bad_us) / 1e6 < STALE_S / 2  # the rejection stopped it, not staleness
+    # The rejection stopped it, not staleness: no stale stop before the stopped sample arrived. By device time,
+    # within STALE_S / 2 of the bad command — plus a host stall (this VM freezes processes for up to ~130 ms,
+    # docs/performance.md "Host stalls"; seen once in CI: 137 ms).
+    stale = probe.event("stale_stop", ev0)
+    assert stale is None or stale.wall_ns > stopped.host_rx_ns, stale
+    assert (stopped.device_time_us - t_bad_us) / 1e6 < STALE_S / 2 + HOST_STALL_S
     st = wait_for(lambda: [s for s in probe.status if s.commands_rejected >= rejected0 + 5], 3, "counted")[-1]
     assert st.connected
     # The supervisor's next valid command is accepted again (rejected ones never advance the seq).

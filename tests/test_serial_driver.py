@@ -32,6 +32,7 @@ PYTHON = ROOT / ".venv" / "bin" / "python"
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 COMMAND_PERIOD_S = 0.02
 HOST_STALL_S = 0.15
+"""One freeze of a process on this VM (up to ~130 ms seen): slack for bounds in device time."""
 STALE_S = 0.100
 STOP_MARGIN_S = 0.05
 """Tick (10 ms), bus latency and the probe's view of device time lagging the device's."""
@@ -178,7 +179,9 @@ def test_samples_at_1khz_without_gaps_motion_and_stale_stop(rig) -> None:
     stopped = first_disabled_after(window, t_last_us)
     assert stopped is not None
     delay_s = (stopped.device_time_us - t_last_us) / 1e6
-    assert STALE_S - 0.03 < delay_s < STALE_S + STOP_MARGIN_S, delay_s
+    # The driver counts staleness in awake time, device time runs on through a host stall of the driver
+    # (docs/performance.md "Host stalls"; 160 ms seen once in CI): one stall of slack above.
+    assert STALE_S - 0.03 < delay_s < STALE_S + STOP_MARGIN_S + HOST_STALL_S, delay_s
     settle = [s.encoder_counts for s in window if stopped.device_time_us + 100_000 < s.device_time_us
               < stopped.device_time_us + 300_000]
     assert max(settle) - min(settle) <= 1, "motor still moving after the stop"

@@ -170,10 +170,18 @@ class LiveSession:
         return self.state()
 
     def cli(self, *args: str, expect: int | None = 0) -> str:
-        r = subprocess.run([str(MAGREHAB), *args, "--endpoints", str(self.endpoints)], capture_output=True,
-                           text=True, timeout=30)
+        r = self._run_cli(args)
+        if r.returncode == 1 and "Timeout (0:00:" in r.stderr and " in join" in r.stderr:
+            # Known, not fixed (issue note): about 1 CLI join in 20 hangs inside Zenoh's liveliness-token
+            # declaration, before anything is published; the command then exits 1 after its 25 s deadline.
+            # This test is about the session's answers, so such a command is run once more.
+            r = self._run_cli(args)
         assert expect is None or r.returncode == expect, (args, r.returncode, r.stdout, r.stderr)
         return r.stdout
+
+    def _run_cli(self, args: tuple[str, ...]) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([str(MAGREHAB), *args, "--endpoints", str(self.endpoints)], capture_output=True,
+                              text=True, timeout=30)
 
     def kill(self, node: str, sig: int = signal.SIGKILL) -> int:
         """Announce (as ``inject kill`` does, so the launcher keeps the session), then signal; the wall ns."""

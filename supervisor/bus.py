@@ -393,6 +393,10 @@ class Node:
             self._dispatch_bundle(item[1], item[2])
             return
         key, payload = item
+        self._deliver(key, payload)
+
+    def _deliver(self, key: str, payload: bytes) -> None:
+        """Decode one message of ``key`` and hand it to its handler (malformed: counted and dropped)."""
         codec, handler = self._handlers[key]
         msg = codec.decode(payload)
         if msg is None:
@@ -419,13 +423,7 @@ class Node:
                 if not admitted(topic, sender):
                     self.dropped_malformed["bundle"] += 1
                     continue
-                codec, handler = self._handlers[sub_key]
-                msg = codec.decode(raw)
-                if msg is None:
-                    self.dropped_malformed[sub_key] += 1
-                    continue
-                self.received[sub_key] += 1
-                self._call(sub_key, handler, msg)
+                self._deliver(sub_key, raw)
         finally:
             if not bundling:  # else the node bundles its own outputs and flushes them when it chooses
                 self._call("bundle", self.flush_bundle, False)

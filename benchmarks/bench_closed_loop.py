@@ -145,12 +145,11 @@ def session_loop(rate_hz: float, duration_s: float, tmp: Path) -> tuple[list[int
             if proc.poll() is not None:
                 raise RuntimeError("the session ended before all nodes were up")
         threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
-        (port,) = free_tcp_ports(1)
         latencies: list[int] = []
         stats = {"commands_rejected": 0, "stale_stops": 0}
         run = Path(first.split(" endpoints ", 1)[1].strip()).parent
-        node = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
-                              auth=join_auth(run, SessionKeys(name))), SessionKeys(name), "bench").open()
+        node = Node(BusConfig.joiner(tuple(info["endpoints"].values()),
+                                     auth=join_auth(run, SessionKeys(name))), SessionKeys(name), "bench").open()
         collecting = False
 
         def on_status(m: LinkStatus) -> None:

@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_bus import measure  # noqa: E402
 
-from supervisor.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
+from supervisor.bus import BusConfig, Node  # noqa: E402
 from supervisor.keys import SessionKeys  # noqa: E402
 from supervisor.messages import Estimate, Sample  # noqa: E402
 from supervisor.session_credentials import join_auth  # noqa: E402
@@ -53,9 +53,8 @@ def run_once(rate_hz: int, run_dir: Path) -> dict:
         first = proc.stdout.readline()
         info = json.loads(Path(first.split(" endpoints ", 1)[1].strip()).read_text())
         keys = SessionKeys(session)
-        (port,) = free_tcp_ports(1)
-        node = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
-                              auth=join_auth(run_dir / session, keys)), keys, "bench")
+        node = Node(BusConfig.joiner(tuple(info["endpoints"].values()),
+                                     auth=join_auth(run_dir / session, keys)), keys, "bench")
         t_start = time.monotonic()
 
         def on_sample(s: Sample) -> None:

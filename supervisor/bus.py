@@ -75,6 +75,16 @@ class BusConfig:
         return cls(listen=(f"tcp/127.0.0.1:{own}",), connect=tuple(f"tcp/127.0.0.1:{ports[n]}" for n in peers),
                    **kw)
 
+    @classmethod
+    def joiner(cls, connect: tuple[str, ...], connect_timeout_ms: int = 5000, **kw: Any) -> BusConfig:
+        """An ad-hoc process that joins a running session (the CLI, an observer): it dials every node itself,
+        with no listener and no gossip, and ``open()`` waits (up to ``connect_timeout_ms``) for those links,
+        so no link opens while it declares. Links opening during a declaration can deadlock Zenoh 1.10's
+        routing (eclipse-zenoh/zenoh#2581): about 1 CLI command in 20 hung in ``declare_token`` with a
+        listener and gossip, none in 140 without (docs/bus.md "Joining a running session")."""
+        extra = {"connect/timeout_ms": int(connect_timeout_ms), **kw.pop("extra", {})}
+        return cls(listen=(), connect=connect, gossip_scouting=False, extra=extra, **kw)
+
     def to_zenoh_config(self) -> zenoh.Config:
         """The ``zenoh.Config`` for this node (JSON5 inserts, see STACK.md)."""
         c = zenoh.Config()

@@ -17,7 +17,7 @@ Why it looks like this (measured on Zenoh 1.10, peer mode; docs/bus.md "Security
   dialled is dropped;
 * session nodes dial only their configured endpoints — gossip *autoconnect* off — or a node could dial a
   peer it learned by gossip before that peer dials it, and the pair's orientation would flip. (A stranger
-  a node did dial gets the catch-all only: never a restricted key.) Ad-hoc joiners keep autoconnect;
+  a node did dial gets the catch-all only: never a restricted key.) Ad-hoc joiners dial every node, no gossip;
 * with mTLS both sides verify a certificate, so the common name is known on both sides of a link and the
   ACL by ``cert_common_names`` holds whichever side dialled (measured): no orientation needed there;
 * keys outside ``magrehab/<session>/**`` and deletes are denied (``default_permission: deny``).

@@ -85,8 +85,8 @@ def _bus(info: RunningSession, keys: SessionKeys) -> BusConfig:
     from supervisor.session_credentials import join_auth
 
     # A bounded connect: the nodes' own "retry forever" (-1) would let a CLI command hang in zenoh.open().
-    return BusConfig(connect=tuple(info.endpoints.values()), auth=join_auth(info.run_dir, keys),
-                     extra={"connect/timeout_ms": JOIN_CONNECT_TIMEOUT_MS})
+    return BusConfig.joiner(tuple(info.endpoints.values()), JOIN_CONNECT_TIMEOUT_MS,
+                            auth=join_auth(info.run_dir, keys))
 
 
 class SessionUnreachable(UserInputError):

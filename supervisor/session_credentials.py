@@ -67,7 +67,7 @@ def load_auth(path: Path, keys: SessionKeys, *, acl: bool = True, autoconnect: b
 def join_auth(run_dir: Path, keys: SessionKeys, identity: str = "cli") -> BusAuth | None:
     """The credentials a process joining the session in ``run_dir`` uses, or None if its bus is open.
 
-    Gossip autoconnect stays on: ad-hoc joiners (the CLI, observers) reach each other as well as the nodes.
+    Its ACL settings leave gossip alone: a joiner has none at all (``BusConfig.joiner``) and dials every node.
     """
     path = identity_file(credentials_dir(run_dir), identity)
     return load_auth(path, keys, autoconnect=True) if path.exists() else None

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import msgspec
 
-from supervisor.bus import BusConfig, Node, free_tcp_ports
+from supervisor.bus import BusConfig, Node
 from supervisor.keys import SessionKeys
 from supervisor.messages import Event, LinkStatus, Sample, SupervisorState, Truth
 
@@ -103,8 +103,7 @@ class LiveSession:
         self.endpoints = self.run_dir / "endpoints.json"
         info = json.loads(self.endpoints.read_text())
         self.keys = SessionKeys(self.name)
-        (port,) = free_tcp_ports(1)
-        bus = BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()))
+        bus = BusConfig.joiner(tuple(info["endpoints"].values()))
         auth = join_auth(self.run_dir, self.keys)
         if auth is not None:  # a secured session bus: join as the run dir's ``cli`` identity, as the CLI does
             bus = dataclasses.replace(bus, auth=auth)

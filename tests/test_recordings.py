@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from supervisor.bus import BusConfig, Node, free_tcp_ports
+from supervisor.bus import BusConfig, Node
 from supervisor.keys import SessionKeys
 from supervisor.messages import Sample
 from supervisor.session_credentials import join_auth
@@ -62,10 +62,9 @@ class Session:
                          threading.Thread(target=self._pump, args=(self.proc.stderr, self.err), daemon=True)]
         for t in self._readers:
             t.start()
-        (port,) = free_tcp_ports(1)
         self.keys = SessionKeys(self.name)
-        self.observer = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
-                                       auth=join_auth(self.run_dir, self.keys)), self.keys, "observer")
+        self.observer = Node(BusConfig.joiner(tuple(info["endpoints"].values()),
+                                              auth=join_auth(self.run_dir, self.keys)), self.keys, "observer")
         self.samples: dict[int, Sample] = {}
         self.observer.open()
         self.observer.subscribe(self.keys.sample, Sample, lambda s: self.samples.__setitem__(s.seq, s))

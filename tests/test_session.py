@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from drivers.protocol import FLAG_MOTOR_ENABLED
-from supervisor.bus import BusConfig, Node, free_tcp_ports
+from supervisor.bus import BusConfig, Node
 from supervisor.keys import SessionKeys
 from supervisor.messages import Estimate, Sample
 from supervisor.session_credentials import join_auth
@@ -56,9 +56,8 @@ def test_simulated_session_runs_and_stops_the_motor(tmp_path: Path) -> None:
             t.start()
 
         keys = SessionKeys(session)
-        (port,) = free_tcp_ports(1)
-        observer = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
-                                  auth=join_auth(tmp_path / "run", keys)), keys, "observer")
+        observer = Node(BusConfig.joiner(tuple(info["endpoints"].values()),
+                                         auth=join_auth(tmp_path / "run", keys)), keys, "observer")
         seen_alive: set[str] = set()
         samples: list[Sample] = []
         estimate_seqs: set[int] = set()

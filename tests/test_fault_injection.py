@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 
 from drivers.protocol import FLAG_MOTOR_ENABLED
-from supervisor.bus import BusConfig, Node, free_tcp_ports
+from supervisor.bus import BusConfig, Node
 from supervisor.keys import SessionKeys
 from supervisor.messages import Command, Estimate, Event, LinkStatus, Sample, SupervisorState, Truth
 from supervisor.session_credentials import join_auth
@@ -41,6 +41,7 @@ MOVING_MPS = 0.010
 BRAKING_FRACTION = 0.8
 FIRMWARE_SLEW_MPS2 = 1.0  # config/platform.toml firmware max_accel_mps2
 STILL_MPS = 1e-3
+SPEED_WINDOW = 10  # samples a speed is measured over (9 intervals)
 START_TIMEOUT_S = 40.0
 PROTOCOL = """name = "fault injection: long strokes"
 repeat = 10
@@ -56,6 +57,12 @@ kind = "move"
 to_m = 0.30
 speed_mps = 0.03
 """
+
+
+def _speed_mps(samples: list) -> float:
+    """x1's mean speed from the first to the last of ``samples``, in device time."""
+    a, b = samples[0], samples[-1]
+    return (b.x1_m - a.x1_m) / ((b.device_time_us - a.device_time_us) * 1e-6)
 
 
 class LiveSession:
@@ -80,9 +87,8 @@ class LiveSession:
         self.endpoints = self.run_dir / "endpoints.json"
         info = json.loads(self.endpoints.read_text())
         self.keys = SessionKeys(self.name)
-        (port,) = free_tcp_ports(1)
-        self.node = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
-                                   auth=join_auth(self.run_dir, self.keys)),
+        self.node = Node(BusConfig.joiner(tuple(info["endpoints"].values()),
+                                          auth=join_auth(self.run_dir, self.keys)),
                          self.keys, "observer").open()
         self.samples: list[Sample] = []
         self.truth: list[Truth] = []
@@ -137,11 +143,9 @@ class LiveSession:
             assert time.monotonic() < deadline, f"timed out waiting for {what}; events {self.log()[-12:]}"
             time.sleep(0.01)
 
-    def speed_mps(self, window: int = 10) -> float:
+    def speed_mps(self, window: int = SPEED_WINDOW) -> float:
         s = self.samples[-window:]
-        if len(s) < window:
-            return 0.0
-        return (s[-1].x1_m - s[0].x1_m) / ((s[-1].device_time_us - s[0].device_time_us) * 1e-6)
+        return _speed_mps(s) if len(s) == window else 0.0
 
     def moving(self) -> bool:
         return abs(self.speed_mps()) > MOVING_MPS and bool(self.samples[-1].flags & FLAG_MOTOR_ENABLED) and \
@@ -264,7 +268,12 @@ def test_sigkill_of_the_supervisor_the_driver_stops_the_motor(live: LiveSession)
 def test_sigkill_of_the_driver_the_firmware_stops_the_motor(live: LiveSession) -> None:
     live.wait_moving()
     t_ns = live.kill("driver")
-    ref_us = [s for s in live.samples if s.host_rx_ns <= t_ns][-1].device_time_us
+    last = [s for s in live.samples if s.host_rx_ns <= t_ns][-1]
+    ref_us = last.device_time_us
+    # The device time at the kill: this test may receive samples late (its own stalls), but the driver ran on
+    # until ``t_ns``, and a live session's device time runs with the wall clock. The firmware's last command
+    # came at most then, so its stop is due by this + its timeout; and at least ``ref_us`` + the timeout.
+    kill_us = ref_us + (t_ns - last.host_rx_ns) // 1000
     live.wait_for(lambda: bool(live.truth) and live.truth[-1].device_time_us > ref_us, 2.0, "truth after the kill")
     at_kill = [t for t in live.truth if t.device_time_us <= ref_us][-1]
     assert abs(at_kill.v1_mps) > MOVING_MPS, at_kill
@@ -274,10 +283,11 @@ def test_sigkill_of_the_driver_the_firmware_stops_the_motor(live: LiveSession) -
     # The firmware's stop is the set-point going to 0: braking starts (the drive then slews at its own limit).
     braking = next(t for t in after if abs(t.v1_mps) < BRAKING_FRACTION * abs(at_kill.v1_mps))
     still = next(t for t in after if abs(t.v1_mps) < STILL_MPS)
-    stop_s, rest_s = ((t.device_time_us - ref_us) * 1e-6 for t in (braking, still))
+    stop_s, rest_s = ((t.device_time_us - kill_us) * 1e-6 for t in (braking, still))
     print(f"kill driver: firmware stop (braking) after {stop_s * 1000:.1f} ms device, at rest after "
-          f"{rest_s * 1000:.1f} ms (truth)")
-    assert 0.2 <= stop_s <= FIRMWARE_DEADLINE_S  # the firmware's timeout: no host layer was left to stop it
+          f"{rest_s * 1000:.1f} ms (truth; the test's last sample {(kill_us - ref_us) / 1000:.1f} ms before the kill)")
+    # The firmware's timeout: no host layer was left to stop it.
+    assert braking.device_time_us - ref_us >= 200_000 and stop_s <= FIRMWARE_DEADLINE_S
     assert rest_s <= stop_s + abs(at_kill.v1_mps) / FIRMWARE_SLEW_MPS2 + 0.030
     assert live.fault_reason(t_ns).startswith("node_driver:")
 
@@ -355,12 +365,11 @@ def _rogue_commands(live: LiveSession) -> None:
     live.wait_for(lambda: bool(live.link), 3.0, "a LinkStatus")
     before = live.link[-1].commands_rejected
     n_links, n_samples, n_ev = len(live.link), len(live.samples), len(live.events)
-    (port,) = free_tcp_ports(1)
     info = json.loads(live.endpoints.read_text())
     # With the supervisor's own credentials (a stranger's commands never reach the driver: test_bus_security),
     # so what stops these is the driver's own checks.
-    rogue = Node(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), connect=tuple(info["endpoints"].values()),
-                           auth=join_auth(live.run_dir, live.keys, "supervisor")),
+    rogue = Node(BusConfig.joiner(tuple(info["endpoints"].values()),
+                                  auth=join_auth(live.run_dir, live.keys, "supervisor")),
                  live.keys, "rogue").open()
     sent = 0
     try:
@@ -407,8 +416,9 @@ def _operator_actions(live: LiveSession) -> None:
     live.wait_for(lambda: abs(live.speed_mps()) < STILL_MPS and live.samples[-1].device_time_us >
                   pause.device_time_us + 200_000, 3.0, "rest after pause")
     ramp = [s for s in live.samples if s.device_time_us >= pause.device_time_us]
-    first_still = next(i for i in range(10, len(ramp)) if abs(ramp[i].x1_m - ramp[i - 10].x1_m) /
-                       ((ramp[i].device_time_us - ramp[i - 10].device_time_us) * 1e-6) < STILL_MPS)
+    # The same window as the wait's: a wider one can stay above the threshold while the armrest slows down.
+    first_still = next(i for i in range(SPEED_WINDOW - 1, len(ramp))
+                       if abs(_speed_mps(ramp[i - SPEED_WINDOW + 1:i + 1])) < STILL_MPS)
     ramp_s = (ramp[first_still].device_time_us - ramp[0].device_time_us) * 1e-6
     disabled = sum(1 for s in ramp[:first_still] if not s.flags & FLAG_MOTOR_ENABLED)
     print(f"pause: from {v0 * 1000:.1f} mm/s to rest in {ramp_s * 1000:.0f} ms device "

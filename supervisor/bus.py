@@ -18,6 +18,8 @@ Why it looks like this (evidence in docs/bus.md):
 
 from __future__ import annotations
 
+import contextlib
+import faulthandler
 import json
 import logging
 import queue
@@ -191,8 +193,13 @@ class Node:
 
     # -- lifecycle -----------------------------------------------------------------------------------
     def open(self) -> Node:
-        """Open the Zenoh session and declare this node's liveliness token."""
+        """Open the Zenoh session and declare this node's liveliness token.
+
+        SIGUSR1 then prints every thread's Python stack to stderr: the launcher asks for them from a node that
+        has not joined in time (``session.JOIN_RESTART_S``) before it starts the node again."""
         if self._session is None:
+            with contextlib.suppress(ValueError, AttributeError, OSError):  # not on this platform / interpreter
+                faulthandler.register(signal.SIGUSR1, all_threads=True)
             self._session = zenoh.open(self.config.to_zenoh_config())
             self._token = self._session.liveliness().declare_token(self.keys.alive(self.name))
         return self

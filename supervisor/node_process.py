@@ -40,6 +40,7 @@ class NodeProcess:
         self._log = open(log_path, "a", encoding="utf-8", buffering=1)  # noqa: SIM115 — closed in close()
         self._log_lock = threading.Lock()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.started_s = time.monotonic()
         self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
         self._readers = [threading.Thread(target=self._pump, args=(self.proc.stdout, False), daemon=True),
@@ -76,6 +77,16 @@ class NodeProcess:
         """The latest stdout line starting with ``prefix`` (progress reports), or None."""
         with self._stdout_cv:
             return next((ln for ln in reversed(self._stdout_lines) if ln.startswith(prefix)), None)
+
+    def respawn(self) -> NodeProcess:
+        """The same node started again (same arguments, same log), for a launch that hung."""
+        return NodeProcess(self.name, self.module, self.argv[3:], self.log_path)
+
+    def dump_stacks(self, settle_s: float = 0.3) -> None:
+        """SIGUSR1: a node prints its threads' Python stacks to its log (``bus.Node.open`` registers it)."""
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.proc.pid, signal.SIGUSR1)
+        time.sleep(settle_s)
 
     def terminate(self) -> None:
         """Ask the node to stop (SIGTERM); its exit is then expected."""

@@ -54,6 +54,10 @@ SIM_DEVICE_PREFIX = "magrehab-sim: device "  # drivers/simulated.py DEVICE_LINE_
 SIM_START_TIMEOUT_S = 15.0
 NODES_ALIVE_TIMEOUT_S = 20.0
 """Python start-up (zenoh, numpy, scipy imports) takes ~1 s per node; a loaded CI box needs more."""
+JOIN_RESTART_S = 12.0
+"""A node still running but not on the bus this long after its start is hung joining it — Zenoh 1.10 can
+deadlock a peer that declares while links are opening (eclipse-zenoh/zenoh#2581; docs/bus.md): its stacks go
+to its log (SIGUSR1) and it is started again, once. Seen about once in 200 node starts in CI."""
 MOTOR_STOP_TIMEOUT_S = 3.0
 """Longest wait for the samples to show the motor stopped before the nodes are terminated anyway."""
 STILL_WINDOW_S = 0.1
@@ -187,6 +191,7 @@ class SessionLauncher:
         """The latest ``node_status`` counters of each node (the end line's sample and estimate counts)."""
         self._last_sample_seq: int | None = None
         self._reported_dead: set[str] = set()
+        self._join_restarts: set[str] = set()
         self._injected_kills: set[str] = set()
         self._device_ended = False
         """The simulator exited at its scenario's end: nothing left to stop."""
@@ -364,12 +369,31 @@ class SessionLauncher:
             if self._check_processes() or self._signals:
                 self.outcome.reason = self.outcome.reason or "interrupted during start"
                 return False
+            hung = [p for p in self.procs if p.name in names and not self.status.alive.get(p.name)
+                    and p.returncode is None and time.monotonic() - p.started_s > JOIN_RESTART_S]
+            for p in hung:
+                if p.name in self._join_restarts:
+                    continue
+                self._restart_hung(p)
+                deadline = max(deadline, time.monotonic() + NODES_ALIVE_TIMEOUT_S)
             if time.monotonic() > deadline:
                 missing = [n for n in names if not self.status.alive.get(n)]
                 self.outcome.reason = f"node(s) never came up: {', '.join(missing)}"
                 self.outcome.failures.append(self.outcome.reason)
                 return False
         return True
+
+    def _restart_hung(self, p: NodeProcess) -> None:
+        """``p`` runs but never joined the bus: its stacks to its log, SIGKILL, the same node started again."""
+        self._join_restarts.add(p.name)
+        p.dump_stacks()
+        p.stop_requested = True
+        p.wait_or_kill(0.0)
+        p.close()
+        self._say(f"warning: node {p.name} had not joined the bus {JOIN_RESTART_S:g} s after its start (stacks in "
+                  f"{p.log_path.name}); started it again")
+        self.procs[self.procs.index(p)] = p.respawn()
+        self._write_run_file("pids.json", {q.name: q.pid for q in self.procs})
 
     # -- watch -----------------------------------------------------------------------------------------
     def _subscribe(self) -> None:

@@ -4,7 +4,10 @@ from a test-side bus node that joins through the endpoints file the launcher ann
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
 import subprocess
 import threading
 import time
@@ -130,3 +133,35 @@ def test_a_scenario_shorter_than_the_session_ends_it_normally(tmp_path: Path) ->
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "ended: the scenario ended (magrehab-sim: stopped at device time 12.000 s" in r.stdout, r.stdout[-2000:]
     assert "died unexpectedly" not in r.stdout + r.stderr
+
+
+def test_a_node_that_never_joins_the_bus_is_started_again(tmp_path: Path) -> None:
+    """A node hung before it joined (Zenoh's start-up deadlock; here: SIGSTOPped the moment it is launched)
+    is killed after ``JOIN_RESTART_S`` and started again: the session comes up and ends normally."""
+    from supervisor.session import JOIN_RESTART_S
+
+    run = tmp_path / "run"
+    proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", "--duration", "3", "--no-status",
+                             "--run-dir", str(run), "--viewer", "none", "--record", str(tmp_path / "s.rrd")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        pids = run / "pids.json"
+        deadline = time.monotonic() + 60
+        stopped = None
+        while stopped is None and time.monotonic() < deadline and proc.poll() is None:
+            with contextlib.suppress(OSError, ValueError):  # not written yet, or being replaced
+                stopped = json.loads(pids.read_text()).get("driver")
+            if stopped is None:
+                time.sleep(0.005)
+        assert stopped is not None, "the driver was never launched"
+        os.kill(stopped, signal.SIGSTOP)  # before its imports are done: it never reaches the bus
+        out, err = proc.communicate(timeout=JOIN_RESTART_S + 90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, out[-2000:] + err[-2000:]
+    assert f"warning: node driver had not joined the bus {JOIN_RESTART_S:g} s after its start" in out, out
+    assert "all nodes up" in out and "died unexpectedly" not in out + err, out
+    assert json.loads(pids.read_text())["driver"] != stopped
+    assert not Path(f"/proc/{stopped}").exists(), "the hung driver is still running"  # killed and reaped

@@ -14,6 +14,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -56,6 +57,50 @@ def py_spy_dump(pid: int) -> str:
     except (OSError, subprocess.TimeoutExpired) as e:
         return f"(no py-spy dump: {e})"
     return r.stdout + r.stderr
+
+
+STALL_FAULTS = ("estimates_stale", "setpoints_stale")
+"""Fault keys a stall of this shared 2-core machine can latch with every input healthy (docs/performance.md)."""
+
+_STALL_LOOP = """
+import sys, time
+min_gap_s = float(sys.argv[1])
+last = time.monotonic()
+while True:
+    time.sleep(0.001)
+    now = time.monotonic()
+    if now - last > min_gap_s:
+        print(time.time_ns(), round((now - last) * 1e6), flush=True)
+    last = now
+"""
+
+
+class HostStallMonitor:
+    """This machine's freezes as a separate process sees them: a 1 ms sleep loop that reports every sleep
+    longer than ``min_gap_s`` (the measurement of docs/performance.md "Host stalls"). A whole-VM freeze stops
+    every process at once, so it tells a fault the machine latched from one the session did."""
+
+    def __init__(self, min_gap_s: float = 0.04) -> None:
+        self.stalls: list[tuple[int, float]] = []
+        """(wall ns at the end of the stall, its length in s)."""
+        self.proc = subprocess.Popen([sys.executable, "-c", _STALL_LOOP, str(min_gap_s)],
+                                     stdout=subprocess.PIPE, text=True)
+        self._pump = threading.Thread(target=self._read, daemon=True)
+        self._pump.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            end_ns, gap_us = line.split()
+            self.stalls.append((int(end_ns), int(gap_us) / 1e6))
+
+    def longest_s(self, from_ns: int, to_ns: int) -> float:
+        """The longest stall that ended between ``from_ns`` and ``to_ns`` (0 if none)."""
+        return max((gap for end, gap in self.stalls if from_ns <= end <= to_ns), default=0.0)
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
+        self._pump.join(2)
 
 
 def rss_kib(pid: int) -> int | None:

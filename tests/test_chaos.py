@@ -44,7 +44,7 @@ import time
 from pathlib import Path
 
 import pytest
-from session_harness import LiveSession
+from session_harness import STALL_FAULTS, LiveSession
 
 from drivers.protocol import FLAG_MOTOR_ENABLED
 
@@ -61,7 +61,6 @@ DETECTION_DEADLINE_S = 0.200
 CRITICAL_OFFSET_M = 0.0035190667935363004  # estimation.model of the shipped platform (checked below)
 MOVING_MPS = 0.010
 BRAKING_FRACTION = 0.8
-STALL_FAULTS = ("estimates_stale", "setpoints_stale")
 VOID_ATTEMPTS = 3
 """A fault whose injection met a session already stopped by a machine stall is void and injected again."""
 PROTOCOL = """name = "chaos: long strokes"

@@ -237,7 +237,11 @@ def test_supervisor_token_gone_stops_at_once(rig) -> None:
     ev = wait_for(lambda: probe.event("supervisor_lost", ev0), 2, "supervisor_lost")
     assert "stopped" in ev.text
     stopped = wait_for(lambda: first_disabled_after(probe.samples, t_close_us), 2, "stop")
-    assert (stopped.device_time_us - t_close_us) / 1e6 < STALE_S - 0.02  # before staleness could fire
+    # The token's loss stopped it, not staleness: no stale stop before the stopped sample arrived (told by the
+    # driver's event, not by timing alone: a host stall of the driver once made the stop 141 ms late in CI).
+    stale = probe.event("stale_stop", ev0)
+    assert stale is None or stale.wall_ns > stopped.host_rx_ns, stale
+    assert (stopped.device_time_us - t_close_us) / 1e6 < STALE_S - 0.02 + HOST_STALL_S
     rig["sup"] = Supervisor(ports, keys, probe)  # back for the fixture's teardown
     wait_for(lambda: probe.event("supervisor_alive", ev0), 5, "supervisor back")
 

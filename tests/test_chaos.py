@@ -301,8 +301,16 @@ class Chaos:
                       "truth after the unplug")
         at = [t for t in live.truth if t.device_time_us <= ref_us][-1]
         after = [t for t in live.truth if t.device_time_us > ref_us]
+        if abs(at.v1_mps) <= MOVING_MPS:
+            # The CLI's ~1 s start-up ended at a stroke's end (seen: 3.8 mm/s at the cut): a stop cannot be told
+            # from the profile's own braking there. Void: let the link come back, reset, cut again.
+            live.wait_for(lambda: any(e.kind == "link_restored" for e in live.events[n_ev:]), for_s + 10.0,
+                          "link_restored")
+            self.causes_cleared(10.0)
+            self.recover_after_void()
+            raise Retry(f"the motor at {abs(at.v1_mps) * 1000:.1f} mm/s when the cable was pulled")
         braking = next((t for t in after if abs(t.v1_mps) < BRAKING_FRACTION * abs(at.v1_mps)), None)
-        assert abs(at.v1_mps) > MOVING_MPS and braking is not None, (at, after[-1])
+        assert braking is not None, (at, after[-1])
         stop_s = (braking.device_time_us - ref_us) * 1e-6
         res = {"stop_ms_device": round(stop_s * 1000, 1), "response": self.faults_after(t_ns, "link", 5.0)}
         assert stop_s <= FIRMWARE_DEADLINE_S, res

@@ -8,6 +8,7 @@ keeps them in the node's log after it exits.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 
@@ -45,7 +46,11 @@ def report_status_every(node: Node, period_s: float = STATUS_PERIOD_S) -> None:
 
 
 def final_status_line(node: Node) -> None:
-    """One stderr line with the counters, written as the node exits."""
+    """One stderr line with the counters, written as the node exits, and the same counters once more on the
+    bus (best effort): the launcher's end line then has the final counts, not the last periodic ones (a fast
+    replay ends between two)."""
     counters = " ".join(f"{k}={v}" for k, v in sorted(status_data(node).items()))
     sys.stderr.write(f"{node.name}: stopped; {counters}\n")
     sys.stderr.flush()
+    with contextlib.suppress(Exception):  # the bus may be gone or broken: the log line above is the record
+        publish_status(node)

@@ -233,6 +233,8 @@ class SessionLauncher:
         finally:
             self._stop_motor()
             self._stop_nodes()
+            if self._bus_open:
+                self.node.poll(0.0)  # the nodes' final node_status (the end line's counts)
             self.node.close()
             self._bus_open = False
             self._finalize_recording()

@@ -57,7 +57,7 @@ NODES_ALIVE_TIMEOUT_S = 20.0
 JOIN_RESTART_S = 12.0
 """A node still running but not on the bus this long after its start is hung joining it — Zenoh 1.10 can
 deadlock a peer that declares while links are opening (eclipse-zenoh/zenoh#2581; docs/bus.md): its stacks go
-to its log (SIGUSR1) and it is started again, once. Seen about once in 200 node starts in CI."""
+to its log (SIGUSR1) and it is started again, once. Seen once in a CI run (about 180 node starts)."""
 MOTOR_STOP_TIMEOUT_S = 3.0
 """Longest wait for the samples to show the motor stopped before the nodes are terminated anyway."""
 STILL_WINDOW_S = 0.1
@@ -371,11 +371,10 @@ class SessionLauncher:
             if self._check_processes() or self._signals:
                 self.outcome.reason = self.outcome.reason or "interrupted during start"
                 return False
-            hung = [p for p in self.procs if p.name in names and not self.status.alive.get(p.name)
-                    and p.returncode is None and time.monotonic() - p.started_s > JOIN_RESTART_S]
+            hung = [p for p in self.procs if p.name in names and p.name not in self._join_restarts
+                    and not self.status.alive.get(p.name) and p.returncode is None
+                    and time.monotonic() - p.started_s > JOIN_RESTART_S]
             for p in hung:
-                if p.name in self._join_restarts:
-                    continue
                 self._restart_hung(p)
                 deadline = max(deadline, time.monotonic() + NODES_ALIVE_TIMEOUT_S)
             if time.monotonic() > deadline:

@@ -4,22 +4,27 @@ Why a separate thread and two queues: the simulator's loop paces the physics to 
 wait on the network. It hands each SAMPLE's truth to ``put_truth`` (a queue put) and collects injections with
 ``take_injections`` (a non-blocking drain) once per loop; the bus Node runs on its own thread, publishing
 ``messages.Truth`` on ``keys.truth`` (simulation only — never in the serial stream) and queueing the
-``Inject`` requests it receives on ``keys.inject``. Its liveliness name is ``sim``.
+``Inject`` requests it receives on ``keys.inject``. Each injection, once the physics loop has applied it, goes
+back out as an ``injection_applied`` Event stamped with that device time (``applied``): the CLI's own
+``injection`` event has only the wall time it was sent at, and the bus and the loop add milliseconds.
+Its liveliness name is ``sim``.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
+import time
 
 from drivers.firmware import Truth as FirmwareTruth
-from supervisor.messages import Inject, Truth
+from supervisor.messages import Event, Inject, Truth
 from supervisor.node_args import NodeArgs, open_node
 from supervisor.node_status import final_status_line, report_status_every
 
 NODE_NAME = "sim"
 TRUTH_FLUSH_PERIOD_S = 0.005
 """How often the bus thread publishes queued truth: a few samples' worth of delay, never the physics'."""
+APPLIED_KIND = "injection_applied"
 SIM_INJECTIONS = ("block_laser", "unblock_laser", "spasm", "unplug_serial")
 """Inject kinds the simulated platform applies (untargeted or ``target="sim"``); others are ignored."""
 
@@ -38,6 +43,7 @@ class SimBus:
         self.node = open_node(args, NODE_NAME, signals=False)
         self._truth: queue.SimpleQueue[FirmwareTruth] = queue.SimpleQueue()
         self._injections: queue.SimpleQueue[Inject] = queue.SimpleQueue()
+        self._applied: queue.SimpleQueue[tuple[Inject, int]] = queue.SimpleQueue()
         node = self.node
         node.subscribe(node.keys.inject, Inject, self._on_inject)
         node.every(TRUTH_FLUSH_PERIOD_S, self._publish_truth)
@@ -59,6 +65,10 @@ class SimBus:
             except queue.Empty:
                 return out
 
+    def applied(self, inj: Inject, device_time_us: int) -> None:
+        """``inj`` took effect at ``device_time_us`` (physics thread; never blocks): announced on the bus."""
+        self._applied.put((inj, device_time_us))
+
     def close(self) -> None:
         self.node.stop()
         self._thread.join(timeout=2.0)
@@ -72,6 +82,15 @@ class SimBus:
 
     def _publish_truth(self) -> None:
         node, key = self.node, self.node.keys.truth
+        while True:
+            try:
+                inj, t_us = self._applied.get_nowait()
+            except queue.Empty:
+                break
+            node.publish(node.keys.events, Event(
+                device_time_us=t_us, wall_ns=time.time_ns(), source=NODE_NAME, kind=APPLIED_KIND, level="info",
+                text=f"{inj.kind} applied at device time {t_us / 1e6:.3f} s",
+                data={"kind": inj.kind, "sent_wall_ns": inj.wall_ns}))
         while True:
             try:
                 t = self._truth.get_nowait()

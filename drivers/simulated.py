@@ -197,6 +197,9 @@ class SimulatedPlatform:
             elif inj.kind == "unplug_serial" and self._replug_at_s is None:
                 self.port.close()
                 self._replug_at_s = time.monotonic() + (inj.duration_s or 0.0)
+            else:
+                continue  # not applicable now (e.g. unplugged already): nothing to announce
+            self.bus.applied(inj, fw.now_us)
         if self._replug_at_s is not None and time.monotonic() >= self._replug_at_s:
             self.port = PtyPort()
             self.decoder = FrameDecoder()

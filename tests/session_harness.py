@@ -153,6 +153,9 @@ class LiveSession:
         if auth is not None:  # a secured session bus: join as the run dir's ``cli`` identity, as the CLI does
             bus = dataclasses.replace(bus, auth=auth)
         self.node = Node(bus, self.keys, "observer").open()
+        self.alive: dict[str, bool] = {}
+        """Node name → its liveliness token is up (as this observer sees it)."""
+        self.node.watch_liveliness(lambda name, up: self.alive.__setitem__(name, up))
         self.samples: list[Sample] = []
         self.sample_seqs: list[int] = []
         self.estimates: list[EstimateSeq] = []

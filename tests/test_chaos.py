@@ -35,10 +35,12 @@ accepted only if it is such a stall fault (printed), never a detachment.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
 import re
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -47,6 +49,7 @@ import pytest
 from session_harness import STALL_FAULTS, LiveSession
 
 from drivers.protocol import FLAG_MOTOR_ENABLED
+from supervisor.session import JOIN_RESTART_S
 
 # `make soak`, not `make test`: on this VM it passed 3 of 7 runs today (docs/performance.md, "Chaos"); a CI gate
 # that fails on the host's timing would keep everything else from landing.
@@ -100,6 +103,15 @@ def schedule(seed: int, n: int) -> list[tuple[str, float]]:
     return out
 
 
+def last_before_gap(samples: list, t_ns: int, gap_us: int = 100_000) -> object:
+    """The last sample before the first gap in device time after wall ``t_ns`` (a cut cable), or the last."""
+    i = next(i for i in range(len(samples) - 1, -1, -1) if samples[i].host_rx_ns <= t_ns)
+    for a, b in zip(samples[i:], samples[i + 1:], strict=False):
+        if b.device_time_us - a.device_time_us > gap_us:
+            return a
+    return samples[-1]
+
+
 class Retry(Exception):
     """A void measurement (control flow, not an error)."""
 
@@ -108,6 +120,7 @@ class Chaos:
     def __init__(self, live: LiveSession) -> None:
         self.live = live
         self.stall_resets = 0
+        self.join_restarts = 0
         self.voids: list[str] = []
         self.restarts: dict[str, int] = {}
 
@@ -205,11 +218,30 @@ class Chaos:
 
     # -- restarting a node with its own command line -------------------------------------------------------
     def restart(self, name: str, argv: list[str], env: dict[str, str], cwd: str) -> None:
-        log = open(self.live.run_dir / f"{name}.log", "a")  # noqa: SIM115 — the child keeps it
-        p = subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                             start_new_session=True)
-        log.close()
-        self.live.extra_procs.append(p)
+        """Start the killed node again, as a process manager would, and wait for its token. A restart that
+        hangs joining the bus (the Zenoh start-up deadlock the launcher also handles: session.JOIN_RESTART_S)
+        gets its stacks dumped to its log (SIGUSR1), is killed and started once more (counted)."""
+        live = self.live
+        with contextlib.suppress(AssertionError):  # the observer may already have seen the old token go
+            live.wait_for(lambda: not live.alive.get(name, False), 2.0, f"{name}'s old token gone")
+        for attempt in range(2):
+            log = open(live.run_dir / f"{name}.log", "a")  # noqa: SIM115 — the child keeps it
+            p = subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                                 start_new_session=True)
+            log.close()
+            live.extra_procs.append(p)
+            deadline = time.monotonic() + JOIN_RESTART_S
+            while time.monotonic() < deadline and not live.alive.get(name, False) and p.poll() is None:
+                time.sleep(0.02)
+            if live.alive.get(name, False) or p.poll() is not None or attempt == 1:
+                break
+            print(f"  ({name} restarted but not on the bus after {JOIN_RESTART_S:g} s: stacks to its log, again)")
+            self.join_restarts += 1
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGUSR1)
+            time.sleep(0.3)
+            p.kill()
+            p.wait()
         self.live.pids[name] = p.pid
         pids_file = self.live.run_dir / "pids.json"
         tmp = pids_file.with_name(".pids.json.chaos")
@@ -296,9 +328,16 @@ class Chaos:
             time.sleep(for_s + 1.0)
             self.recover_after_void()
             raise
-        ref_us = [s for s in live.samples if s.host_rx_ns <= t_ns][-1].device_time_us
-        live.wait_for(lambda: bool(live.truth) and live.truth[-1].device_time_us > ref_us + 600_000, 5.0,
+        sent_us = [s for s in live.samples if s.host_rx_ns <= t_ns][-1].device_time_us
+        live.wait_for(lambda: bool(live.truth) and live.truth[-1].device_time_us > sent_us + 600_000, 5.0,
                       "truth after the unplug")
+        # The cut itself, in device time (the simulator's ``injection_applied``): the firmware's timeout runs
+        # from the last command it got, which may be up to then. The host's last sample is no reference: the
+        # frames still in the pty when the cable goes are lost, and the driver may be reading 50-70 ms behind.
+        live.wait_for(lambda: any(e.kind == "injection_applied" and e.data.get("kind") == "unplug_serial"
+                                  for e in live.events[n_ev:]), 3.0, "the simulator's unplug applied")
+        ref_us = next(e for e in live.events[n_ev:] if e.kind == "injection_applied"
+                      and e.data.get("kind") == "unplug_serial").device_time_us
         at = [t for t in live.truth if t.device_time_us <= ref_us][-1]
         after = [t for t in live.truth if t.device_time_us > ref_us]
         if abs(at.v1_mps) <= MOVING_MPS:
@@ -312,7 +351,9 @@ class Chaos:
         braking = next((t for t in after if abs(t.v1_mps) < BRAKING_FRACTION * abs(at.v1_mps)), None)
         assert braking is not None, (at, after[-1])
         stop_s = (braking.device_time_us - ref_us) * 1e-6
-        res = {"stop_ms_device": round(stop_s * 1000, 1), "response": self.faults_after(t_ns, "link", 5.0)}
+        res = {"stop_ms_device": round(stop_s * 1000, 1), "host_behind_ms": round(
+            (ref_us - last_before_gap(live.samples, t_ns).device_time_us) / 1000, 1),
+               "response": self.faults_after(t_ns, "link", 5.0)}
         assert stop_s <= FIRMWARE_DEADLINE_S, res
         live.wait_for(lambda: any(e.kind == "link_restored" for e in live.events[n_ev:]), for_s + 10.0,
                       "link_restored")
@@ -439,7 +480,8 @@ def test_chaos(tmp_path: Path) -> None:
     lost_before_last = sorted(set(last_fault_seen) - recorded)
     lost_all = sorted(set(seen) - recorded)
     summary = {"seed": SEED, "faults": len(results), "wall_s": round(time.monotonic() - t_start, 1),
-               "stall_resets": chaos.stall_resets, "voids": chaos.voids, "restarts": chaos.restarts,
+               "stall_resets": chaos.stall_resets, "join_restarts": chaos.join_restarts, "voids": chaos.voids,
+               "restarts": chaos.restarts,
                "launcher_exit": code,
                "samples_seen": len(seen), "recorded": len(recorded), "seen_not_recorded_before_last_fault":
                len(lost_before_last), "seen_not_recorded": len(lost_all), "recording_finished": rec.finished}

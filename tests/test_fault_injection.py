@@ -23,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from session_harness import STALL_FAULTS
 
 from drivers.protocol import FLAG_MOTOR_ENABLED
 from supervisor.bus import BusConfig, Node
@@ -331,12 +332,13 @@ def _unplug_then_reset(live: LiveSession) -> None:
     print(f"unplug: {reason}; reset → running, moving at {live.speed_mps() * 1000:.1f} mm/s")
 
 
-STALL_FAULTS = ("estimates_stale:", "setpoints_stale:")
-"""Faults a stall of this shared machine can latch (real, but not what a step of the test injected)."""
+STALL_FAULT_TEXTS = tuple(f"{key}:" for key in STALL_FAULTS)
+"""Transition texts of the faults a stall of this shared machine can latch (real, but not what a step of the
+test injected)."""
 
 
 def _only_stalls(transitions: list[Event]) -> bool:
-    return bool(transitions) and all(e.text.startswith(STALL_FAULTS) or e.data.get("trigger") == "reset"
+    return bool(transitions) and all(e.text.startswith(STALL_FAULT_TEXTS) or e.data.get("trigger") == "reset"
                                      for e in transitions)
 
 

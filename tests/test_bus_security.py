@@ -167,7 +167,9 @@ def test_secured_session_drops_strangers_commands(tmp_path: Path) -> None:
                 identity_file(credentials_dir(run_dir), "cli"), keys, acl=False))),
         ]
         for label, cfg in cases:
-            before = watch.link[-1]
+            # A status from now, not the session's first (sent before the driver's start-up settled: a start-up
+            # rejection was once counted after it, with no rogue connected at all).
+            before = watch.fresh_link()
             t0 = time.time_ns()
             with Node(cfg, keys, "rogue") as rogue:
                 got: list[bus.Sample] = []

@@ -219,6 +219,8 @@ class DriverCore:
         self.connected = False
         self.state: State = "idle"
         self.supervisor_alive = False
+        self.supervisor_losses = 0
+        """Supervisor tokens that went away while this driver ran: > 0 tells a new supervisor it is a restart."""
         self.laser_masked = False
         self._laser_unmask_us: int | None = None
         self.last_x1_m: float | None = None
@@ -338,6 +340,8 @@ class DriverCore:
         self.supervisor_alive = alive
         if alive and not was:
             self._last_cmd_seq = None
+        if was and not alive:
+            self.supervisor_losses += 1
         if not alive and was and self.state == "active":
             self.stale_stops += 1
             return self._stop(now_s)
@@ -430,4 +434,4 @@ class DriverCore:
             resyncs=base.resyncs + st.resyncs, seq_gaps=self.seqs.gaps, rate_hz=self.seqs.take_rate_hz(),
             port=self.port, connected=self.connected, commands_sent=self.commands_sent,
             commands_rejected=self.commands_rejected + extra_rejected, stale_stops=self.stale_stops,
-            loop_latency_us=latencies)
+            loop_latency_us=latencies, supervisor_losses=self.supervisor_losses)

@@ -101,6 +101,9 @@ class LinkStatus(msgspec.Struct, frozen=True, kw_only=True, gc=False, tag="link_
     loop_latency_us: list[int] = []
     """Closed-loop latencies since the previous status: a sample's ``host_rx_ns`` → the COMMAND frame with
     ``source_seq`` == its seq written to the port (µs, accepted commands only; benchmarks/bench_closed_loop.py)."""
+    supervisor_losses: int = 0
+    """How often the supervisor's liveliness token went away while this driver ran. A supervisor that finds it
+    above 0 at its start is a restart, and latches ``supervisor_restarted`` until an operator reset."""
 
 
 class FilterState(msgspec.Struct, frozen=True, kw_only=True, gc=False):

@@ -132,7 +132,7 @@ class ReplayLauncher(SessionLauncher):
 
     def _supervisor_args(self) -> list[str]:
         return [*super()._supervisor_args(), f"--input-stale={REPLAY_INPUT_STALE_S:g}",
-                f"--pair-wait={REPLAY_PAIR_WAIT_S:g}"]
+                f"--pair-wait={REPLAY_PAIR_WAIT_S:g}", "--no-restart-check"]
 
     def _start_nodes(self) -> bool:
         opts = self.opts

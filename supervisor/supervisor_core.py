@@ -26,7 +26,10 @@ from supervisor.watchdog import DetachmentWatchdog, SafetyLimits, WatchdogInput,
 DEVICE_LATCH_FAULTS = frozenset({"device_end_stop", "device_timeout_stop"})
 # Causes that are events, not conditions: nothing can "clear" them but the operator's reset itself (after a
 # failed recovery the operator puts the armrest back over the magnet and resets).
-RESET_CLEARS = DEVICE_LATCH_FAULTS | {"recovery"}
+SUPERVISOR_RESTARTED = "supervisor_restarted"
+"""Fault key: this supervisor is not the session's first (the driver lost one before): the plan it finds is
+not one an operator started under it, so it waits for an operator reset (DESIGN §3: faults latch)."""
+RESET_CLEARS = DEVICE_LATCH_FAULTS | {"recovery", SUPERVISOR_RESTARTED}
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,8 @@ class SupervisorCore:
         self.arbiter = CommandArbiter(params, self.tuning.arbiter)
         self.active_faults: dict[str, str] = {}
         self._autostart = autostart
+        self._start_holds: dict[str, str] = {}
+        """What the autostart still waits for (``hold_start``): not faults, nothing has gone wrong yet."""
         self._pending: list[Transition] = []
         self._actions: list[tuple[str, float | None]] = []
         self._last_x1_m = math.nan
@@ -100,6 +105,17 @@ class SupervisorCore:
 
     def clear_fault(self, key: str) -> None:
         self.active_faults.pop(key, None)
+
+    def hold_start(self, key: str, reason: str) -> None:
+        """Keep the autostart back until ``release_start(key)`` (a fact the shell must learn first)."""
+        self._start_holds[key] = reason
+
+    def release_start(self, key: str) -> None:
+        self._start_holds.pop(key, None)
+
+    @property
+    def start_holds(self) -> dict[str, str]:
+        return dict(self._start_holds)
 
     def operator(self, action: str, device_time_us: int | None = None) -> Transition | None:
         """pause | resume | stop | reset. Returns the transition, or None when refused (reason in .refusal)."""
@@ -143,7 +159,7 @@ class SupervisorCore:
         laser_ok = inp.laser_health == "ok"
         self._device_faults(inp)
         self._estimator_health(inp)
-        if self.state == State.IDLE and self._autostart and not self.active_faults:
+        if self.state == State.IDLE and self._autostart and not self.active_faults and not self._start_holds:
             self._fire(Trigger.START, t_us, "inputs fresh: starting the protocol")
         verdict, why = self.watchdog.step(WatchdogInput(t_us, inp.coupling_force_n, inp.sensor_offset_m, laser_ok))
         if verdict == "prealarm":

@@ -17,6 +17,9 @@ Why it looks like this (DESIGN §3.3-3.4, docs/architecture.md):
   zero commands keep the driver's heartbeat while the motor stays stopped); set-points silent while running
   → ``setpoints_stale``; an expected node's token gone → ``node_<name>`` (active until it is back; reset
   still needed); the driver's ``link_fault`` / ``link_restored`` → ``link``.
+* **A restart latches** (DESIGN §3): no autostart before the driver's first ``LinkStatus``; when its
+  ``supervisor_losses`` says a supervisor was lost before this one, ``supervisor_restarted`` is latched until
+  an operator reset: a plan that ran under another supervisor is never resumed unasked.
 * **Operator Controls** (``origin="operator"``: pause, resume, stop, reset) → ``core.operator``; a refusal is
   published as an Event. The core's orders to the scheduler go out as Controls with ``origin="supervisor"``
   (the scheduler obeys only those; we ignore our own).
@@ -46,6 +49,7 @@ from supervisor.messages import (
     Estimate,
     Event,
     EventLevel,
+    LinkStatus,
     Sample,
     Setpoint,
     SupervisorState,
@@ -53,7 +57,7 @@ from supervisor.messages import (
 from supervisor.node_args import node_main, node_parser, open_node, parse_node_args
 from supervisor.node_status import final_status_line, report_status_every
 from supervisor.safety_states import State, Transition
-from supervisor.supervisor_core import SetpointInput, SupervisorCore, SupervisorInput
+from supervisor.supervisor_core import SUPERVISOR_RESTARTED, SetpointInput, SupervisorCore, SupervisorInput
 from supervisor.watchdog import SafetyLimits
 
 NODE_NAME = "supervisor"
@@ -77,6 +81,10 @@ INPUTS_THROUGH_KIND = "inputs_through"
 """Estimates held waiting for their set-points; beyond this the oldest is decided without waiting."""
 OPERATOR_ACTIONS = ("pause", "resume", "stop", "reset")
 DRIVER_LINK_EVENTS = {"link_fault", "link_restored"}
+LINK_STATUS_HOLD = "link_status"
+"""``SupervisorCore.hold_start`` key: no autostart before the driver's first ``LinkStatus`` has said whether a
+supervisor was lost before this one (``LinkStatus.supervisor_losses``). The driver publishes one as its port
+opens, before its first sample, so a fresh session starts as before; a restarted supervisor waits ≤ 1 s."""
 _LEVEL_BY_STATE: dict[State, EventLevel] = {State.FAULT: "error", State.ESTOP: "warning",
                                             State.RECOVERING: "warning", State.WARNING: "warning"}
 
@@ -101,9 +109,12 @@ class SupervisorShell:
     """Wires a SupervisorCore to a bus Node (every handler runs on the node's one handler thread)."""
 
     def __init__(self, node: Node, core: SupervisorCore, expected: tuple[str, ...],
-                 input_stale_s: float = INPUT_STALE_S, driver: str = "driver", pair_wait_s: float = PAIR_WAIT_S
-                 ) -> None:
+                 input_stale_s: float = INPUT_STALE_S, driver: str = "driver", pair_wait_s: float = PAIR_WAIT_S,
+                 restart_check: bool = True) -> None:
+        """``restart_check``: latch ``supervisor_restarted`` when the driver lost a supervisor before this one
+        (off in a replay: there is no driver, and the recording's decisions are the reference)."""
         self.node, self.core, self.keys = node, core, node.keys
+        self.restart_check = restart_check
         self.expected = expected
         self.driver = driver
         self.fresh = InputFreshness(input_stale_s)
@@ -131,6 +142,9 @@ class SupervisorShell:
         node.subscribe(k.setpoint, Setpoint, self.on_setpoint, bundled=True)
         node.subscribe(k.control, Control, self.on_control)
         node.subscribe(k.events, Event, self.on_event)
+        if self.restart_check:
+            self.core.hold_start(LINK_STATUS_HOLD, "waiting for the driver's link status")
+            node.subscribe(k.link_status, LinkStatus, self.on_link_status)
         node.watch_liveliness(self.on_alive)
         node.every(WATCH_PERIOD_S, self.watch)
         node.every(STATE_PERIOD_S, self.publish_state)
@@ -199,6 +213,16 @@ class SupervisorShell:
         else:
             self.core.clear_fault("link")
             self.publish_state()
+
+    def on_link_status(self, st: LinkStatus) -> None:
+        """Only the first matters: is this supervisor the session's first? (DESIGN §3: a restart latches.)"""
+        if LINK_STATUS_HOLD not in self.core.start_holds:
+            return
+        self.core.release_start(LINK_STATUS_HOLD)
+        n = st.supervisor_losses
+        if n > 0:
+            self._fault(SUPERVISOR_RESTARTED, f"the driver lost {n} supervisor{'s' if n > 1 else ''} before this "
+                        "one: the motor stays stopped until an operator reset")
 
     def on_alive(self, name: str, alive: bool) -> None:
         if name not in self.expected:
@@ -294,14 +318,18 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--expect", type=_node_list, default=DEFAULT_EXPECTED, metavar="NODES",
                         help="Comma-separated nodes whose liveliness is watched (default driver,estimator,scheduler).")
     parser.add_argument("--input-stale", type=_positive, default=INPUT_STALE_S, metavar="S",
-                        help="Seconds of silence after which estimates / set-points are stale (default 0.1).")
+                        help=f"Seconds of silence after which estimates / set-points are stale "
+                             f"(default {INPUT_STALE_S:g}).")
     parser.add_argument("--pair-wait", type=_positive, default=PAIR_WAIT_S, metavar="S",
                         help="Longest wait of an estimate for its set-point and sample (default 0.01; replay: long).")
+    parser.add_argument("--no-restart-check", dest="restart_check", action="store_false",
+                        help="Start without the driver's word on earlier supervisors (a replay: there is no driver).")
     args = parse_node_args(parser, argv)
     ns = args.extra
     core = SupervisorCore(load_platform(args.platform), SafetyLimits(ns.peak_force_n, ns.critical_offset_m))
     node = open_node(args, NODE_NAME)
-    shell = SupervisorShell(node, core, ns.expect, ns.input_stale, pair_wait_s=ns.pair_wait)
+    shell = SupervisorShell(node, core, ns.expect, ns.input_stale, pair_wait_s=ns.pair_wait,
+                            restart_check=ns.restart_check)
     try:
         shell.start()
         node.run()

@@ -8,8 +8,8 @@ seed); ``MAGREHAB_CHAOS_FAULTS`` (default 20) its length. Kinds and what is asse
   kill (device time, from the samples, and wall time), ``node_<name>`` latched in ``SupervisorState.faults``;
   the node is restarted (below), its token clears the cause, ``magrehab session reset`` → running, motor moves.
 * ``kill supervisor``: the driver stops the motor ≤ 150 ms (its liveliness layer) and says ``supervisor_lost``;
-  restarted, the new supervisor takes authority again (it starts ``idle`` and autostarts on fresh inputs: no
-  reset exists to give to a process that was not there) and the motor moves.
+  restarted, the new supervisor latches ``supervisor_restarted`` (the driver's ``LinkStatus.supervisor_losses``:
+  it never autostarts mid-plan, DESIGN §3), ``magrehab session reset`` → running, motor moves.
 * ``unplug-serial --for S``: nothing reaches the device, so the firmware's 250 ms command timeout is the only
   stop: braking starts ≤ 300 ms (device time, sim ``Truth``); ``link`` latched; after ``link_restored`` and
   fresh estimates, reset → running, motor moves.
@@ -279,12 +279,15 @@ class Chaos:
             deadline = SUPERVISOR_DEADLINE_S
         res.update(stop_ms_device=round(device_s * 1000, 1), stop_ms_wall=round(wall_s * 1000, 1))
         assert device_s <= deadline and wall_s <= deadline, res
+        t_restart_ns = time.time_ns()  # the old supervisor's last states are in by now (it died ≥ 150 ms ago)
         self.restart(name, [a.decode() for a in argv], {k.decode(): v.decode() for k, v in env.items()}, cwd)
         t_restart = time.monotonic()
         if name == "supervisor":
             live.wait_for(lambda: any(e.kind == "supervisor_alive" for e in live.events[n_ev:]), 30.0,
                           "the restarted supervisor's token")
-            res["after_restart"] = self.state_when_settled(time.time_ns())
+            res["after_restart"] = settled = self.state_when_settled(t_restart_ns)
+            assert settled.startswith("fault") and "supervisor_restarted" in settled, res  # never autostarts
+            self.reset()
         else:
             self.causes_cleared(30.0)
             self.reset()
@@ -299,15 +302,15 @@ class Chaos:
             st = live.state()
             if st is not None and st.state == "running" and (name is None or f"node_{name}" not in st.faults):
                 return
-            if st is not None and st.state == "fault" and not (set(st.faults) - {"device_timeout_stop",
-                                                                                 "device_end_stop"}):
+            if st is not None and st.state == "fault" and not (set(st.faults) - {
+                    "device_timeout_stop", "device_end_stop", "supervisor_restarted"}):
                 live.cli("session", "reset", expect=None)
             time.sleep(0.2)
         raise AssertionError(f"no recovery after a void measurement: {live.state()}")
 
     def state_when_settled(self, after_ns: int) -> str:
-        """The restarted supervisor's first decisive state after ``after_ns`` (its token seen): running by
-        autostart, or a fault."""
+        """The restarted supervisor's first decisive state after ``after_ns`` (its start): ``running`` would be an
+        autostart, a fault with ``supervisor_restarted`` in its causes is the latch that waits for a reset."""
         live = self.live
         live.wait_for(lambda: any(t > after_ns and st.state in ("running", "fault") for t, st in live.states),
                       30.0, "the new supervisor's state")

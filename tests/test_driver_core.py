@@ -253,6 +253,18 @@ def test_supervisor_token_lost_stops_at_once() -> None:
     assert core.on_command(cmd(2, 0.03), 0.02).reason == "supervisor_absent"
 
 
+def test_supervisor_losses_are_counted_for_the_next_supervisor() -> None:
+    core = ready_core()
+    assert core.link_status().supervisor_losses == 0
+    core.on_supervisor_liveliness(True, 0.0)  # the same token again: no loss
+    core.on_supervisor_liveliness(False, 0.1)
+    core.on_supervisor_liveliness(False, 0.2)  # already gone: counted once
+    assert core.link_status().supervisor_losses == 1
+    core.on_supervisor_liveliness(True, 0.3)
+    core.on_supervisor_liveliness(False, 0.4)
+    assert core.link_status().supervisor_losses == 2
+
+
 def test_shutdown_and_reset_frames_use_the_driver_counter() -> None:
     core = ready_core()
     a = core.on_command(cmd(100, 0.01), 0.0).frame

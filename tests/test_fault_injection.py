@@ -10,6 +10,7 @@ firmware ≤ its 250 ms command timeout + 50 ms.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -264,6 +265,42 @@ def test_sigkill_of_the_supervisor_the_driver_stops_the_motor(live: LiveSession)
     print(f"kill supervisor: motor disabled after {device_s * 1000:.1f} ms device, {wall_s * 1000:.1f} ms wall")
     assert device_s <= DRIVER_DEADLINE_S and wall_s <= DRIVER_DEADLINE_S
     live.wait_for(lambda: any(e.kind == "supervisor_lost" for e in live.events), 2.0, "supervisor_lost")
+
+
+def test_a_restarted_supervisor_holds_the_motor_until_an_operator_reset(live: LiveSession) -> None:
+    """DESIGN §3: faults latch until an operator resets. A supervisor started again mid-session (as a process
+    manager would) must not resume the plan on its own: the driver's ``LinkStatus.supervisor_losses`` tells it
+    it is not the first, and it latches ``supervisor_restarted``."""
+    proc = Path(f"/proc/{live.pids['supervisor']}")
+    argv = [a.decode() for a in proc.joinpath("cmdline").read_bytes().rstrip(b"\0").split(b"\0")]
+    env = dict(kv.decode().split("=", 1) for kv in proc.joinpath("environ").read_bytes().split(b"\0") if b"=" in kv)
+    cwd = os.readlink(proc / "cwd")
+    t_ns = live.kill("supervisor")
+    live.motor_off_after(t_ns)
+    off_ns = next(s.host_rx_ns for s in live.samples if s.host_rx_ns > t_ns and not s.flags & FLAG_MOTOR_ENABLED)
+    live.wait_for(lambda: any(e.kind == "supervisor_lost" for e in live.events), 2.0, "supervisor_lost")
+    n_states, n_events = len(live.states), len(live.events)
+    with open(live.run_dir / "supervisor.log", "a") as log:
+        p = subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                             start_new_session=True)
+    live.pids["supervisor (restarted)"] = p.pid  # close() kills it
+    live.wait_for(lambda: any(e.kind == "supervisor_alive" for e in live.events[n_events:]), 20.0,
+                  "the restarted supervisor's token")
+
+    def latched() -> bool:
+        return any("supervisor_restarted" in st.faults for _, st in live.states[n_states:])
+
+    live.wait_for(latched, 5.0, "supervisor_restarted latched")
+    before = list(itertools.takewhile(lambda ts: "supervisor_restarted" not in ts[1].faults, live.states[n_states:]))
+    assert all(st.state == "idle" for _, st in before), [(st.state, st.reason) for _, st in before]
+    st = next(st for _, st in live.states[n_states:] if "supervisor_restarted" in st.faults)
+    assert st.state == "fault", st
+    assert max(m.supervisor_losses for m in live.link) == 1
+    time.sleep(1.5)  # held: the motor stayed off from the kill's stop to now
+    assert not any(s.flags & FLAG_MOTOR_ENABLED for s in live.samples if s.host_rx_ns > off_ns), live.log()[-8:]
+    assert live.state().state == "fault" and "supervisor_restarted" in live.state().faults, live.state()
+    live.cli("session", "reset")
+    live.wait_moving()
 
 
 def test_sigkill_of_the_driver_the_firmware_stops_the_motor(live: LiveSession) -> None:

@@ -10,7 +10,7 @@ from supervisor.arbiter import CommandArbiter
 from supervisor.config import load_platform
 from supervisor.recovery import RecoveryController, RecoveryInput
 from supervisor.safety_states import State
-from supervisor.supervisor_core import SetpointInput, SupervisorCore, SupervisorInput
+from supervisor.supervisor_core import SUPERVISOR_RESTARTED, SetpointInput, SupervisorCore, SupervisorInput
 from supervisor.watchdog import DetachmentWatchdog, SafetyLimits, WatchdogInput
 
 PARAMS = load_platform()
@@ -153,6 +153,31 @@ def test_core_faults_latch_until_the_cause_clears_and_an_operator_resets():
     tr = core.operator("reset")
     assert tr is not None and tr.state == State.RUNNING
     assert core.step(_inp(2), sp).state == State.RUNNING
+
+
+def test_a_start_hold_keeps_the_motor_stopped_until_released():
+    core = SupervisorCore(PARAMS, LIMITS)
+    sp = SetpointInput(0.02, False)
+    core.hold_start("link_status", "waiting for the driver's link status")
+    step = core.step(_inp(0), sp)
+    assert step.state == State.IDLE and not step.command.enable and step.command.velocity_mps == 0.0
+    core.release_start("link_status")
+    assert core.step(_inp(1), sp).state == State.RUNNING
+
+
+def test_a_restarted_supervisor_latches_until_an_operator_reset():
+    core = SupervisorCore(PARAMS, LIMITS)
+    sp = SetpointInput(0.02, False)
+    core.hold_start("link_status", "waiting")
+    core.step(_inp(0), sp)
+    core.release_start("link_status")
+    core.set_fault(SUPERVISOR_RESTARTED, "the driver lost 1 supervisor before this one")
+    for i in range(1, 50):  # nothing clears it by itself
+        step = core.step(_inp(i), sp)
+        assert step.state == State.FAULT and not step.command.enable
+    tr = core.operator("reset")
+    assert tr is not None and tr.state == State.RUNNING and SUPERVISOR_RESTARTED not in core.active_faults
+    assert core.step(_inp(50), sp).state == State.RUNNING
 
 
 def test_core_device_end_stop_faults_and_reset_clears_it():

@@ -12,7 +12,9 @@ An estimate waits until what it lacks is **settled**: the thing itself has arriv
 * an ``inputs_through`` watermark covers it (a replay says "every sample and set-point up to N is out"
   before a barrier, at its end and when it has waited);
 * or it has waited ``pair_wait_s`` (10 ms live: a late set-point must not hold a stop; a replay waits
-  however long it takes, so the clock never decides), or ``PENDING_MAX`` estimates are queued.
+  however long it takes, so the clock never decides), or ``pending_max`` estimates are queued (64 live; a
+  replay sets more than its window can hold, so how many wait never decides either: a supervisor lagging
+  under load got estimates up to 80 samples ahead of their set-points, each from another sender's link).
 
 An estimate whose set-point does not come gets the latest **earlier** set-point still kept (never a later
 one: which later ones have arrived depends on timing), or None when set-points are stale.
@@ -29,7 +31,7 @@ EARLIER_SETPOINT_SPAN = 128
 """How far back an unpaired estimate looks for an earlier set-point (half the ring: slots a replay window
 ahead may overwrite are never searched)."""
 PENDING_MAX = 64
-"""Estimates held waiting; beyond this the oldest is decided without waiting."""
+"""Estimates held waiting (live); beyond this the oldest is decided without waiting."""
 
 E = TypeVar("E")
 S = TypeVar("S")
@@ -53,8 +55,9 @@ class InputPairing(Generic[E, S]):
     Estimates and set-points are anything with an int ``seq``; ``now_s`` is any monotonic clock.
     """
 
-    def __init__(self, pair_wait_s: float) -> None:
+    def __init__(self, pair_wait_s: float, pending_max: int = PENDING_MAX) -> None:
         self.pair_wait_s = pair_wait_s
+        self.pending_max = pending_max
         self._flags: list[tuple[int, int]] = [(-1, 0)] * KEPT
         self._last_flags = 0
         self._last_sample_seq = -1
@@ -93,7 +96,7 @@ class InputPairing(Generic[E, S]):
             sp = self.own_setpoint(seq)
             flags_here = self._flags[seq % KEPT][0] == seq
             if (sp is None or not flags_here) and not self._settled(seq, sp is not None, flags_here) \
-                    and now_s - arrived < self.pair_wait_s and len(self._pending) <= PENDING_MAX:
+                    and now_s - arrived < self.pair_wait_s and len(self._pending) <= self.pending_max:
                 break
             self._pending.pop(0)
             paired = sp is not None

@@ -36,6 +36,10 @@ from supervisor.session import POLL_S, SessionLauncher, SessionOptions
 
 REPLAY_INPUT_STALE_S = 3600.0
 REPLAY_PAIR_WAIT_S = 60.0
+REPLAY_PENDING_MAX = 256
+"""Estimates the replay's supervisor lets wait for their set-points: more than the replay node's window (128
+samples in flight) can ever hold, so only the set-point itself or an ``inputs_through`` watermark ends a wait —
+never how far the estimates got ahead under load (a full-suite run paired 95 estimates differently)."""
 REPLAY_LINE_PREFIX = "magrehab-replay: "
 RECORDED_TIMEOUT_S = 15.0
 DONE_TIMEOUT_PAD_S = 60.0
@@ -132,7 +136,7 @@ class ReplayLauncher(SessionLauncher):
 
     def _supervisor_args(self) -> list[str]:
         return [*super()._supervisor_args(), f"--input-stale={REPLAY_INPUT_STALE_S:g}",
-                f"--pair-wait={REPLAY_PAIR_WAIT_S:g}", "--no-restart-check"]
+                f"--pair-wait={REPLAY_PAIR_WAIT_S:g}", f"--pending-max={REPLAY_PENDING_MAX}", "--no-restart-check"]
 
     def _start_nodes(self) -> bool:
         opts = self.opts

@@ -40,7 +40,7 @@ from supervisor.bus import Node
 from supervisor.config import load_platform
 from supervisor.errors import UserInputError
 from supervisor.input_freshness import InputFreshness
-from supervisor.input_pairing import InputPairing
+from supervisor.input_pairing import PENDING_MAX, InputPairing
 from supervisor.keys import check_name
 from supervisor.messages import (
     NO_DEVICE_TIME_US,
@@ -110,7 +110,7 @@ class SupervisorShell:
 
     def __init__(self, node: Node, core: SupervisorCore, expected: tuple[str, ...],
                  input_stale_s: float = INPUT_STALE_S, driver: str = "driver", pair_wait_s: float = PAIR_WAIT_S,
-                 restart_check: bool = True) -> None:
+                 restart_check: bool = True, pending_max: int = PENDING_MAX) -> None:
         """``restart_check``: latch ``supervisor_restarted`` when the driver lost a supervisor before this one
         (off in a replay: there is no driver, and the recording's decisions are the reference)."""
         self.node, self.core, self.keys = node, core, node.keys
@@ -119,7 +119,7 @@ class SupervisorShell:
         self.driver = driver
         self.fresh = InputFreshness(input_stale_s)
         self.clock = AwakeClock(AWAKE_MAX_GAP_S)
-        self.pairing: InputPairing[Estimate, Setpoint] = InputPairing(pair_wait_s)
+        self.pairing: InputPairing[Estimate, Setpoint] = InputPairing(pair_wait_s, pending_max)
         self.barriers_applied = 0
         self.seen_nodes: set[str] = set()
         self._last_est: Estimate | None = None
@@ -302,6 +302,16 @@ def _positive(text: str) -> float:
     return v
 
 
+def _count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 1 <= v <= 100_000:
+        raise argparse.ArgumentTypeError(f"expected 1-100000, got {v}")
+    return v
+
+
 def _node_list(text: str) -> tuple[str, ...]:
     try:
         return tuple(check_name(n.strip(), "--expect node") for n in text.split(",") if n.strip())
@@ -322,6 +332,9 @@ def main(argv: list[str]) -> int:
                              f"(default {INPUT_STALE_S:g}).")
     parser.add_argument("--pair-wait", type=_positive, default=PAIR_WAIT_S, metavar="S",
                         help="Longest wait of an estimate for its set-point and sample (default 0.01; replay: long).")
+    parser.add_argument("--pending-max", type=_count, default=PENDING_MAX, metavar="N",
+                        help=f"Estimates that may wait for their set-points (default {PENDING_MAX}; replay: more "
+                             "than its window).")
     parser.add_argument("--no-restart-check", dest="restart_check", action="store_false",
                         help="Start without the driver's word on earlier supervisors (a replay: there is no driver).")
     args = parse_node_args(parser, argv)
@@ -329,7 +342,7 @@ def main(argv: list[str]) -> int:
     core = SupervisorCore(load_platform(args.platform), SafetyLimits(ns.peak_force_n, ns.critical_offset_m))
     node = open_node(args, NODE_NAME)
     shell = SupervisorShell(node, core, ns.expect, ns.input_stale, pair_wait_s=ns.pair_wait,
-                            restart_check=ns.restart_check)
+                            restart_check=ns.restart_check, pending_max=ns.pending_max)
     try:
         shell.start()
         node.run()

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from supervisor.input_pairing import PENDING_MAX, InputPairing
+from supervisor.replay_session import REPLAY_PENDING_MAX
 
 LIVE_WAIT_S = 0.010
 REPLAY_WAIT_S = 60.0
@@ -85,6 +86,25 @@ def test_too_many_waiting_releases_the_oldest() -> None:
         p.estimate(Est(s), 0.0)
     assert [d[0] for d in _decided(p)] == [0]
     assert p.waiting == PENDING_MAX
+
+
+def test_a_replay_lets_estimates_run_a_whole_window_ahead_of_their_setpoints() -> None:
+    """A lagging supervisor can get the estimator's link far ahead of the replay node's (seen: 80 samples).
+    With the replay's limit every estimate still gets its own set-point; the live limit would have decided
+    the oldest without theirs, so how far ahead they ran would change the decisions."""
+    ahead = 130  # more than the replay window (128)
+    for pending_max, paired in ((REPLAY_PENDING_MAX, ahead), (PENDING_MAX, PENDING_MAX)):
+        p = InputPairing(REPLAY_WAIT_S, pending_max)
+        out = []
+        for s in range(ahead):
+            p.estimate(Est(s), 0.0)
+            out += _decided(p)
+        for s in range(ahead):
+            p.sample(s, 0)
+            p.setpoint(Sp(s, s * 0.01))
+            out += _decided(p)
+        assert [d[0] for d in out] == list(range(ahead))
+        assert sum(d[3] for d in out) == paired, pending_max
 
 
 @settings(max_examples=200, deadline=None)

@@ -179,8 +179,8 @@ class ReplayLauncher(SessionLauncher):
                     if "drained=False" in done:
                         self.outcome.failures.append(f"replay incomplete: {self.done_line}")
                     return
-                if self._signals:
-                    self.outcome.reason = "interrupted by the operator"
+                if self._signals or self._console_lost:
+                    self.outcome.reason = self._interrupted_reason()
                     return
                 if self._check_processes():
                     return

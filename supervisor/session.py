@@ -19,6 +19,7 @@ Why it looks like this (docs/architecture.md, "A session"):
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -72,7 +73,11 @@ LAUNCHER_VIEW_HZ = 50.0
 its panel, its end line and its motor-stopped check need no more, and at 1 kHz every stream in full cost it
 ~20 % of a core that the 2-core pipeline needs."""
 DOWNSAMPLED_TOPICS = ("sample", "estimate", "setpoint")
+"""... and the bundle keys that carry them (a node behind sends its backlog bundled: supervisor/bundle.py)."""
 LAUNCHER_LINE_PREFIX = "magrehab-session: "
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""Each ends the session cleanly (motor stop, nodes stopped, recording closed). SIGHUP too: an operator's SSH
+session that drops would otherwise kill the launcher and leave the nodes running the protocol unwatched."""
 
 
 def default_session_name(now: datetime | None = None) -> str:
@@ -184,6 +189,9 @@ class SessionLauncher:
         self.procs: list[NodeProcess] = []
         self.outcome = _Outcome()
         self._signals = 0
+        self._hangup = False
+        self._console_lost = False
+        """Our stdout went away (a closed pipe): the operator can no longer see the session, so it ends."""
         self._protocol_started_s: float | None = None
         self._recent_samples: deque[Sample] = deque(maxlen=512)
         self._stop_sent_s: float | None = None
@@ -222,7 +230,7 @@ class SessionLauncher:
         from supervisor.viz_launch import offer_recovery
 
         offer_recovery(self.record_path.parent, opts.recover, self._say)
-        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        previous = {s: signal.signal(s, self._on_signal) for s in STOP_SIGNALS}
         self.node = Node(self._bus(CLI_NODE), self.keys, CLI_NODE)
         try:
             self.node.open()
@@ -231,8 +239,10 @@ class SessionLauncher:
             if self._start_nodes():
                 self._watch()
         finally:
-            self._stop_motor()
-            self._stop_nodes()
+            try:
+                self._stop_motor()
+            finally:  # whatever went wrong above, the nodes are stopped: none is left running on its own
+                self._stop_nodes()
             if self._bus_open:
                 self.node.poll(0.0)  # the nodes' final node_status (the end line's counts)
             self.node.close()
@@ -264,8 +274,12 @@ class SessionLauncher:
             from supervisor.session_credentials import identity_file, load_auth
 
             auth = load_auth(identity_file(self.credentials, name), self.keys)
+            from supervisor.bundle import BUNDLERS
+
+            senders = sorted({n for t in DOWNSAMPLED_TOPICS for n in BUNDLERS.get(t, ())})
+            keys = [getattr(self.keys, t) for t in DOWNSAMPLED_TOPICS] + [self.keys.bundle(n) for n in senders]
             extra["downsampling"] = [{"messages": ["put"], "flows": ["ingress"], "rules": [
-                {"key_expr": getattr(self.keys, t), "freq": LAUNCHER_VIEW_HZ} for t in DOWNSAMPLED_TOPICS]}]
+                {"key_expr": k, "freq": LAUNCHER_VIEW_HZ} for k in keys]}]
         return BusConfig(listen=mesh.listen, connect=mesh.connect + self.opts.connect, auth=auth, extra=extra)
 
     def _node_args(self, name: str) -> list[str]:
@@ -451,8 +465,8 @@ class SessionLauncher:
                 if now >= next_show:
                     show(now)
                     next_show = now + period
-                if self._signals:
-                    self.outcome.reason = "interrupted by the operator"
+                if self._signals or self._console_lost:
+                    self.outcome.reason = self._interrupted_reason()
                     return
                 if self._check_processes():
                     return
@@ -572,12 +586,33 @@ class SessionLauncher:
         return 1 if self.outcome.failures else 0
 
     # -- helpers ---------------------------------------------------------------------------------------
-    def _on_signal(self, *_a: object) -> None:
+    def _on_signal(self, signum: int, _frame: object = None) -> None:
         self._signals += 1
+        self._hangup = self._hangup or signum == signal.SIGHUP
+
+    def _interrupted_reason(self) -> str:
+        if self._console_lost:
+            return "the launcher's output went away (stdout closed)"
+        return "the operator's terminal hung up (SIGHUP)" if self._hangup else "interrupted by the operator"
 
     def _say(self, text: str) -> None:
-        self.out.write(LAUNCHER_LINE_PREFIX + text + "\n")
-        self.out.flush()
+        """One line on stdout. If nobody reads it any more (a closed pipe), the session is ended as if the
+        operator had pressed Ctrl-C (``_console_lost``), and stdout goes to /dev/null: a write that fails
+        must not skip the motor stop and leave the nodes running on their own (seen: a Zenoh panic on exit,
+        six orphaned nodes)."""
+        if self._console_lost:
+            return
+        try:
+            self.out.write(LAUNCHER_LINE_PREFIX + text + "\n")
+            self.out.flush()
+        except (BrokenPipeError, ValueError):  # ValueError: the file object was closed
+            self._console_lost = True
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, self.out.fileno())
+                os.close(devnull)
+            with contextlib.suppress(OSError):
+                sys.stderr.write(f"magrehab: warning: {self._interrupted_reason()}: stopping the session\n")
 
 
 def run_session(opts: SessionOptions) -> int:

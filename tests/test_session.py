@@ -165,3 +165,46 @@ def test_a_node_that_never_joins_the_bus_is_started_again(tmp_path: Path) -> Non
     assert "all nodes up" in out and "died unexpectedly" not in out + err, out
     assert json.loads(pids.read_text())["driver"] != stopped
     assert not Path(f"/proc/{stopped}").exists(), "the hung driver is still running"  # killed and reaped
+
+
+@pytest.mark.parametrize("how", ["stdout closed", "SIGHUP"])
+def test_losing_the_operator_console_ends_the_session_cleanly(tmp_path: Path, how: str) -> None:
+    """The launcher's reader going away (a closed pipe) or its terminal hanging up (SIGHUP: a dropped SSH
+    session) ends the session as Ctrl-C does: motor stopped, every node stopped, the recording closed. Before,
+    the first left a Zenoh panic and the second the default SIGHUP death, each with six nodes running on."""
+    from viz.recordings import has_footer
+
+    run, rec = tmp_path / "run", tmp_path / "s.rrd"
+    proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", "--duration", "60", "--no-status",
+                             "--run-dir", str(run), "--viewer", "none", "--record", str(rec)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pids: dict[str, int] = {}
+    try:
+        deadline = time.monotonic() + 60
+        while "all nodes up" not in (line := proc.stdout.readline()):
+            assert line and time.monotonic() < deadline, "the session never came up"
+        pids = json.loads((run / "pids.json").read_text())
+        time.sleep(1.0)
+        if how == "SIGHUP":
+            proc.send_signal(signal.SIGHUP)
+            out = proc.stdout.read()
+        else:
+            proc.stdout.close()
+            out = ""
+        proc.wait(timeout=45)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        left = [n for n, p in pids.items() if Path(f"/proc/{p}").exists()]
+        for n in left:
+            os.kill(pids[n], signal.SIGKILL)
+    assert proc.returncode == 0, err[-2000:]
+    assert not left, f"nodes left running: {left}"
+    assert "Traceback" not in err and "panicked" not in err, err[-2000:]
+    if how == "SIGHUP":
+        assert "ended: the operator's terminal hung up (SIGHUP)" in out and "motor stopped" in out, out[-1500:]
+    else:
+        assert "warning: the launcher's output went away (stdout closed): stopping the session" in err, err
+    assert has_footer(rec)  # closed and finalized, as after any normal end

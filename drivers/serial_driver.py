@@ -51,8 +51,6 @@ TICK_PERIOD_S = 0.010
 AWAKE_MAX_GAP_S = 0.040
 """Between two readings of the core's clock (the tick reads it every 10 ms, the reader per frame), more than
 this is a host stall (supervisor/awake_clock.py)."""
-PUBLISH_BATCH_MAX = 64
-"""Most samples (and device events) the publisher thread puts out in one go: 64 ms of backlog at 1 kHz."""
 STATUS_PERIOD_S = 1.0
 REJECT_EVENT_PERIOD_S = 1.0
 """At most one ``command_rejected`` Event per second (with the count), so a rogue flood cannot flood events."""
@@ -170,7 +168,6 @@ class SerialDriverNode:
         for key, type_ in ((keys.sample, bus.Sample), (keys.device_event, bus.DeviceEvent),
                            (keys.link_status, bus.LinkStatus), (keys.events, bus.Event)):
             node.publisher(key, type_)  # declared here so the reader thread never races a declaration
-        node.declare_bundle_publisher()  # the publisher thread's backlogs (publish_batch)
         node.subscribe(keys.command, bus.Command, self._on_command)
         node.subscribe(keys.control, bus.Control, self._on_control)
         node.subscribe(keys.inject, bus.Inject, self._on_inject)
@@ -181,28 +178,10 @@ class SerialDriverNode:
         self._reader.start()
 
     def _publish_loop(self) -> None:
-        """Publish what the reader queued, in order; what queued up while the last put ran goes out as one
-        bundle (natural batching: a sample never waits for others, but a backlog costs one put, not one per
-        sample — the catch-up after a host freeze, or 1 kHz on 2 cores; supervisor/bundle.py)."""
-        publish_batch = self.node.publish_batch
-        get, get_nowait = self._outbox.get, self._outbox.get_nowait
-        done = False
-        while not done:
-            item = get()
-            if item is None:
-                return
-            batch = [item]
-            while len(batch) < PUBLISH_BATCH_MAX:
-                try:
-                    more = get_nowait()
-                except queue.Empty:
-                    break
-                if more is None:
-                    done = True
-                    break
-                batch.append(more)
+        publish = self.node.publish
+        while (item := self._outbox.get()) is not None:
             with contextlib.suppress(Exception):  # the bus going away at shutdown must not kill the thread
-                publish_batch(batch)
+                publish(*item)
 
     def shutdown(self) -> None:
         """STOP to the device first, then stop reading, close the port, say goodbye on the bus."""

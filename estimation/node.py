@@ -59,7 +59,7 @@ def main(argv: list[str]) -> int:
     args = parse_node_args(node_parser("estimation.node", "The estimator node (EKFs) of a session."), argv)
     params = load_platform(args.platform)
     estimator = DualEstimator(params)
-    node = open_node(args, NODE_NAME, batch_backlog=True)
+    node = open_node(args, NODE_NAME)
     keys = node.keys
 
     def on_sample(s: Sample) -> None:

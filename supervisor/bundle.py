@@ -1,4 +1,4 @@
-"""Bundles: many per-sample messages in one Zenoh put — a replay at ``--speed max``, and a live node's backlog.
+"""Bundles: many per-sample messages in one Zenoh put, for a replay at ``--speed max``.
 
 Why: on this 2-core machine every put and every delivery costs 30-170 µs of wakeups and GIL hand-offs, far
 more than the work a message asks for (docs/performance.md, "Where the CPU goes"): a replay spent half its estimator's
@@ -10,13 +10,9 @@ The rules (the runtime is ``supervisor.bus.Node``):
 
 * only the per-sample streams travel in bundles (``BUNDLED_TOPICS``); Events, states, Controls and
   injections are always single puts, so every subscriber — the launcher, the CLI — still sees them;
-* a node bundles its outputs while it handles a bundle, and — live, ``Node(batch_backlog=True)``: the
-  estimator, the scheduler, the supervisor — while it works through a backlog (more than one message
-  queued when it takes one); the driver puts the samples it has read together as one bundle. A keeping-up
-  session (one message at a time) never sees a bundle; an overloaded one (1 kHz on 2 cores, the catch-up
-  after a host freeze) pays one put and one delivery per backlog instead of per message (natural batching:
-  no message waits for a bundle to fill). Every receiver takes a bundled topic's bundles too (the default
-  of ``Node.subscribe``), the driver its commands, each checked as always;
+* a node bundles its outputs only while it handles a bundle: live sessions, where the driver publishes
+  single samples, never see one, and the driver never subscribes to bundles (its commands stay single
+  puts, checked as always);
 * a bundle's sender is the last chunk of its key, ``magrehab/<session>/bundle/<node>``, and a receiver
   takes from it only the topics that sender bundles (``BUNDLERS``); the ACL lets only the supervisor put
   on its own bundle key (it carries commands) and only the replay node on its own;
@@ -30,7 +26,7 @@ from collections.abc import Mapping
 import msgspec
 
 BUNDLERS: Mapping[str, tuple[str, ...]] = {
-    "sample": ("replay", "driver"), "setpoint": ("replay", "scheduler"), "truth": ("replay",),
+    "sample": ("replay",), "setpoint": ("replay",), "truth": ("replay",),
     "estimate": ("estimator",), "command": ("supervisor",),
 }
 """``SessionKeys`` topic → the nodes (by bus identity) whose bundles may carry it. A receiver subscribes to

@@ -161,16 +161,11 @@ class Node:
     (or ``poll()``), in arrival order. Malformed payloads are counted in ``dropped_malformed`` and dropped.
     """
 
-    def __init__(self, config: BusConfig, keys: SessionKeys, name: str, ordered: bool = True,
-                 batch_backlog: bool = False) -> None:
+    def __init__(self, config: BusConfig, keys: SessionKeys, name: str, ordered: bool = True) -> None:
         """``ordered``: callbacks on Zenoh's receiving thread (``direct``: one sender's messages in the order
         sent, what the session's nodes need); False for short-lived joiners (the CLI), which use zenoh-python's
-        default relay threads. ``batch_backlog``: while ``poll`` works through more than one queued message,
-        this node's outputs on bundled topics go out as bundles (supervisor/bundle.py: natural batching)."""
+        default relay threads."""
         self.config = config
-        self.batch_backlog = batch_backlog
-        self.backlog_bundles = 0
-        """Drains that went out bundled (``backlog_drains`` in its status: how often it was behind)."""
         self._wrap = direct if ordered else (lambda fn: fn)
         self.keys = keys
         self.name = check_name(name, "node name")
@@ -306,45 +301,14 @@ class Node:
             pub.put(payload)
         return len(payloads)
 
-    def publish_batch(self, items: list[tuple[str, msgspec.Struct]]) -> None:
-        """Put ``items`` in order, those of bundled topics together as bundles (a backlog read at once: the
-        driver's samples). Safe from a thread other than the handler thread: it never touches the handler's
-        bundle (publishers must be declared first, ``publisher`` and ``declare_bundle_publisher``)."""
-        writer: BundleWriter | None = None
-        pending = 0
-        for key, msg in items:
-            payload = self._codecs[key].encode(msg)
-            topic = self._topic_of.get(key)
-            if topic in BUNDLED_TOPICS and len(items) > 1:
-                writer = writer or BundleWriter()
-                writer.add(topic, payload)
-                pending += 1
-                continue
-            if writer is not None and pending:
-                self._put_bundles(writer)
-                pending = 0
-            self._publishers[key].put(payload)
-        if writer is not None and pending:
-            self._put_bundles(writer)
-
-    def _put_bundles(self, writer: BundleWriter) -> None:
-        pub = self._publishers[self._bundle_key]
-        for payload in writer.take():
-            pub.put(payload)
-
-    def declare_bundle_publisher(self) -> None:
-        """Declare this node's bundle publisher now (before another thread uses ``publish_batch``)."""
-        self._bundle_publisher()
-
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Put raw bytes (tests and fault injection: deliberately malformed payloads)."""
         self.session.put(key, payload, congestion_control=_BLOCK)
 
     # -- receiving -----------------------------------------------------------------------------------
-    def subscribe(self, key: str, type_: type[msgspec.Struct], handler: Handler, bundled: bool = True) -> None:
+    def subscribe(self, key: str, type_: type[msgspec.Struct], handler: Handler, bundled: bool = False) -> None:
         """Call ``handler(msg)`` on the handler thread for each well-formed ``type_`` message on ``key``;
-        ``bundled``: also for those that come in other nodes' bundles (supervisor/bundle.py) — the default: a
-        node behind sends its backlog bundled, and a subscriber must not miss it."""
+        ``bundled``: also for those that come in other nodes' bundles (supervisor/bundle.py)."""
         self._handlers[key] = (Codec(type_), handler)
         self.dropped_malformed.setdefault(key, 0)
         self.received.setdefault(key, 0)
@@ -404,36 +368,22 @@ class Node:
         self._timers.append([time.monotonic() + period_s, period_s, fn])
 
     def poll(self, timeout_s: float = 0.0) -> int:
-        """Handle what has arrived (waiting up to ``timeout_s`` for the first item); returns items handled.
-
-        With ``batch_backlog``, a drain that starts with more than one item queued puts its bundled-topic
-        outputs out as bundles when it ends (``flush_bundle``; other outputs flush what is collected first)."""
+        """Handle what has arrived (waiting up to ``timeout_s`` for the first item); returns items handled."""
         n = 0
         deadline = time.monotonic() + timeout_s
-        batching = False
-        try:
-            while True:
-                wait = self._run_timers(deadline)
-                try:
-                    item = self._inbox.get(timeout=wait) if wait > 0 else self._inbox.get_nowait()
-                except queue.Empty:
-                    if time.monotonic() >= deadline:
-                        return n
-                    continue
-                if item is _STOP:
+        while True:
+            wait = self._run_timers(deadline)
+            try:
+                item = self._inbox.get(timeout=wait) if wait > 0 else self._inbox.get_nowait()
+            except queue.Empty:
+                if time.monotonic() >= deadline:
                     return n
-                if (self.batch_backlog and not batching and self._bundle_out is None
-                        and not self._inbox.empty()):
-                    batching = True
-                    self.backlog_bundles += 1
-                    self.counters["backlog_drains"] = self.backlog_bundles
-                    self.start_bundle()
-                self._dispatch(item)
-                n += 1
-                deadline = 0.0  # after the first item, only drain what is already queued
-        finally:
-            if batching:
-                self._call("bundle", self.flush_bundle, False)
+                continue
+            if item is _STOP:
+                return n
+            self._dispatch(item)
+            n += 1
+            deadline = 0.0  # after the first item, only drain what is already queued
 
     def run(self) -> None:
         """Handle messages and timers until ``stop()`` (or SIGINT/SIGTERM after install_signal_handlers)."""

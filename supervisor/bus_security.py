@@ -41,7 +41,7 @@ SENDERS: Mapping[str, tuple[str, ...]] = {
 }
 """Topic (``SessionKeys`` attribute) → the only identities whose puts on it a receiving node accepts."""
 
-OPEN_BUNDLES = ("driver", "estimator", "scheduler")
+OPEN_BUNDLES = ("estimator",)
 """Nodes whose bundles (supervisor/bundle.py) anyone may put; a restricted sender's own bundle key (it may carry
 its restricted topics) is accepted only from that sender, like its topics."""
 

@@ -107,11 +107,9 @@ def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None 
     return NodeArgs(keys=keys, bus=bus, platform=ns.platform, extra=ns)
 
 
-def open_node(args: NodeArgs, name: str, *, signals: bool = True, batch_backlog: bool = False) -> Node:
-    """Open the node's bus session (and, from the main thread, make SIGINT/SIGTERM end ``run()``).
-
-    ``batch_backlog``: a node on the per-sample path bundles its outputs while it is behind (``bus.Node``)."""
-    node = Node(args.bus, args.keys, name, batch_backlog=batch_backlog)
+def open_node(args: NodeArgs, name: str, *, signals: bool = True) -> Node:
+    """Open the node's bus session (and, from the main thread, make SIGINT/SIGTERM end ``run()``)."""
+    node = Node(args.bus, args.keys, name)
     if signals:
         node.install_signal_handlers()
     try:

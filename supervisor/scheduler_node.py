@@ -54,7 +54,7 @@ def main(argv: list[str]) -> int:
     params = load_platform(args.platform)
     protocol = load_protocol(args.extra.protocol, params)
     scheduler = TrajectoryScheduler(protocol, params)
-    node = open_node(args, NODE_NAME, batch_backlog=True)
+    node = open_node(args, NODE_NAME)
     keys = node.keys
     done_reported = False
     stopped = False  # an operator / launcher stop ended the run early

@@ -73,7 +73,6 @@ LAUNCHER_VIEW_HZ = 50.0
 its panel, its end line and its motor-stopped check need no more, and at 1 kHz every stream in full cost it
 ~20 % of a core that the 2-core pipeline needs."""
 DOWNSAMPLED_TOPICS = ("sample", "estimate", "setpoint")
-"""... and the bundle keys that carry them (a node behind sends its backlog bundled: supervisor/bundle.py)."""
 LAUNCHER_LINE_PREFIX = "magrehab-session: "
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 """Each ends the session cleanly (motor stop, nodes stopped, recording closed). SIGHUP too: an operator's SSH
@@ -274,12 +273,8 @@ class SessionLauncher:
             from supervisor.session_credentials import identity_file, load_auth
 
             auth = load_auth(identity_file(self.credentials, name), self.keys)
-            from supervisor.bundle import BUNDLERS
-
-            senders = sorted({n for t in DOWNSAMPLED_TOPICS for n in BUNDLERS.get(t, ())})
-            keys = [getattr(self.keys, t) for t in DOWNSAMPLED_TOPICS] + [self.keys.bundle(n) for n in senders]
             extra["downsampling"] = [{"messages": ["put"], "flows": ["ingress"], "rules": [
-                {"key_expr": k, "freq": LAUNCHER_VIEW_HZ} for k in keys]}]
+                {"key_expr": getattr(self.keys, t), "freq": LAUNCHER_VIEW_HZ} for t in DOWNSAMPLED_TOPICS]}]
         return BusConfig(listen=mesh.listen, connect=mesh.connect + self.opts.connect, auth=auth, extra=extra)
 
     def _node_args(self, name: str) -> list[str]:

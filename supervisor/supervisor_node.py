@@ -340,7 +340,7 @@ def main(argv: list[str]) -> int:
     args = parse_node_args(parser, argv)
     ns = args.extra
     core = SupervisorCore(load_platform(args.platform), SafetyLimits(ns.peak_force_n, ns.critical_offset_m))
-    node = open_node(args, NODE_NAME, batch_backlog=True)
+    node = open_node(args, NODE_NAME)
     shell = SupervisorShell(node, core, ns.expect, ns.input_stale, pair_wait_s=ns.pair_wait,
                             restart_check=ns.restart_check, pending_max=ns.pending_max)
     try:

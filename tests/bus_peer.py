@@ -8,8 +8,6 @@ Roles:
   echo  republish every Control received on the control key as an Event (ping-pong benchmark).
   relay an estimator stand-in (name it ``estimator``): an Estimate per Sample, Samples also out of bundles
         (supervisor/bundle.py); a report Event every 0.1 s like ``sink``.
-  laggard  a relay with ``batch_backlog`` that stalls 50 ms at every sample with seq % 100 == 50, so a backlog
-        builds up behind it (natural batching: its answers to a backlog go out bundled).
 Prints "ready" once its subscriptions are declared; exits 0 on SIGTERM after closing cleanly.
 """
 
@@ -35,22 +33,19 @@ def main(argv: list[str]) -> int:
     lowlatency = (argv[5] if len(argv) > 5 else "lowlatency") == "lowlatency"
     keys = SessionKeys(session)
     cfg = BusConfig(listen=endpoints([listen]), connect=endpoints([connect]), lowlatency=lowlatency)
-    node = Node(cfg, keys, name, batch_backlog=role == "laggard")
-    relaying = role in ("relay", "laggard")
+    node = Node(cfg, keys, name)
     node.install_signal_handlers()
     node.open()
     state = {"received": 0, "in_order": True, "last_seq": -1}
 
-    if role in ("sink", "relay", "laggard"):
+    if role in ("sink", "relay"):
         def on_sample(s: Sample) -> None:
             if s.seq != state["last_seq"] + 1:
                 state["in_order"] = False
             state["last_seq"] = s.seq
             state["received"] += 1
-            if relaying:
+            if role == "relay":
                 node.publish(keys.estimate, estimate_of(s))
-            if role == "laggard" and s.seq % 100 == 50:
-                time.sleep(0.05)
 
         def report() -> None:
             node.publish(keys.events, Event(
@@ -58,10 +53,9 @@ def main(argv: list[str]) -> int:
                 text="", data={"received": state["received"], "in_order": state["in_order"],
                                "malformed": node.dropped_malformed[keys.sample],
                                "malformed_bundles": node.dropped_malformed.get("bundle", 0),
-                               "bundles": node.received.get("bundle", 0),
-                               "backlog_drains": node.backlog_bundles}))
+                               "bundles": node.received.get("bundle", 0)}))
 
-        node.subscribe(keys.sample, Sample, on_sample, bundled=relaying)
+        node.subscribe(keys.sample, Sample, on_sample, bundled=role == "relay")
         node.every(0.1, report)
     elif role == "echo":
         def on_control(c: Control) -> None:

@@ -47,9 +47,7 @@ def test_garbage_is_not_a_bundle(payload: bytes) -> None:
 
 def test_who_may_bundle_what() -> None:
     assert admitted("sample", "replay") and admitted("estimate", "estimator") and admitted("command", "supervisor")
-    assert admitted("sample", "driver") and admitted("setpoint", "scheduler")  # live backlogs (natural batching)
     assert not admitted("command", "replay")  # only the supervisor's bundles carry commands
-    assert not admitted("command", "driver") and not admitted("estimate", "scheduler")
     assert not admitted("sample", "estimator")
     assert not admitted("control", "replay") and not admitted("events", "supervisor")  # never bundled
     assert set(BUNDLERS) == {"sample", "setpoint", "truth", "estimate", "command"}
@@ -106,39 +104,6 @@ def test_bundles_arrive_in_order_and_answers_come_bundled() -> None:
     assert code == 0, peer.stderr.read()
 
 
-@pytest.mark.integration
-@pytest.mark.timeout(60)
-def test_a_node_behind_answers_its_backlog_bundled_and_nothing_is_lost() -> None:
-    """Natural batching (``Node(batch_backlog=True)``): single samples in, the peer stalls now and then; what
-    queued meanwhile is answered with bundles, every estimate arrives once, in order, to a plain subscriber."""
-    keys = _session()
-    ports = dict(zip(["driver", "estimator"], free_tcp_ports(2), strict=True))
-    peer = _spawn("laggard", keys, "estimator", f"tcp/127.0.0.1:{ports['estimator']}",
-                  f"tcp/127.0.0.1:{ports['driver']}")
-    node = Node(BusConfig.loopback_mesh(ports, "driver"), keys, "driver")
-    try:
-        node.open()
-        reports: list[dict] = []
-        estimates: list[int] = []
-        node.subscribe(keys.events, Event, lambda e: reports.append(dict(e.data)) if e.kind == "report" else None)
-        node.subscribe(keys.estimate, Estimate, lambda e: estimates.append(e.seq))  # bundled: the default
-        pub = node.publisher(keys.sample, type(_sample(0)))
-        _wait(node, lambda: pub.matching_status.matching and reports, 10)
-        n = 400
-        for seq in range(n):
-            node.publish(keys.sample, _sample(seq))  # one put each, as the driver does when it keeps up
-            node.poll(0.001)
-        _wait(node, lambda: len(estimates) >= n and reports[-1]["received"] >= n, 20)
-        assert estimates == list(range(n))  # once each, in order, single or bundled
-        assert reports[-1]["backlog_drains"] >= 3, reports[-1]  # its stalls at 50, 150, 250, 350
-        assert 3 <= node.received["bundle"] < n // 4, node.received  # backlogs went out as bundles
-        assert node.received[keys.estimate] == n
-    finally:
-        code = _terminate(peer)
-        node.close()
-    assert code == 0, peer.stderr.read()
-
-
 def test_the_acl_guards_the_bundle_keys_like_their_topics() -> None:
     from supervisor.bus_security import AccessPolicy
     from supervisor.keys import SessionKeys
@@ -146,7 +111,6 @@ def test_the_acl_guards_the_bundle_keys_like_their_topics() -> None:
     keys = SessionKeys("s")
     rules = {r["id"]: r["key_exprs"] for r in AccessPolicy(keys).to_json()["rules"] if "key_exprs" in r}
     assert keys.bundle("estimator") in rules["puts-in"]  # anyone, like estimates
-    assert keys.bundle("driver") in rules["puts-in"] and keys.bundle("scheduler") in rules["puts-in"]
     assert keys.bundle("supervisor") not in rules["puts-in"] and keys.bundle("replay") not in rules["puts-in"]
     assert keys.bundle("supervisor") in rules["puts-in-supervisor"]  # it carries commands
     assert keys.bundle("replay") in rules["puts-in-replay"]

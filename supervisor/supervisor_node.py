@@ -78,7 +78,6 @@ PAIR_WAIT_S = 0.010
 """How long an estimate waits for the set-point of its own sample (both leave their nodes ~together)."""
 INPUTS_THROUGH_KIND = "inputs_through"
 """Event kind (``data={"seq": N}``): every sample and set-point up to seq N has been published."""
-"""Estimates held waiting for their set-points; beyond this the oldest is decided without waiting."""
 OPERATOR_ACTIONS = ("pause", "resume", "stop", "reset")
 DRIVER_LINK_EVENTS = {"link_fault", "link_restored"}
 LINK_STATUS_HOLD = "link_status"

@@ -103,6 +103,29 @@ class HostStallMonitor:
         self._pump.join(2)
 
 
+@dataclasses.dataclass(frozen=True)
+class LaunchLine:
+    """How a running process was started (``/proc/<pid>``), to start it again the same way after a kill."""
+
+    argv: list[str]
+    env: dict[str, str]
+    cwd: str
+
+    @classmethod
+    def of(cls, pid: int) -> LaunchLine:
+        proc = Path(f"/proc/{pid}")
+        argv = [a.decode() for a in proc.joinpath("cmdline").read_bytes().rstrip(b"\0").split(b"\0")]
+        env = dict(kv.decode().split("=", 1) for kv in proc.joinpath("environ").read_bytes().split(b"\0")
+                   if b"=" in kv)
+        return cls(argv, env, os.readlink(proc / "cwd"))
+
+    def start(self, log: Path) -> subprocess.Popen:
+        """The same command again, its output appended to ``log``, in a session of its own."""
+        with open(log, "a") as out:
+            return subprocess.Popen(self.argv, cwd=self.cwd, env=self.env, stdin=subprocess.DEVNULL, stdout=out,
+                                    stderr=out, start_new_session=True)
+
+
 def rss_kib(pid: int) -> int | None:
     """VmRSS of ``pid`` in KiB (None once the process is gone)."""
     try:

@@ -41,12 +41,11 @@ import os
 import random
 import re
 import signal
-import subprocess
 import time
 from pathlib import Path
 
 import pytest
-from session_harness import STALL_FAULTS, LiveSession
+from session_harness import STALL_FAULTS, LaunchLine, LiveSession
 
 from drivers.protocol import FLAG_MOTOR_ENABLED
 from supervisor.session import JOIN_RESTART_S
@@ -217,7 +216,7 @@ class Chaos:
         assert "→ running" in out, out
 
     # -- restarting a node with its own command line -------------------------------------------------------
-    def restart(self, name: str, argv: list[str], env: dict[str, str], cwd: str) -> None:
+    def restart(self, name: str, launch: LaunchLine) -> None:
         """Start the killed node again, as a process manager would, and wait for its token. A restart that
         hangs joining the bus (the Zenoh start-up deadlock the launcher also handles: session.JOIN_RESTART_S)
         gets its stacks dumped to its log (SIGUSR1), is killed and started once more (counted)."""
@@ -225,10 +224,7 @@ class Chaos:
         with contextlib.suppress(AssertionError):  # the observer may already have seen the old token go
             live.wait_for(lambda: not live.alive.get(name, False), 2.0, f"{name}'s old token gone")
         for attempt in range(2):
-            log = open(live.run_dir / f"{name}.log", "a")  # noqa: SIM115 — the child keeps it
-            p = subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                                 start_new_session=True)
-            log.close()
+            p = launch.start(live.run_dir / f"{name}.log")
             live.extra_procs.append(p)
             deadline = time.monotonic() + JOIN_RESTART_S
             while time.monotonic() < deadline and not live.alive.get(name, False) and p.poll() is None:
@@ -252,11 +248,7 @@ class Chaos:
     # -- the faults ----------------------------------------------------------------------------------------
     def kill(self, name: str) -> dict:
         live = self.live
-        pid = live.pids[name]
-        proc = Path(f"/proc/{pid}")
-        argv = proc.joinpath("cmdline").read_bytes().rstrip(b"\0").split(b"\0")
-        env = dict(kv.split(b"=", 1) for kv in proc.joinpath("environ").read_bytes().split(b"\0") if b"=" in kv)
-        cwd = os.readlink(proc / "cwd")
+        launch = LaunchLine.of(live.pids[name])
         n_ev = len(live.events)
         out = live.cli("inject", "kill", name)
         t_ns = int(re.search(r"wall_ns=(\d+)", out).group(1))
@@ -264,7 +256,7 @@ class Chaos:
         try:
             self.check_running_at(t_ns)
         except Retry:
-            self.restart(name, [a.decode() for a in argv], {k.decode(): v.decode() for k, v in env.items()}, cwd)
+            self.restart(name, launch)
             self.recover_after_void(name)
             raise
         if name == "supervisor":
@@ -280,7 +272,7 @@ class Chaos:
         res.update(stop_ms_device=round(device_s * 1000, 1), stop_ms_wall=round(wall_s * 1000, 1))
         assert device_s <= deadline and wall_s <= deadline, res
         t_restart_ns = time.time_ns()  # the old supervisor's last states are in by now (it died ≥ 150 ms ago)
-        self.restart(name, [a.decode() for a in argv], {k.decode(): v.decode() for k, v in env.items()}, cwd)
+        self.restart(name, launch)
         t_restart = time.monotonic()
         if name == "supervisor":
             live.wait_for(lambda: any(e.kind == "supervisor_alive" for e in live.events[n_ev:]), 30.0,

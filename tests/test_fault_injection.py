@@ -24,7 +24,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from session_harness import STALL_FAULTS
+from session_harness import STALL_FAULTS, LaunchLine
 
 from drivers.protocol import FLAG_MOTOR_ENABLED
 from supervisor.bus import BusConfig, Node
@@ -271,18 +271,13 @@ def test_a_restarted_supervisor_holds_the_motor_until_an_operator_reset(live: Li
     """DESIGN §3: faults latch until an operator resets. A supervisor started again mid-session (as a process
     manager would) must not resume the plan on its own: the driver's ``LinkStatus.supervisor_losses`` tells it
     it is not the first, and it latches ``supervisor_restarted``."""
-    proc = Path(f"/proc/{live.pids['supervisor']}")
-    argv = [a.decode() for a in proc.joinpath("cmdline").read_bytes().rstrip(b"\0").split(b"\0")]
-    env = dict(kv.decode().split("=", 1) for kv in proc.joinpath("environ").read_bytes().split(b"\0") if b"=" in kv)
-    cwd = os.readlink(proc / "cwd")
+    launch = LaunchLine.of(live.pids["supervisor"])
     t_ns = live.kill("supervisor")
     live.motor_off_after(t_ns)
     off_ns = next(s.host_rx_ns for s in live.samples if s.host_rx_ns > t_ns and not s.flags & FLAG_MOTOR_ENABLED)
     live.wait_for(lambda: any(e.kind == "supervisor_lost" for e in live.events), 2.0, "supervisor_lost")
     n_states, n_events = len(live.states), len(live.events)
-    with open(live.run_dir / "supervisor.log", "a") as log:
-        p = subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                             start_new_session=True)
+    p = launch.start(live.run_dir / "supervisor.log")
     live.pids["supervisor (restarted)"] = p.pid  # close() kills it
     live.wait_for(lambda: any(e.kind == "supervisor_alive" for e in live.events[n_events:]), 20.0,
                   "the restarted supervisor's token")

@@ -56,6 +56,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=20.0, help="seconds measured (default 20)")
     args = p.parse_args()
+    if not args.duration >= 0.1:
+        p.error(f"--duration {args.duration:g}: expected at least 0.1 s")
     over, wall_ms = overshoots_ms(args.duration)
     median = statistics.median(over)
     p99 = implied_quantile_ms(over, wall_ms, 0.01)

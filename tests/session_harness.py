@@ -63,8 +63,10 @@ STALL_FAULTS = ("estimates_stale", "setpoints_stale")
 """Fault keys a stall of this shared 2-core machine can latch with every input healthy (docs/performance.md)."""
 
 _STALL_LOOP = """
-import sys, time
-min_gap_s = float(sys.argv[1])
+import os, sys, time
+min_gap_s, cpu = float(sys.argv[1]), int(sys.argv[2])
+if cpu >= 0:
+    os.sched_setaffinity(0, {cpu})
 last = time.monotonic()
 while True:
     time.sleep(0.001)
@@ -76,31 +78,49 @@ while True:
 
 
 class HostStallMonitor:
-    """This machine's freezes as a separate process sees them: a 1 ms sleep loop that reports every sleep
-    longer than ``min_gap_s`` (the measurement of docs/performance.md "Host stalls"). A whole-VM freeze stops
-    every process at once, so it tells a fault the machine latched from one the session did."""
+    """This machine's freezes as separate processes see them: one 1 ms sleep loop pinned to each CPU, each
+    reporting every sleep longer than ``min_gap_s`` (the measurement of docs/performance.md "Host stalls").
+    A whole-VM freeze stops every process at once, so it tells a fault the machine latched from one the session
+    did. One loop per CPU, because the hypervisor also deschedules a single vCPU now and then (seen: 3-6 of
+    ~20 freezes in 20 s were one vCPU's alone): a node running on it stops while the other CPU, and a loop
+    that happens to run there, go on (a CI soak latched ``estimates_stale`` with no freeze seen by one loop)."""
 
     def __init__(self, min_gap_s: float = 0.04) -> None:
-        self.stalls: list[tuple[int, float]] = []
-        """(wall ns at the end of the stall, its length in s)."""
-        self.proc = subprocess.Popen([sys.executable, "-c", _STALL_LOOP, str(min_gap_s)],
-                                     stdout=subprocess.PIPE, text=True)
-        self._pump = threading.Thread(target=self._read, daemon=True)
-        self._pump.start()
+        self.stalls: list[tuple[int, float, int]] = []
+        """(wall ns at the end of the stall, its length in s, the CPU whose loop saw it; -1: unpinned)."""
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            cpus = [-1]
+        self.procs = [subprocess.Popen([sys.executable, "-c", _STALL_LOOP, str(min_gap_s), str(cpu)],
+                                       stdout=subprocess.PIPE, text=True) for cpu in cpus]
+        self._pumps = [threading.Thread(target=self._read, args=(proc, cpu), daemon=True)
+                       for proc, cpu in zip(self.procs, cpus, strict=True)]
+        for pump in self._pumps:
+            pump.start()
 
-    def _read(self) -> None:
-        for line in self.proc.stdout:
+    def _read(self, proc: subprocess.Popen, cpu: int) -> None:
+        for line in proc.stdout:
             end_ns, gap_us = line.split()
-            self.stalls.append((int(end_ns), int(gap_us) / 1e6))
+            self.stalls.append((int(end_ns), int(gap_us) / 1e6, cpu))
 
     def longest_s(self, from_ns: int, to_ns: int) -> float:
-        """The longest stall that ended between ``from_ns`` and ``to_ns`` (0 if none)."""
-        return max((gap for end, gap in self.stalls if from_ns <= end <= to_ns), default=0.0)
+        """The longest stall, on any CPU, that ended between ``from_ns`` and ``to_ns`` (0 if none)."""
+        return max((gap for end, gap, _cpu in self.stalls if from_ns <= end <= to_ns), default=0.0)
+
+    def per_cpu(self) -> dict[int, int]:
+        """How many stalls each CPU's loop saw."""
+        counts: dict[int, int] = {}
+        for _end, _gap, cpu in self.stalls:
+            counts[cpu] = counts.get(cpu, 0) + 1
+        return counts
 
     def close(self) -> None:
-        self.proc.kill()
-        self.proc.wait()
-        self._pump.join(2)
+        for proc in self.procs:
+            proc.kill()
+            proc.wait()
+        for pump in self._pumps:
+            pump.join(2)
 
 
 @dataclasses.dataclass(frozen=True)

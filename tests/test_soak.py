@@ -12,7 +12,7 @@ The protocol loops (short strokes with dwells, repeated 1000 times: far longer t
   estimator (the observer sees exactly one estimate per sample seq, contiguous) and the recording
   (``read_recording``: every sample seq from the first to the last, and an estimate for each);
 * **no fault of the session's own**: a fault whose every cause a freeze of this shared VM explains (a separate
-  process's 1 ms sleep loop saw it: ``HostStallMonitor``) is reset through the CLI and counted, at most
+  1 ms sleep loop pinned to each CPU saw it: ``HostStallMonitor``) is reset through the CLI and counted, at most
   ``MAX_STALL_FAULTS``; any other fault fails the soak;
 * **flat resident memory**: ``VmRSS`` of every node process (pids.json) and of the launcher, sampled every
   ``RSS_PERIOD_S``; least-squares slope over the samples after ``warm-up``; ``|slope| < RSS_SLOPE_MAX_MIB_MIN``;
@@ -207,7 +207,7 @@ def test_soak(tmp_path: Path) -> None:
         "recording_holes": len(rec_holes), "seen_not_recorded": len(not_recorded),
         "recorded_without_estimate": len(est_not_recorded), "recording_mb": round(live.record.stat().st_size / 1e6, 1),
         "read_recording_s": round(read_s, 1), "faults": faults.session[:5], "stall_faults": faults.stall,
-        "host_stalls": len(stalls.stalls), "longest_host_stall_ms": round(1000 * stalls.longest_s(0, 2**63), 1),
+        "host_stalls": len(stalls.stalls), "host_stalls_by_cpu": stalls.per_cpu(), "longest_host_stall_ms": round(1000 * stalls.longest_s(0, 2**63), 1),
         "launcher_exit": code,
         "rss_slope_mib_per_min": {n: round(s, 3) for n, s in slopes.items()},
         "rss_mib_first_last": rss_mib, "cpu_pct": {n: round(100 * c / wall, 1) for n, c in cpu.items()},

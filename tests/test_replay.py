@@ -99,6 +99,19 @@ def test_speed_flag() -> None:
             parse_speed(bad)
 
 
+def test_a_window_the_pairing_ring_cannot_keep_deterministic_is_refused(tmp_path: Path) -> None:
+    """Beyond KEPT - EARLIER_SETPOINT_SPAN set-points ahead, the earlier-set-point search could read a slot a
+    later set-point overwrote: the replay node refuses such a window before reading anything."""
+    from viz import replay_node
+
+    missing = str(tmp_path / "missing.rrd")
+    for window in (0, replay_node.WINDOW_MAX + 1, 200):
+        with pytest.raises(UserInputError, match=f"--window {window}: expected 1-"):
+            replay_node.main(["--session", "x", "--recording", missing, "--window", str(window)])
+    with pytest.raises(UserInputError, match="recording not found"):  # the largest allowed gets past the check
+        replay_node.main(["--session", "x", "--recording", missing, "--window", str(replay_node.WINDOW_MAX)])
+
+
 # -- processes ---------------------------------------------------------------------------------------------
 @pytest.mark.integration
 def test_bad_input_is_one_line_and_exit_2(tmp_path: Path) -> None:

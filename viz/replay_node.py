@@ -40,6 +40,7 @@ from typing import Any
 from supervisor.bundle import BUNDLE_MAX_SAMPLES
 from supervisor.bus_security import REPLAY_OPEN_TOPICS
 from supervisor.errors import UserInputError
+from supervisor.input_pairing import EARLIER_SETPOINT_SPAN, KEPT
 from supervisor.messages import NO_DEVICE_TIME_US, Command, Event, SupervisorState
 from supervisor.node_args import node_main, node_parser, open_node, parse_node_args
 from supervisor.node_status import final_status_line
@@ -55,6 +56,10 @@ BUNDLE_SENDER = "replay"
 LINE_PREFIX = "magrehab-replay: "
 WINDOW_SAMPLES = 128
 """Samples published beyond the last commanded one: well inside the supervisor's 256-sample pairing ring."""
+WINDOW_MAX = KEPT - EARLIER_SETPOINT_SPAN
+"""The largest window that keeps a replay deterministic: the supervisor's ring keeps ``KEPT`` set-points and an
+unpaired estimate looks ``EARLIER_SETPOINT_SPAN`` back for an earlier one; a window beyond the difference lets
+set-points ahead overwrite slots that search reads, so the result would depend on how far ahead they got."""
 DRAIN_TIMEOUT_S = 30.0
 PEERS = ("estimator", "supervisor", "viz")
 PEERS_TIMEOUT_S = 20.0
@@ -237,7 +242,8 @@ def _parser() -> Any:
     p.add_argument("--to", dest="to_s", type=float, default=math.inf, metavar="S",
                    help="End this many seconds of device time after the first sample.")
     p.add_argument("--loop", action="store_true", help="Start over at the end (each pass shifted in time).")
-    p.add_argument("--window", type=int, default=WINDOW_SAMPLES, help="Samples ahead of the commands (1-200).")
+    p.add_argument("--window", type=int, default=WINDOW_SAMPLES,
+                   help=f"Samples ahead of the commands (1-{WINDOW_MAX}).")
     p.add_argument("--drain-timeout", type=float, default=DRAIN_TIMEOUT_S, metavar="S",
                    help="Longest wait at the end for the last estimate and command.")
     return p
@@ -247,8 +253,9 @@ def main(argv: list[str]) -> int:
     args = parse_node_args(_parser(), argv)
     ns = args.extra
     speed = parse_speed(ns.speed)
-    if not 1 <= ns.window <= 200:
-        raise UserInputError(f"--window {ns.window}: expected 1-200 (the supervisor keeps 256 set-points)")
+    if not 1 <= ns.window <= WINDOW_MAX:
+        raise UserInputError(f"--window {ns.window}: expected 1-{WINDOW_MAX} (the supervisor keeps {KEPT} set-points "
+                             f"and looks {EARLIER_SETPOINT_SPAN} back for an earlier one)")
     if not (ns.from_s >= 0 and ns.to_s > ns.from_s):
         raise UserInputError(f"--from {ns.from_s:g} --to {ns.to_s:g}: expected 0 ≤ from < to")
     rec = read_recording(ns.recording, kinds=REPLAYED_KINDS)  # not the outputs the replay recomputes

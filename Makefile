@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test soak lint bench clean sample-recording
+.PHONY: run test soak lint bench clean sample-recording screenshot
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -38,6 +38,10 @@ bench: $(STAMP)
 # Regenerate the committed sample recording (recordings/sample-spasm-laser.rrd; docs/replay.md).
 sample-recording: $(STAMP)
 	$(BIN)/python scripts/make_sample_recording.py
+
+# The web viewer of a live simulated session in headless Chromium → viewer.png (docs/recordings.md).
+screenshot: $(STAMP)
+	$(BIN)/python scripts/screenshot_live_session.py --out viewer.png
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -180,6 +180,62 @@ def test_sigkill_of_the_viz_node_keeps_the_recording_readable_and_recoverable(tm
     assert len(read_recording(fixed).samples["seq"]) == len(rec.samples["seq"])
 
 
+def _dead(pid: int) -> bool:
+    """Gone, or a zombie (its parent, the launcher, was killed too: whoever inherits it reaps it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def test_sigkill_of_the_whole_session_keeps_the_recording_readable_and_recoverable(tmp_path: Path) -> None:
+    """Every process of the session (launcher and nodes) SIGKILLed at once, as a power cut or ``kill -9 -1``
+    would: no footer, no ``/meta/closed``, no launcher to finalize. ``report`` reads the file, its last sample is
+    within 1 s of device time of the kill, the next session start names it, and ``recover`` makes a file that
+    ``rerun rrd verify`` accepts."""
+    from supervisor.viz_launch import offer_recovery
+
+    record = tmp_path / "W.rrd"
+    s = Session(tmp_path, 30, "none", record)
+    s.wait_line("all nodes up")
+    s.poll_for(4.0)
+    assert s.samples, "no samples before the kill"
+    pids = json.loads((s.run_dir / "pids.json").read_text())
+    kill_device_us = max(x.device_time_us for x in s.samples.values())
+    for pid in [s.proc.pid, *pids.values()]:
+        os.kill(pid, signal.SIGKILL)
+    s.observer.close()
+    s.proc.wait(10)
+    for name, pid in pids.items():
+        end = time.monotonic() + 10
+        while not _dead(pid) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert _dead(pid), f"{name} survived SIGKILL"
+
+    assert not has_footer(record) and not closed_cleanly(record)
+    r = subprocess.run([str(MAGREHAB), "report", str(record), "--json"], capture_output=True, text=True,
+                       env=_env(tmp_path), check=False, timeout=120)
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report["finished"] is False and report["samples"] > 0, report
+    rec = read_recording(record)
+    last_us = int(rec.samples["device_time_us"].max())
+    print(f"device time lost after SIGKILL of the whole session: {(kill_device_us - last_us) / 1e6:.3f} s")
+    assert last_us >= kill_device_us - KILL_LOSS_BUDGET_US, (kill_device_us - last_us) / 1e6
+
+    said: list[str] = []
+    os.utime(record, (time.time() - 3600, time.time() - 3600))  # quiet for an hour: no session still writing it
+    offer_recovery(tmp_path, False, said.append)  # what the next `session start` says (same folder)
+    assert said == [f"unfinished recording {record} (no footer): repair it with `magrehab recover {record}`"], said
+    fixed = tmp_path / "W-fixed.rrd"
+    out = subprocess.run([str(MAGREHAB), "recover", str(record), "-o", str(fixed)], capture_output=True, text=True,
+                         env=_env(tmp_path), check=False)
+    assert out.returncode == 0, out.stderr
+    ok, line = verify(fixed)
+    assert ok, line
+    assert len(read_recording(fixed).samples["seq"]) == len(rec.samples["seq"])
+
+
 def _listening(port: int) -> set[str]:
     """Local addresses (hex, as in /proc/net/tcp*) listening on ``port``."""
     found = set()

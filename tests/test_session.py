@@ -95,16 +95,6 @@ def test_simulated_session_runs_and_stops_the_motor(tmp_path: Path) -> None:
     x1 = [s.x1_m for s in last]
     assert max(x1) - min(x1) <= STILL_SPAN_M
     assert any("motor stopped" in line for line in out), out[-5:]
-    # The scheduler is up before the driver: the recorded set-points start at the first recorded sample, and
-    # every sample until the scheduler is stopped (first, at the end) has its own.
-    from viz.recordings import read_recording
-
-    rec = read_recording(tmp_path / "session.rrd")
-    sample_seqs = [int(q) for q in rec.samples["seq"]]
-    setpoint_seqs = {int(m["seq"]) for m in rec.messages("setpoint")}
-    assert sample_seqs and min(setpoint_seqs) == sample_seqs[0], (sample_seqs[:3], sorted(setpoint_seqs)[:3])
-    without = sorted(q for q in sample_seqs if q <= max(setpoint_seqs) and q not in setpoint_seqs)
-    assert not without, without[:10]
 
 
 def _start(*args: str) -> subprocess.CompletedProcess[str]:

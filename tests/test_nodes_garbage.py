@@ -62,8 +62,12 @@ def test_garbage_is_counted_and_nodes_keep_running(tmp_path: Path) -> None:
     procs: dict[str, subprocess.Popen[str]] = {}
     node_eps = [f"tcp/127.0.0.1:{p}" for p in ports[1:]]
     for (name, (module, _)), ep in zip(NODES.items(), node_eps, strict=True):
+        # Every node dials the tester and every other node (as a session's loopback mesh does): left to gossip,
+        # a link between two nodes could come up late on a stalling host, and the estimates never reached the
+        # supervisor within the timeout (seen once in CI: only its heartbeat stops came out).
+        dial = [f"--connect={e}" for e in (test_ep, *node_eps) if e != ep]
         procs[name] = subprocess.Popen(
-            [sys.executable, "-m", *module, "--session", session, f"--listen={ep}", f"--connect={test_ep}"],
+            [sys.executable, "-m", *module, "--session", session, f"--listen={ep}", *dial],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     status: dict[str, dict] = {}
     outputs: dict[str, list] = {"estimate": [], "setpoint": [], "command": [], "truth": []}

@@ -151,7 +151,9 @@ def supervisor_input(est: EstimatorOutput, device_flags: int) -> SupervisorInput
 
 
 def apply_scheduler_action(scheduler: TrajectoryScheduler, action: str, from_m: float | None) -> None:
-    if action == "pause":
+    if action == "start":
+        scheduler.start()  # in-process the scheduler autostarts at the supervisor's first step: a no-op there
+    elif action == "pause":
         scheduler.pause()
     elif action == "resume":
         scheduler.resume()

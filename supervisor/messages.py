@@ -212,7 +212,7 @@ class Truth(_Timed, frozen=True, kw_only=True, gc=False, tag="truth"):
     laser_blocked: bool
 
 
-ControlAction = Literal["pause", "resume", "stop", "reset", "replan"]
+ControlAction = Literal["pause", "resume", "stop", "reset", "replan", "start"]
 
 
 class Control(msgspec.Struct, frozen=True, kw_only=True, gc=False, tag="control"):

@@ -206,11 +206,10 @@ class ReplayLauncher(SessionLauncher):
     def _stop_motor(self) -> None:
         """Open loop: there is no motor."""
 
-    def _stop_nodes(self) -> None:
-        """Supervisor, estimator, replay, viz (``_stop_nodes`` stops in reverse list order)."""
-        rank = {"viz": 0, "replay": 1, "estimator": 2, "supervisor": 3}
-        self.procs.sort(key=lambda p: rank.get(p.name, 4))
-        super()._stop_nodes()
+    def _stop_order(self) -> list[Any]:
+        """Supervisor, estimator, replay, viz."""
+        rank = {"supervisor": 0, "estimator": 1, "replay": 2, "viz": 3}
+        return sorted(self.procs, key=lambda p: rank.get(p.name, -1))
 
     def _report(self) -> int:
         if self.done_line:

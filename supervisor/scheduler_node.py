@@ -35,8 +35,10 @@ def setpoint_message(s: Sample, out: SetpointOut) -> Setpoint:
 
 
 def apply_control(scheduler: TrajectoryScheduler, c: Control) -> None:
-    """Map an operator action onto the core (``reset`` is the supervisor's, not the scheduler's)."""
-    if c.action == "pause":
+    """Map the supervisor's order onto the core (operator actions reach the plan only through the supervisor)."""
+    if c.action == "start":
+        scheduler.start()
+    elif c.action == "pause":
         scheduler.pause()
     elif c.action == "resume":
         scheduler.resume()
@@ -53,7 +55,10 @@ def main(argv: list[str]) -> int:
     args = parse_node_args(parser, argv)
     params = load_platform(args.platform)
     protocol = load_protocol(args.extra.protocol, params)
-    scheduler = TrajectoryScheduler(protocol, params)
+    # The plan begins when the supervisor starts the protocol (its ``start`` order), not at the first sample:
+    # the node is up before the driver, so it answers every sample (idle set-points until then), and the
+    # protocol's first move begins when the motor may move, not some samples before.
+    scheduler = TrajectoryScheduler(protocol, params, autostart=False)
     node = open_node(args, NODE_NAME)
     keys = node.keys
     done_reported = False

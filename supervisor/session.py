@@ -121,7 +121,8 @@ class SessionOptions:
 
     @property
     def local_nodes(self) -> list[str]:
-        """Nodes this host launches, in start order."""
+        """Nodes this host launches, stopped in the reverse of this order (``_stop_order``); launched in it but
+        for the scheduler, which starts with the estimator and the supervisor, before the driver."""
         nodes = ["viz"]  # first up, last down: it records every message of the session
         nodes += ["sim"] if self.sim else []
         nodes += ["estimator", "supervisor"]
@@ -325,6 +326,10 @@ class SessionLauncher:
             sim = self._launch("sim", extra)
         self._launch("estimator", [])
         self._launch("supervisor", self._supervisor_args())
+        # Before the driver: the scheduler answers every sample from the first, so the protocol starts at the
+        # session's first sample (not at whichever one the scheduler's start-up reached) and no early estimate
+        # is decided without its own set-point.
+        self._launch("scheduler", [f"--protocol={opts.protocol}"])
         if opts.sim:
             line = sim.wait_stdout_line(SIM_DEVICE_PREFIX, SIM_START_TIMEOUT_S)
             if line is None:
@@ -332,15 +337,12 @@ class SessionLauncher:
                 return False
             port = str(link)
             self._say(f"simulated platform on {line[len(SIM_DEVICE_PREFIX):]} (link {link})")
-        if not self._wait_alive([n for n in ("sim", "estimator", "supervisor") if n in opts.local_nodes]):
+        if not self._wait_alive([n for n in ("sim", "estimator", "supervisor", "scheduler") if n in opts.local_nodes]):
             return False
         if port is not None:
             inject = ["--allow-inject"] if opts.allow_fault_injection and not opts.sim else []
             self._launch("driver", [f"--port={port}", *inject])
         if not self._wait_alive(["driver"]):
-            return False
-        self._launch("scheduler", [f"--protocol={opts.protocol}"])
-        if not self._wait_alive(["scheduler"]):
             return False
         self._protocol_started_s = time.monotonic()
         self.status.started_s = self._protocol_started_s
@@ -538,8 +540,14 @@ class SessionLauncher:
             return False
         return abs(last.x1_m - window[0].x1_m) / span_s < STILL_SPEED_MPS
 
+    def _stop_order(self) -> list[NodeProcess]:
+        """The reverse of ``local_nodes``: scheduler, driver, supervisor, estimator, sim, viz last (it records
+        the others' last words). Not the launch order: the scheduler starts before the driver."""
+        rank = {name: i for i, name in enumerate(self.opts.local_nodes)}
+        return sorted(self.procs, key=lambda p: rank.get(p.name, len(rank)), reverse=True)
+
     def _stop_nodes(self) -> None:
-        for p in reversed(self.procs):
+        for p in self._stop_order():
             if p.returncode is None:
                 p.terminate()
                 code = p.wait_or_kill(TERMINATE_TIMEOUT_S)

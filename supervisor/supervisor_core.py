@@ -69,7 +69,10 @@ class SupervisorStep:
     command: ArbitratedCommand
     state: State
     transitions: list[Transition]
-    scheduler_actions: list[tuple[str, float | None]]  # ("pause" | "resume" | "replan" | "stop", from_m)
+    scheduler_actions: list[tuple[str, float | None]]
+    """(action, from_m) for the scheduler: ``start`` on every entry into running (start, resume, reset after a
+    fault: the scheduler begins its plan only then, and a restarted one begins at all), ``pause``, ``resume``,
+    ``replan`` (from_m), ``stop``."""
     recovery_phase: str
 
 
@@ -128,7 +131,7 @@ class SupervisorCore:
         elif action == "resume":
             tr = self._fire(Trigger.RESUME, t_us, "operator resume")
             if tr:
-                self._actions.append(("resume", None))
+                self._actions += [("start", None), ("resume", None)]
         elif action == "stop":
             tr = self._fire(Trigger.STOP, t_us, "operator emergency stop")
             if tr:
@@ -144,7 +147,7 @@ class SupervisorCore:
             self.watchdog.reset()
             tr = self._fire(Trigger.RESET, t_us, "operator reset")
             if tr and tr.state == State.RUNNING:
-                self._actions += [("replan", self._last_x1_m), ("resume", None)]
+                self._actions += [("start", None), ("replan", self._last_x1_m), ("resume", None)]
         else:
             self.refusal = f"unknown operator action {action!r}"
             return None
@@ -159,8 +162,9 @@ class SupervisorCore:
         laser_ok = inp.laser_health == "ok"
         self._device_faults(inp)
         self._estimator_health(inp)
-        if self.state == State.IDLE and self._autostart and not self.active_faults and not self._start_holds:
-            self._fire(Trigger.START, t_us, "inputs fresh: starting the protocol")
+        if self.state == State.IDLE and self._autostart and not self.active_faults and not self._start_holds \
+                and self._fire(Trigger.START, t_us, "inputs fresh: starting the protocol"):
+            self._actions.append(("start", None))
         verdict, why = self.watchdog.step(WatchdogInput(t_us, inp.coupling_force_n, inp.sensor_offset_m, laser_ok))
         if verdict == "prealarm":
             self._fire(Trigger.PREALARM, t_us, why)

@@ -95,6 +95,23 @@ def test_simulated_session_runs_and_stops_the_motor(tmp_path: Path) -> None:
     x1 = [s.x1_m for s in last]
     assert max(x1) - min(x1) <= STILL_SPAN_M
     assert any("motor stopped" in line for line in out), out[-5:]
+    # The scheduler is up before the driver: the recorded set-points start at the first recorded sample, and
+    # every sample until the scheduler is stopped (first, at the end) has its own.
+    from viz.recordings import read_recording
+
+    rec = read_recording(tmp_path / "session.rrd")
+    sample_seqs = [int(q) for q in rec.samples["seq"]]
+    setpoint_seqs = {int(m["seq"]) for m in rec.messages("setpoint")}
+    assert sample_seqs and min(setpoint_seqs) == sample_seqs[0], (sample_seqs[:3], sorted(setpoint_seqs)[:3])
+    without = sorted(q for q in sample_seqs if q <= max(setpoint_seqs) and q not in setpoint_seqs)
+    assert not without, without[:10]
+    # ... and its plan begins at the supervisor's start, not before: idle set-points (velocity 0) until then.
+    start_us = next(ev["device_time_us"] for ev in rec.events
+                    if ev["source"] == "supervisor" and ev["data"].get("trigger") == "start")
+    setpoints = rec.messages("setpoint")
+    first_planned = next(sp for sp in setpoints if sp["phase"] != "idle")
+    assert first_planned["device_time_us"] > start_us, (first_planned, start_us)
+    assert all(sp["velocity_mps"] == 0.0 for sp in setpoints if sp["device_time_us"] <= start_us)
 
 
 def _start(*args: str) -> subprocess.CompletedProcess[str]:

@@ -180,6 +180,31 @@ def test_a_restarted_supervisor_latches_until_an_operator_reset():
     assert core.step(_inp(50), sp).state == State.RUNNING
 
 
+def test_the_scheduler_is_told_to_start_on_every_entry_into_running():
+    """The scheduler begins its plan only on the supervisor's ``start`` (not at its first sample), so the core
+    orders it on autostart, and again on a resume and a reset into running: a scheduler restarted meanwhile
+    begins too (``start`` is a no-op for one already running)."""
+    core = SupervisorCore(PARAMS, LIMITS)
+    sp = SetpointInput(0.0, False)
+    core.hold_start("link_status", "waiting")
+    held = core.step(_inp(0), sp)
+    assert held.state == State.IDLE and held.scheduler_actions == []
+    core.release_start("link_status")
+    started = core.step(_inp(1), sp)
+    assert started.state == State.RUNNING and started.scheduler_actions == [("start", None)]
+    assert core.step(_inp(2), sp).scheduler_actions == []  # once, not per estimate
+    core.operator("pause")
+    assert core.step(_inp(3), sp).scheduler_actions == [("pause", None)]
+    core.operator("resume")
+    assert core.step(_inp(4), sp).scheduler_actions == [("start", None), ("resume", None)]
+    core.set_fault("node_scheduler", "token vanished")
+    assert core.step(_inp(5), sp).scheduler_actions == []
+    core.clear_fault("node_scheduler")
+    assert core.operator("reset").state == State.RUNNING
+    actions = core.step(_inp(6), sp).scheduler_actions
+    assert [a for a, _ in actions] == ["start", "replan", "resume"]
+
+
 def test_core_device_end_stop_faults_and_reset_clears_it():
     core = SupervisorCore(PARAMS, LIMITS)
     sp = SetpointInput(0.02, False)

@@ -334,7 +334,7 @@ class VizMapper:
         seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
         self._add("control", seq, t_us, {**_fields(c), "from_m": _opt(c.from_m)}, {})
         where = f" from {c.from_m:.3f} m" if c.from_m is not None else ""
-        self._text("/events", seq, t_us, f"[operator] {c.action}{where}", "WARN" if c.action == "stop" else "INFO")
+        self._text("/events", seq, t_us, f"[{c.origin}] {c.action}{where}", "WARN" if c.action == "stop" else "INFO")
 
     def on_inject(self, i: Inject) -> None:
         seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)

@@ -145,6 +145,32 @@ class LaunchLine:
             return subprocess.Popen(self.argv, cwd=self.cwd, env=self.env, stdin=subprocess.DEVNULL, stdout=out,
                                     stderr=out, start_new_session=True)
 
+    def start_until_joined(self, log: Path, joined: Callable[[], bool],
+                           keep: Callable[[subprocess.Popen], None]) -> tuple[subprocess.Popen, int]:
+        """``start``, then wait up to ``JOIN_RESTART_S`` for ``joined()``. A start that hangs joining the bus (the
+        Zenoh start-up deadlock the launcher also handles: session.JOIN_RESTART_S; seen in CI with a restarted
+        supervisor) gets its stacks dumped to its log (SIGUSR1), is killed and started once more. ``keep`` gets
+        every process started (so the caller kills it at the end). Returns the last one and the hung starts."""
+        from supervisor.session import JOIN_RESTART_S
+
+        hung = 0
+        for attempt in range(2):
+            p = self.start(log)
+            keep(p)
+            deadline = time.monotonic() + JOIN_RESTART_S
+            while time.monotonic() < deadline and not joined() and p.poll() is None:
+                time.sleep(0.02)
+            if joined() or p.poll() is not None or attempt == 1:
+                break
+            print(f"  ({log.stem} restarted but not on the bus after {JOIN_RESTART_S:g} s: stacks to its log, again)")
+            hung += 1
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGUSR1)
+            time.sleep(0.3)
+            p.kill()
+            p.wait()
+        return p, hung
+
 
 def rss_kib(pid: int) -> int | None:
     """VmRSS of ``pid`` in KiB (None once the process is gone)."""

@@ -40,7 +40,6 @@ import json
 import os
 import random
 import re
-import signal
 import time
 from pathlib import Path
 
@@ -48,7 +47,6 @@ import pytest
 from session_harness import STALL_FAULTS, LaunchLine, LiveSession
 
 from drivers.protocol import FLAG_MOTOR_ENABLED
-from supervisor.session import JOIN_RESTART_S
 
 # `make soak`, not `make test`: on this VM it passed 3 of 7 runs today (docs/performance.md, "Chaos"); a CI gate
 # that fails on the host's timing would keep everything else from landing.
@@ -223,21 +221,9 @@ class Chaos:
         live = self.live
         with contextlib.suppress(AssertionError):  # the observer may already have seen the old token go
             live.wait_for(lambda: not live.alive.get(name, False), 2.0, f"{name}'s old token gone")
-        for attempt in range(2):
-            p = launch.start(live.run_dir / f"{name}.log")
-            live.extra_procs.append(p)
-            deadline = time.monotonic() + JOIN_RESTART_S
-            while time.monotonic() < deadline and not live.alive.get(name, False) and p.poll() is None:
-                time.sleep(0.02)
-            if live.alive.get(name, False) or p.poll() is not None or attempt == 1:
-                break
-            print(f"  ({name} restarted but not on the bus after {JOIN_RESTART_S:g} s: stacks to its log, again)")
-            self.join_restarts += 1
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(p.pid, signal.SIGUSR1)
-            time.sleep(0.3)
-            p.kill()
-            p.wait()
+        p, hung = launch.start_until_joined(live.run_dir / f"{name}.log", lambda: live.alive.get(name, False),
+                                            live.extra_procs.append)
+        self.join_restarts += hung
         self.live.pids[name] = p.pid
         pids_file = self.live.run_dir / "pids.json"
         tmp = pids_file.with_name(".pids.json.chaos")

@@ -277,10 +277,19 @@ def test_a_restarted_supervisor_holds_the_motor_until_an_operator_reset(live: Li
     off_ns = next(s.host_rx_ns for s in live.samples if s.host_rx_ns > t_ns and not s.flags & FLAG_MOTOR_ENABLED)
     live.wait_for(lambda: any(e.kind == "supervisor_lost" for e in live.events), 2.0, "supervisor_lost")
     n_states, n_events = len(live.states), len(live.events)
-    p = launch.start(live.run_dir / "supervisor.log")
-    live.pids["supervisor (restarted)"] = p.pid  # close() kills it
-    live.wait_for(lambda: any(e.kind == "supervisor_alive" for e in live.events[n_events:]), 20.0,
-                  "the restarted supervisor's token")
+
+    def joined() -> bool:
+        return any(e.kind == "supervisor_alive" for e in live.events[n_events:])
+
+    starts = 0
+
+    def keep(p: subprocess.Popen) -> None:  # close() kills them
+        nonlocal starts
+        starts += 1
+        live.pids[f"supervisor (restart {starts})"] = p.pid
+
+    launch.start_until_joined(live.run_dir / "supervisor.log", joined, keep)
+    live.wait_for(joined, 5.0, "the restarted supervisor's token")
 
     def latched() -> bool:
         return any("supervisor_restarted" in st.faults for _, st in live.states[n_states:])

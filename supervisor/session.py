@@ -326,9 +326,8 @@ class SessionLauncher:
             sim = self._launch("sim", extra)
         self._launch("estimator", [])
         self._launch("supervisor", self._supervisor_args())
-        # Before the driver: the scheduler answers every sample from the first, so the protocol starts at the
-        # session's first sample (not at whichever one the scheduler's start-up reached) and no early estimate
-        # is decided without its own set-point.
+        # Before the driver: the scheduler answers every sample from the first (idle set-points until the
+        # supervisor's start order), so no early estimate is decided without its own set-point.
         self._launch("scheduler", [f"--protocol={opts.protocol}"])
         if opts.sim:
             line = sim.wait_stdout_line(SIM_DEVICE_PREFIX, SIM_START_TIMEOUT_S)

@@ -8,6 +8,7 @@ cheap on a 2-core machine, and nothing else of an estimate is checked here.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import json
@@ -110,10 +111,7 @@ class HostStallMonitor:
 
     def per_cpu(self) -> dict[int, int]:
         """How many stalls each CPU's loop saw."""
-        counts: dict[int, int] = {}
-        for _end, _gap, cpu in self.stalls:
-            counts[cpu] = counts.get(cpu, 0) + 1
-        return counts
+        return dict(collections.Counter(cpu for _end, _gap, cpu in self.stalls))
 
     def close(self) -> None:
         for proc in self.procs:

@@ -215,9 +215,8 @@ class Chaos:
 
     # -- restarting a node with its own command line -------------------------------------------------------
     def restart(self, name: str, launch: LaunchLine) -> None:
-        """Start the killed node again, as a process manager would, and wait for its token. A restart that
-        hangs joining the bus (the Zenoh start-up deadlock the launcher also handles: session.JOIN_RESTART_S)
-        gets its stacks dumped to its log (SIGUSR1), is killed and started once more (counted)."""
+        """Start the killed node again, as a process manager would, and wait for its token
+        (``LaunchLine.start_until_joined``: a start that hangs joining the bus is started once more, counted)."""
         live = self.live
         with contextlib.suppress(AssertionError):  # the observer may already have seen the old token go
             live.wait_for(lambda: not live.alive.get(name, False), 2.0, f"{name}'s old token gone")

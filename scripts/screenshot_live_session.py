@@ -53,6 +53,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wait", type=float, default=15.0, help="Seconds on the page before the screenshot.")
     p.add_argument("--session-s", type=float, default=60.0, help="The session's --duration (it is stopped after).")
     p.add_argument("--run-dir", type=Path, default=None, help="Run dir of the session (default: a temporary one).")
+    def one_line_error(message: str) -> None:  # argparse's usage block would bury the one line that matters
+        sys.stderr.write(f"screenshot_live_session: error: {message} (see --help)\n")
+        raise SystemExit(2)
+
+    p.error = one_line_error  # type: ignore[method-assign]
     ns = p.parse_args(argv)
     if find_chromium() is None:
         sys.stderr.write("screenshot_live_session: error: chromium not found (Debian: apt-get install -y chromium)\n")

@@ -26,8 +26,8 @@ test: $(STAMP)
 # On an otherwise idle machine (docs/performance.md): the short soak (2 min, 200 Hz) and the chaos run (20 faults),
 # then the long soak (30 min, 1 kHz).
 soak: $(STAMP)
-	$(BIN)/python -m pytest -q -s -p no:cacheprovider -m 'soak or not soak' tests/test_soak.py tests/test_chaos.py
-	MAGREHAB_SOAK_S=1800 MAGREHAB_SOAK_RATE=1000 $(BIN)/python -m pytest -q -s -p no:cacheprovider tests/test_soak.py
+	$(BIN)/python -m pytest -q -s -p no:cacheprovider -m 'soak or not soak' tests/soak/test_soak.py tests/soak/test_chaos.py
+	MAGREHAB_SOAK_S=1800 MAGREHAB_SOAK_RATE=1000 $(BIN)/python -m pytest -q -s -p no:cacheprovider tests/soak/test_soak.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -22,9 +22,9 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from supervisor.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
-from supervisor.keys import SessionKeys  # noqa: E402
-from supervisor.messages import Control, Event  # noqa: E402
+from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
+from magrehab.contracts.keys import SessionKeys  # noqa: E402
+from magrehab.contracts.messages import Control, Event  # noqa: E402
 
 N_WARMUP = 500
 N_ROUNDS = 5000
@@ -96,7 +96,7 @@ def measure_node_runtime() -> dict[str, float]:
     a, b = free_tcp_ports(2)
     keys = SessionKeys(f"bench{os.getpid()}")
     child = subprocess.Popen(
-        [sys.executable, str(ROOT / "tests" / "bus_peer.py"), "echo", keys.session, "echo",
+        [sys.executable, str(ROOT / "tests" / "support" / "bus_peer.py"), "echo", keys.session, "echo",
          f"tcp/127.0.0.1:{b}", f"tcp/127.0.0.1:{a}"],
         stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     try:

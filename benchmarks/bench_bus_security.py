@@ -23,9 +23,9 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from supervisor.bus import BusConfig, free_tcp_ports  # noqa: E402
-from supervisor.keys import SessionKeys  # noqa: E402
-from supervisor.session_credentials import generate, identity_file, load_auth  # noqa: E402
+from magrehab.contracts.bus import BusConfig, free_tcp_ports  # noqa: E402
+from magrehab.contracts.keys import SessionKeys  # noqa: E402
+from magrehab.contracts.session_credentials import generate, identity_file, load_auth  # noqa: E402
 
 N_WARMUP = 500
 N_ROUNDS = 5000

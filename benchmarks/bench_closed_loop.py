@@ -28,10 +28,10 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from supervisor.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
-from supervisor.keys import SessionKeys  # noqa: E402
-from supervisor.messages import LinkStatus  # noqa: E402
-from supervisor.session_credentials import join_auth  # noqa: E402
+from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
+from magrehab.contracts.keys import SessionKeys  # noqa: E402
+from magrehab.contracts.messages import LinkStatus  # noqa: E402
+from magrehab.contracts.session_credentials import join_auth  # noqa: E402
 
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 RATES_HZ = (200.0, 1000.0)

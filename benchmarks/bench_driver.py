@@ -1,6 +1,6 @@
 """Benchmark: the serial driver sustaining 1 kHz samples from the simulated platform onto the bus.
 
-Starts ``magrehab sim --rate R``, the driver (``python -m drivers.serial_driver``) and, in this process, a
+Starts ``magrehab sim --rate R``, the driver (``python -m magrehab.nodes.driver``) and, in this process, a
 Zenoh node named ``supervisor`` that sends a back-and-forth command at 50 Hz and counts every sample. Prints
 ONE JSON line: samples seen on the bus, sequence gaps (seen here and reported by the driver), the rate on the
 bus in device time beside the simulator's own, driver and simulator CPU %, host receive → bus latency.
@@ -24,9 +24,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from supervisor import messages as bus  # noqa: E402
-from supervisor.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
-from supervisor.keys import SessionKeys  # noqa: E402
+from magrehab.contracts import messages as bus  # noqa: E402
+from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
+from magrehab.contracts.keys import SessionKeys  # noqa: E402
 
 COMMAND_PERIOD_S = 0.02
 SPEED_MPS = 0.02
@@ -59,7 +59,7 @@ def main() -> int:
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     device = sim.stdout.readline().split("device ", 1)[1].strip()
     dcfg = BusConfig.loopback_mesh(ports, "driver")
-    driver = subprocess.Popen([sys.executable, "-m", "drivers.serial_driver", "--session", session, "--port", device,
+    driver = subprocess.Popen([sys.executable, "-m", "magrehab.nodes.driver", "--session", session, "--port", device,
                                "--listen", dcfg.listen[0], "--connect", ",".join(dcfg.connect)],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     driver.stdout.readline()

@@ -21,11 +21,10 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_bus import measure  # noqa: E402
-
-from supervisor.bus import BusConfig, Node  # noqa: E402
-from supervisor.keys import SessionKeys  # noqa: E402
-from supervisor.messages import Estimate, Sample  # noqa: E402
-from supervisor.session_credentials import join_auth  # noqa: E402
+from magrehab.contracts.bus import BusConfig, Node  # noqa: E402
+from magrehab.contracts.keys import SessionKeys  # noqa: E402
+from magrehab.contracts.messages import Estimate, Sample  # noqa: E402
+from magrehab.contracts.session_credentials import join_auth  # noqa: E402
 
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 RUN_S = 20.0

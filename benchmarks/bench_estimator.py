@@ -16,10 +16,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from estimation.ekf import CouplingEKF, EkfTuning  # noqa: E402
-from estimation.estimator import DualEstimator, EstimatorInput  # noqa: E402
-from estimation.model import PlatformModel  # noqa: E402
-from supervisor.config import load_platform  # noqa: E402
+from magrehab.contracts.config import load_platform  # noqa: E402
+from magrehab.estimation.ekf import CouplingEKF, EkfTuning  # noqa: E402
+from magrehab.estimation.estimator import DualEstimator, EstimatorInput  # noqa: E402
+from magrehab.estimation.model import PlatformModel  # noqa: E402
 
 N = 20_000
 

@@ -17,12 +17,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from drivers.firmware import SimulatedFirmware  # noqa: E402
-from drivers.protocol import Command  # noqa: E402
-from drivers.scenario import load_scenario  # noqa: E402
-from supervisor.config import load_platform  # noqa: E402
-from supervisor.evaluation import run_scenario  # noqa: E402
-from supervisor.protocol_file import load_protocol  # noqa: E402
+from magrehab.app.evaluation import run_scenario  # noqa: E402
+from magrehab.contracts.config import load_platform  # noqa: E402
+from magrehab.drivers.protocol import Command  # noqa: E402
+from magrehab.drivers.sim.firmware import SimulatedFirmware  # noqa: E402
+from magrehab.drivers.sim.scenario import load_scenario  # noqa: E402
+from magrehab.scheduler.protocol_file import load_protocol  # noqa: E402
 
 SCENARIO = ROOT / "scenarios" / "paper-12" / "participant-02.toml"
 PROTOCOL = ROOT / "protocols" / "paper-25rpm.toml"

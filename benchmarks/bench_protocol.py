@@ -12,8 +12,7 @@ import struct
 import time
 
 from cobs import cobs
-
-from drivers import protocol
+from magrehab.drivers import protocol
 
 N_FRAMES = 100_000
 CHUNK_BYTES = 4096  # roughly what one serial read returns at 1 Mbaud

@@ -22,10 +22,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from estimation.estimator import DualEstimator  # noqa: E402
-from estimation.node import estimator_input  # noqa: E402
-from supervisor.config import load_platform  # noqa: E402
-from viz.recordings import read_recording  # noqa: E402
+from magrehab.contracts.config import load_platform  # noqa: E402
+from magrehab.estimation.estimator import DualEstimator  # noqa: E402
+from magrehab.nodes.estimator import estimator_input  # noqa: E402
+from magrehab.viz.recordings import read_recording  # noqa: E402
 
 SAMPLE = ROOT / "recordings" / "sample-spasm-laser.rrd"
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"

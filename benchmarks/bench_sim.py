@@ -21,9 +21,9 @@ import serial
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from drivers.firmware import SimulatedFirmware  # noqa: E402
-from drivers.protocol import Command, FrameDecoder, Sample, encode  # noqa: E402
-from supervisor.config import load_platform  # noqa: E402
+from magrehab.contracts.config import load_platform  # noqa: E402
+from magrehab.drivers.protocol import Command, FrameDecoder, Sample, encode  # noqa: E402
+from magrehab.drivers.sim.firmware import SimulatedFirmware  # noqa: E402
 
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 WARMUP_S = 1.0

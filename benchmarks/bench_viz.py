@@ -1,6 +1,6 @@
 """Cost of the viz node. Prints ONE JSON line.
 
-1. The real viz node process (``python -m viz.node --viewer none``) fed by this process over the bus with one
+1. The real viz node process (``python -m magrehab.nodes.viz --viewer none``) fed by this process over the bus with one
    sample + estimate + set-point + command + truth per tick at 200 Hz and 1 kHz for ``RUN_S`` seconds: its CPU
    share (utime+stime from /proc over wall time) and the recording's size per second.
 2. In-process, the logging cost per sample: our path (``VizMapper`` + ``RerunLogger`` into a FileSink, batches of
@@ -23,9 +23,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from supervisor.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
-from supervisor.keys import SessionKeys  # noqa: E402
-from supervisor.messages import Command, Estimate, FilterState, Sample, Setpoint, Truth  # noqa: E402
+from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
+from magrehab.contracts.keys import SessionKeys  # noqa: E402
+from magrehab.contracts.messages import Command, Estimate, FilterState, Sample, Setpoint, Truth  # noqa: E402
 
 RUN_S = 6.0
 WARMUP_S = 1.5
@@ -65,7 +65,7 @@ def node_cpu(rate_hz: int, tmp: Path) -> dict[str, float]:
     keys = SessionKeys(session)
     p_viz, p_me = free_tcp_ports(2)
     record = tmp / f"bench-{rate_hz}.rrd"
-    viz = subprocess.Popen([sys.executable, "-m", "viz.node", "--session", session,
+    viz = subprocess.Popen([sys.executable, "-m", "magrehab.nodes.viz", "--session", session,
                             f"--listen=tcp/127.0.0.1:{p_viz}", f"--connect=tcp/127.0.0.1:{p_me}",
                             f"--record={record}", "--viewer=none"],
                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -107,10 +107,9 @@ def node_cpu(rate_hz: int, tmp: Path) -> dict[str, float]:
 
 def logging_cost(tmp: Path) -> dict[str, float]:
     import rerun as rr
-
-    from supervisor.config import load_platform
-    from viz.logger import RerunLogger, file_sink, open_stream
-    from viz.mapping import DisplayLimits, RailGeometry, VizMapper
+    from magrehab.contracts.config import load_platform
+    from magrehab.viz.logger import RerunLogger, file_sink, open_stream
+    from magrehab.viz.mapping import DisplayLimits, RailGeometry, VizMapper
 
     params = load_platform()
     rail = RailGeometry(params.rail.length_m, tuple(params.rail.photo_interrupters_m), params.rail.end_stops_m,

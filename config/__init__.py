@@ -1,1 +1,1 @@
-"""Data package shipped with magrehab: the platform parameter file (``platform.toml``)."""
+"""The platform parameter file (``platform.toml``), shipped as package data."""

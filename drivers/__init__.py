@@ -1,1 +1,1 @@
-"""Talking to the device: the wire protocol, the serial driver node and the simulated platform."""
+"""Talking to the device: the wire protocol and the serial driver core; the simulated platform in ``sim``."""

@@ -1,6 +1,6 @@
 """The serial driver's decisions as a pure core: bytes in → bus messages out, bus commands in → frames out.
 
-No I/O, no Zenoh, no clock of its own: the shell (drivers/serial_driver.py) passes the host's monotonic time
+No I/O, no Zenoh, no clock of its own: the shell (nodes/driver.py) passes the host's monotonic time
 (``now_s``) and receive stamps (``host_rx_ns``) in, and moves the bytes. That makes every safety rule of the
 driver (DESIGN.md §3.3, docs/driver.md) testable to the microsecond without a port or a bus:
 
@@ -23,10 +23,10 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from drivers import protocol as proto
-from estimation.estimator import encoder_x1_m
-from supervisor import messages as bus
-from supervisor.config import PlatformParams
+from magrehab.contracts import messages as bus
+from magrehab.contracts.config import PlatformParams
+from magrehab.contracts.units import encoder_x1_m
+from magrehab.drivers import protocol as proto
 
 U32_MODULO = 1 << 32
 SEQ_RESTART_THRESHOLD = 1 << 31
@@ -72,7 +72,7 @@ def sample_to_bus(params: PlatformParams, s: proto.Sample, host_rx_ns: int, lase
 
     ``laser_range_m`` is ``range_mm / 1000`` (correctly rounded), so ``round(laser_range_m * 1000)`` gives the
     exact integer back — consumers that need bit-exact parity with the in-process evaluation recover the mm
-    and call ``estimation.estimator.laser_x2_m``. A masked laser (fault injection) reads as SIGNAL_FAIL.
+    and call ``magrehab.estimation.estimator.laser_x2_m``. A masked laser (fault injection) reads as SIGNAL_FAIL.
     """
     status = proto.LASER_SIGNAL_FAIL if laser_masked else s.laser_status
     return bus.Sample(

@@ -18,6 +18,26 @@ from typing import Any
 
 import msgspec
 from cobs import cobs
+from magrehab.contracts.device import EVENT_COMMAND_REJECTED as EVENT_COMMAND_REJECTED
+from magrehab.contracts.device import EVENT_END_STOP_HIT as EVENT_END_STOP_HIT
+from magrehab.contracts.device import EVENT_HELLO as EVENT_HELLO
+from magrehab.contracts.device import EVENT_RESET_DONE as EVENT_RESET_DONE
+from magrehab.contracts.device import EVENT_TIMEOUT_STOP as EVENT_TIMEOUT_STOP
+from magrehab.contracts.device import FLAG_COMMAND_CLAMPED as FLAG_COMMAND_CLAMPED
+from magrehab.contracts.device import FLAG_END_STOP_LATCHED as FLAG_END_STOP_LATCHED
+from magrehab.contracts.device import FLAG_MOTOR_ENABLED as FLAG_MOTOR_ENABLED  # re-exported: the codec's public names
+from magrehab.contracts.device import FLAG_SIMULATED as FLAG_SIMULATED
+from magrehab.contracts.device import FLAG_TIMEOUT_STOP as FLAG_TIMEOUT_STOP
+from magrehab.contracts.device import INTERRUPTER_COUNT as INTERRUPTER_COUNT
+from magrehab.contracts.device import INTERRUPTER_HIGH_END as INTERRUPTER_HIGH_END
+from magrehab.contracts.device import INTERRUPTER_LOW_END as INTERRUPTER_LOW_END
+from magrehab.contracts.device import LASER_MIN_RANGE_FAIL as LASER_MIN_RANGE_FAIL
+from magrehab.contracts.device import LASER_PHASE_FAIL as LASER_PHASE_FAIL
+from magrehab.contracts.device import LASER_SIGMA_FAIL as LASER_SIGMA_FAIL
+from magrehab.contracts.device import LASER_SIGNAL_FAIL as LASER_SIGNAL_FAIL
+from magrehab.contracts.device import LASER_VALID as LASER_VALID
+from magrehab.contracts.device import REJECT_STOP_LATCHED as REJECT_STOP_LATCHED
+from magrehab.contracts.device import REJECT_VELOCITY_NOT_FINITE as REJECT_VELOCITY_NOT_FINITE
 
 PROTOCOL_VERSION = 1
 """Sent in byte 1 of every packet; a packet with any other version is counted as a bad frame."""
@@ -40,36 +60,6 @@ TYPE_HELLO = 0x03
 TYPE_COMMAND = 0x81
 TYPE_RESET = 0x82
 
-# SAMPLE.flags bits.
-FLAG_MOTOR_ENABLED = 1 << 0
-FLAG_END_STOP_LATCHED = 1 << 1
-FLAG_TIMEOUT_STOP = 1 << 2
-FLAG_COMMAND_CLAMPED = 1 << 3
-FLAG_SIMULATED = 1 << 4
-
-# EVENT.code values.
-EVENT_HELLO = 1
-"""Reserved: superseded by the HELLO packet (TYPE_HELLO); firmware does not send it."""
-EVENT_END_STOP_HIT = 2
-EVENT_TIMEOUT_STOP = 3
-EVENT_RESET_DONE = 4
-EVENT_COMMAND_REJECTED = 5
-
-# EVENT_COMMAND_REJECTED arg0 reason codes.
-REJECT_VELOCITY_NOT_FINITE = 1
-REJECT_STOP_LATCHED = 2
-
-# SAMPLE.laser_status: the VL53L0X RangeStatus; anything other than LASER_VALID is not a range.
-LASER_VALID = 0
-LASER_SIGMA_FAIL = 1
-LASER_SIGNAL_FAIL = 2
-LASER_MIN_RANGE_FAIL = 3
-LASER_PHASE_FAIL = 4
-
-# SAMPLE.interrupters: bit i = photo-interrupter i is blocked.
-INTERRUPTER_COUNT = 5
-INTERRUPTER_LOW_END = 0
-INTERRUPTER_HIGH_END = 4
 
 
 class Sample(msgspec.Struct, frozen=True):

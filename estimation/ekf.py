@@ -18,8 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
-
-from estimation.model import PlatformModel
+from magrehab.estimation.model import PlatformModel
 
 X1, V1, X2, V2, DIST = range(5)
 N_STATES = 5
@@ -188,7 +187,7 @@ class CouplingEKF(ExtendedKalmanFilter):
     def _update(self, index: int, z: float, r: float) -> None:
         """Scalar update of a position measured directly (H selects one state).
 
-        Same algebra as filterpy's ``update`` (tests/test_ekf.py checks it to 1e-12), without its per-call
+        Same algebra as filterpy's ``update`` (tests/unit/test_ekf.py checks it to 1e-12), without its per-call
         overhead (deepcopy, a general matrix inverse): ~4× cheaper, which is what lets ``evaluate`` run
         two filters at 200 Hz far faster than real time.
         """

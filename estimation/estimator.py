@@ -13,10 +13,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from estimation.ekf import DIST, V1, X1, X2, CouplingEKF, EkfTuning
-from estimation.health import LASER_STATUS_VALID, LaserHealth, LaserHealthTuning
-from estimation.model import PlatformModel
-from supervisor.config import PlatformParams
+from magrehab.contracts.config import PlatformParams
+from magrehab.estimation.ekf import DIST, V1, X1, X2, CouplingEKF, EkfTuning
+from magrehab.estimation.health import LASER_STATUS_VALID, LaserHealth, LaserHealthTuning
+from magrehab.estimation.model import PlatformModel
 
 SENSOR, SENSORLESS = "sensor", "sensorless"
 
@@ -200,13 +200,3 @@ class DualEstimator:
         f.ekf.x[DIST, 0] = 0.0
         f.ekf.detached = False
         self.resets += 1
-
-
-def laser_x2_m(params: PlatformParams, range_mm: int) -> float:
-    """Top magnet position from a laser range: the sensor sits at ``laser.position_m`` looking along +x."""
-    return params.laser.position_m + range_mm * 1e-3
-
-
-def encoder_x1_m(params: PlatformParams, counts: int) -> float:
-    """Bottom magnet position at the centre of its encoder count (the count is a floor)."""
-    return (counts + 0.5) * params.encoder_m_per_count

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from supervisor.config import PlatformParams
+from magrehab.contracts.config import PlatformParams
 
 # Bisection on the force slope: 200 halvings of a ~1 cm bracket is far below float resolution.
 _PEAK_SEARCH_ITERATIONS = 200

@@ -29,8 +29,8 @@ detachment, its recovery and the sensorless window must be in the recording as t
 
 def _acceptable(path: Path) -> tuple[bool, str]:
     sys.path.insert(0, str(ROOT))
-    from viz.recordings import read_recording
-    from viz.report import report
+    from magrehab.app.report import report
+    from magrehab.viz.recordings import read_recording
 
     r = report(read_recording(path))
     det = r["detachments"]

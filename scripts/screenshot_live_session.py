@@ -5,7 +5,7 @@ up with the blueprint's timelines and the rail view while the nodes run. Steps:
 
 1. ``magrehab session start --sim --viewer web --duration S`` (recording to the run dir);
 2. the viewer URL from the launcher's ``viewer web … url`` line;
-3. ``viz.screenshot_web`` (headless Chromium over DevTools) after ``--wait`` seconds on the page;
+3. ``magrehab.viz.screenshot_web`` (headless Chromium over DevTools) after ``--wait`` seconds on the page;
 4. Ctrl-C to the launcher (motor stopped, nodes stopped, recording finished), as an operator would.
 
 It exits 1 if the picture is still the viewer's loading page: that page is one flat colour with a spinner, so
@@ -29,7 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from viz.screenshot_web import find_chromium, screenshot  # noqa: E402
+from magrehab.viz.screenshot_web import find_chromium, screenshot  # noqa: E402
 
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 URL_LINE = re.compile(r"viewer web .*url (\S+)")

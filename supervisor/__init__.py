@@ -1,1 +1,1 @@
-"""The spine of magrehab: contracts every node uses (config, messages, bus) and the CLI that composes them."""
+"""The safety supervisor core: state machine, detachment watchdog, recovery, command arbitration."""

@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from supervisor.config import PlatformParams
-from supervisor.safety_states import MOTION_STATES, State
+from magrehab.contracts.config import PlatformParams
+from magrehab.supervisor.safety_states import MOTION_STATES, State
 
 
 @dataclass(frozen=True)

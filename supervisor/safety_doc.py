@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import dataclasses
 
-from supervisor.arbiter import ArbiterTuning
-from supervisor.recovery import RecoveryTuning
-from supervisor.safety_states import mermaid_diagram, transition_table_markdown
-from supervisor.watchdog import WatchdogTuning
+from magrehab.supervisor.arbiter import ArbiterTuning
+from magrehab.supervisor.recovery import RecoveryTuning
+from magrehab.supervisor.safety_states import mermaid_diagram, transition_table_markdown
+from magrehab.supervisor.watchdog import WatchdogTuning
 
 _INTRO = """\
 # Safety: states, detachment watchdog, recovery, arbitration
 
 *Generated from `supervisor/safety_states.py`, `watchdog.py`, `recovery.py`, `arbiter.py` by
-`magrehab docs safety` — do not edit by hand; `tests/test_safety_states.py` checks it is current.*
+`magrehab docs safety` — do not edit by hand; `tests/unit/test_safety_states.py` checks it is current.*
 
 Safety is layered (DESIGN.md §3): the **firmware** stops the motor at an end stop (latched until RESET) and
 when COMMANDs stop for 250 ms; the **driver** validates every command (speed, travel, sequence, sender's

@@ -16,12 +16,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from drivers.protocol import FLAG_END_STOP_LATCHED, FLAG_TIMEOUT_STOP
-from supervisor.arbiter import ArbiterTuning, ArbitratedCommand, CommandArbiter
-from supervisor.config import PlatformParams
-from supervisor.recovery import RecoveryController, RecoveryInput, RecoveryTuning
-from supervisor.safety_states import LATCHED_STATES, SafetyStateMachine, State, Transition, Trigger
-from supervisor.watchdog import DetachmentWatchdog, SafetyLimits, WatchdogInput, WatchdogTuning
+from magrehab.contracts.config import PlatformParams
+from magrehab.contracts.device import FLAG_END_STOP_LATCHED, FLAG_TIMEOUT_STOP
+from magrehab.supervisor.arbiter import ArbiterTuning, ArbitratedCommand, CommandArbiter
+from magrehab.supervisor.recovery import RecoveryController, RecoveryInput, RecoveryTuning
+from magrehab.supervisor.safety_states import LATCHED_STATES, SafetyStateMachine, State, Transition, Trigger
+from magrehab.supervisor.watchdog import DetachmentWatchdog, SafetyLimits, WatchdogInput, WatchdogTuning
 
 DEVICE_LATCH_FAULTS = frozenset({"device_end_stop", "device_timeout_stop"})
 # Causes that are events, not conditions: nothing can "clear" them but the operator's reset itself (after a

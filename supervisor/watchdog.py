@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """The model's derived limits (estimation.model), handed to the supervisor through config/args."""
+    """The model's derived limits (magrehab.estimation.model), handed to the supervisor through config/args."""
 
     peak_force_n: float
     critical_offset_m: float

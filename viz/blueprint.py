@@ -8,8 +8,7 @@ the last ``WINDOW_S`` seconds of device time around the cursor; the recording ho
 from __future__ import annotations
 
 import rerun.blueprint as rrb
-
-from viz.logger import DEVICE_TIMELINE
+from magrehab.viz.logger import DEVICE_TIMELINE
 
 WINDOW_S = 10.0
 """Width of the scrolling time window of the plots (device time)."""

@@ -16,8 +16,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
-
-from viz.mapping import Batch, Columns, RailFrame, RailGeometry, TextRows
+from magrehab.viz.mapping import Batch, Columns, RailFrame, RailGeometry, TextRows
 
 APP_ID = "magrehab"
 SAMPLE_TIMELINE = "sample"
@@ -194,7 +193,7 @@ def _rail_columns(frames: list[RailFrame]) -> list[tuple[str, list[rr.TimeColumn
 
 def _series_styles() -> dict[str, rr.SeriesLines | rr.SeriesPoints]:
     """Static colours and names of every plotted series (so the legend reads as words); one entry per
-    series of a multi-scalar entity, in the order ``viz.mapping`` fills them (docs/recordings.md)."""
+    series of a multi-scalar entity, in the order ``magrehab.viz.mapping`` fills them (docs/recordings.md)."""
     c = _COLORS
 
     def lines(*series: tuple[str, str, float]) -> rr.SeriesLines:

@@ -22,8 +22,7 @@ from typing import Any
 
 import msgspec
 import numpy as np
-
-from supervisor.messages import (
+from magrehab.contracts.messages import (
     NO_DEVICE_TIME_US,
     Command,
     Control,
@@ -60,7 +59,7 @@ QUIET_EVENT_KINDS = frozenset({"node_status"})
 
 @dataclass(frozen=True)
 class DisplayLimits:
-    """The model's derived limits (computed by the launcher from estimation.model, like the supervisor's)."""
+    """The model's derived limits (computed by the launcher from magrehab.estimation.model, like the supervisor's)."""
 
     critical_offset_m: float
     warning_offset_m: float

@@ -1,4 +1,4 @@
-"""Recorded ``/raw/<kind>`` rows back into bus messages: the inverse of ``viz.mapping._fields``.
+"""Recorded ``/raw/<kind>`` rows back into bus messages: the inverse of ``magrehab.viz.mapping._fields``.
 
 Why a file of its own: a replay must publish exactly what was on the bus, so each row goes back through the
 message's own schema (``msgspec.convert``): scalars are bit-exact already, lists and dicts were stored as
@@ -14,8 +14,7 @@ import typing
 from typing import Any
 
 import msgspec
-
-from supervisor.messages import Control, DeviceEvent, Event, Inject, LinkStatus, Sample, Setpoint, Truth
+from magrehab.contracts.messages import Control, DeviceEvent, Event, Inject, LinkStatus, Sample, Setpoint, Truth
 
 MESSAGE_OF_KIND: dict[str, type[msgspec.Struct]] = {
     "sample": Sample, "setpoint": Setpoint, "truth": Truth, "device_event": DeviceEvent,

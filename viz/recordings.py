@@ -23,8 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from supervisor.errors import UserInputError
+from magrehab.contracts.errors import UserInputError
 
 FOOTER_MAGIC = b"RRF2FOOT"
 """The last bytes of a finished .rrd start with this (observed with rerun 0.41); a killed writer leaves none."""
@@ -79,7 +78,7 @@ class Recording:
 
     def sample_messages(self) -> list[Any]:
         """The samples as ``messages.Sample`` again, by seq (what a replay node publishes)."""
-        from supervisor.messages import Sample
+        from magrehab.contracts.messages import Sample
 
         cols = self.samples
         names = Sample.__struct_fields__
@@ -282,7 +281,7 @@ def find_unfinished(folder: Path, now_s: float | None = None) -> list[Path]:
 
 
 def rerun_cli() -> Path:
-    from viz.viewer import viewer_binary
+    from magrehab.viz.viewer import viewer_binary
 
     return viewer_binary()
 

@@ -26,9 +26,8 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import msgspec
-
-from viz.raw_messages import MESSAGE_OF_KIND, message_from_row, without_log_columns
-from viz.recordings import Recording
+from magrehab.viz.raw_messages import MESSAGE_OF_KIND, message_from_row, without_log_columns
+from magrehab.viz.recordings import Recording
 
 RECOMPUTED_SOURCES = frozenset({"estimator", "supervisor", "viz", "replay"})
 """Event sources that run again in a replay (the replay node too): their recorded events are not republished."""

@@ -15,8 +15,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
-from viz.recordings import Recording
+from magrehab.viz.recordings import Recording
 
 _LOG = ("log_sample", "log_device_time_ns")
 

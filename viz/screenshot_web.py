@@ -6,7 +6,7 @@ WebSocket client below is the few lines of RFC 6455 the protocol needs (no extra
 
 Usage (a session started with ``--viewer web`` prints the page URL)::
 
-    python -m viz.screenshot_web --url 'http://127.0.0.1:W/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3AP%2Fproxy' \
+    python -m magrehab.viz.screenshot_web --url 'http://127.0.0.1:W/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3AP%2Fproxy' \
         --out viewer.png [--wait 10] [--size 1600x1000] [--chromium /usr/bin/chromium]
 
 Needs Debian's ``chromium`` (``apt-get install -y chromium``); exit code 2 with one line if it is missing.
@@ -162,7 +162,7 @@ def screenshot(url: str, out: Path, *, wait_s: float = 10.0, width: int = 1600, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m viz.screenshot_web", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m magrehab.viz.screenshot_web", description=__doc__.splitlines()[0])
     p.add_argument("--url", required=True, help="The web viewer page (as printed by the session).")
     p.add_argument("--out", type=Path, required=True, help="PNG to write.")
     p.add_argument("--wait", type=float, default=10.0, help="Seconds to let the viewer load and render.")

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote, urlparse
 
-from supervisor.errors import UserInputError
+from magrehab.contracts.errors import UserInputError
 
 VIEWER_MODES = ("auto", "spawn", "web", "none", "connect=URL")
 DEFAULT_MEMORY_LIMIT = "2GiB"

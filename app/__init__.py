@@ -1,0 +1,1 @@
+"""The application: the ``magrehab`` CLI, the session launcher, evaluate, replay, report."""

@@ -1,0 +1,224 @@
+"""In-process evaluation: the simulated platform and the same cores the live nodes run, in one loop.
+
+No Zenoh, no pty, no wall clock: the firmware core ticks at its physics rate; every SAMPLE goes through the
+same conversion the driver does, the estimator core, the scheduler core, and the command the (minimal)
+supervisor would send comes back to the firmware as a COMMAND — so the closed loop is the live one, only
+deterministic and as fast as the CPU allows. The ground truth comes from the firmware core's
+simulation-only ``truth()``.
+
+RMSE is reported over the whole run and over coupled periods only: the true |x1 − x2| below the critical
+offset and more than ``COUPLED_SETTLE_S`` after it was last above (a detachment and its recapture are not
+what an estimator of a coupled platform is judged on). ``follow_baseline`` is the trivial "x2 = x1"
+(the encoder's position), which any estimator must beat.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from magrehab.app.metrics import FILTERS, CoupledTracker, match_detachments
+from magrehab.app.metrics import RmseAccumulator as _Rmse
+from magrehab.contracts.config import PlatformParams
+from magrehab.contracts.errors import UserInputError
+from magrehab.contracts.units import encoder_x1_m, laser_x2_m
+from magrehab.drivers.protocol import EVENT_END_STOP_HIT, Command, Event, Sample
+from magrehab.drivers.sim.firmware import SimulatedFirmware
+from magrehab.drivers.sim.plant import PlantState
+from magrehab.drivers.sim.scenario import Scenario, load_scenario
+from magrehab.estimation.estimator import (
+    DualEstimator,
+    EstimatorInput,
+    EstimatorOutput,
+    EstimatorTuning,
+)
+from magrehab.scheduler.protocol_file import TrajectoryProtocol, load_protocol
+from magrehab.scheduler.trajectory import TrajectoryScheduler
+from magrehab.supervisor.safety_states import State, Trigger
+from magrehab.supervisor.supervisor_core import SetpointInput, SupervisorCore, SupervisorInput
+from magrehab.supervisor.watchdog import SafetyLimits
+
+# After the protocol ends, keep running briefly so the last move's settling is part of the run.
+END_MARGIN_S = 1.0
+# Longest the run is extended, past the protocol's nominal end, waiting for the protocol to report done.
+END_CAP_S = 30.0
+
+
+def scenario_files(paths: list[Path]) -> list[Path]:
+    """Expand directories into their ``*.toml`` files (sorted); a missing path is a UserInputError."""
+    files: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            found = sorted(p.glob("*.toml"))
+            if not found:
+                raise UserInputError(f"{p}: no scenario files (*.toml) in this directory")
+            files.extend(found)
+        elif p.exists():
+            files.append(p)
+        else:
+            raise UserInputError(f"{p}: scenario file or directory not found")
+    return files
+
+
+def run_scenario(params: PlatformParams, scenario: Scenario, protocol: TrajectoryProtocol,
+                 estimator_tuning: EstimatorTuning | None = None) -> dict:
+    """Run one scenario closed-loop, return its figures (the ``evaluate --json`` per-scenario object)."""
+    fw = SimulatedFirmware(params, scenario)
+    start = protocol.start_m
+    fw.plant.state = PlantState(start, 0.0, start, 0.0)  # the session put the armrest at the start
+    scheduler = TrajectoryScheduler(protocol, params)
+    estimator = DualEstimator(params, estimator_tuning)
+    supervisor = SupervisorCore(params, SafetyLimits(estimator.model.peak_force_n, estimator.model.critical_offset_m))
+    end_stop_hits = 0
+    duration_s = scenario.duration_s or protocol.nominal_duration_s(params) + END_MARGIN_S
+    sample_period_s = 1.0 / params.firmware.sample_rate_hz
+    whole, coupled = _Rmse(), _Rmse()
+    max_switch_jump_sigma = 0.0
+    prev_mode: str | None = None
+    mode_switches = 0
+    command_seq = 0
+    samples = 0
+    tracker = CoupledTracker(estimator.model.critical_offset_m)  # definitions shared with `magrehab report`
+    n_ticks = round(duration_s * params.firmware.physics_rate_hz)
+    # Without a fixed duration, run until the protocol is done (its last move may settle late), within a cap.
+    cap_ticks = n_ticks if scenario.duration_s else round((duration_s + END_CAP_S) * params.firmware.physics_rate_hz)
+    protocol_done = False
+    ticks = 0
+    while ticks < cap_ticks and not (protocol_done and ticks >= n_ticks):
+        ticks += 1
+        for msg in fw.tick():
+            if isinstance(msg, Event) and msg.code == EVENT_END_STOP_HIT:
+                end_stop_hits += 1
+            if not isinstance(msg, Sample):
+                continue
+            samples += 1
+            t_s = msg.device_time_us * 1e-6
+            x1 = encoder_x1_m(params, msg.encoder_counts)
+            est = estimator.step(EstimatorInput(
+                seq=msg.seq, device_time_us=msg.device_time_us, x1_m=x1,
+                laser_x2_m=laser_x2_m(params, msg.laser_range_mm), laser_status=msg.laser_status,
+                laser_seq=msg.laser_seq, motor_force_n=msg.motor_force_n))
+            sp = scheduler.step(t_s, x1)
+            protocol_done = protocol_done or sp.done
+            step = supervisor.step(supervisor_input(est, msg.flags), SetpointInput(sp.velocity_mps, sp.done))
+            for action, from_m in step.scheduler_actions:
+                apply_scheduler_action(scheduler, action, from_m)
+            command_seq += 1
+            fw.handle(Command(command_seq, step.command.velocity_mps, step.command.enable))
+            truth = fw.truth()
+            assert truth is not None
+            is_coupled = tracker.step(t_s, truth.x1_m - truth.x2_m, truth.laser_blocked)
+            for acc in (whole, coupled) if is_coupled else (whole,):
+                acc.n += 1
+                for name in FILTERS:
+                    f = getattr(est, name)
+                    acc.add(f"{name}.x1", f.x1_m - truth.x1_m)
+                    acc.add(f"{name}.x2", f.x2_m - truth.x2_m)
+                acc.add("follow_baseline.x2", x1 - truth.x2_m)
+            if prev_mode is not None and est.mode != prev_mode:
+                # The jump a switch makes: the two filters' x2 on the same sample, in the new one's σ.
+                mode_switches += 1
+                if is_coupled:
+                    jump = abs(est.sensor.x2_m - est.sensorless.x2_m) / max(est.fused.sigma[2], 1e-9)
+                    max_switch_jump_sigma = max(max_switch_jump_sigma, jump)
+            prev_mode = est.mode
+    return {
+        "name": scenario.name,
+        "path": scenario.path,
+        "protocol": protocol.name,
+        "duration_s": round(ticks / params.firmware.physics_rate_hz, 6),
+        "samples": samples,
+        "sample_period_s": sample_period_s,
+        "coupled_fraction": coupled.n / whole.n if whole.n else 0.0,
+        "rmse_m": whole.table(),
+        "rmse_coupled_m": coupled.table(),
+        "mode_switches": mode_switches,
+        "max_switch_jump_sigma": max_switch_jump_sigma,  # over switches while coupled
+        "laser_resets": estimator.resets,
+        **safety_figures(supervisor, tracker.episodes),
+        "end_stop_hits": end_stop_hits,
+        "final_state": str(supervisor.state),
+    }
+
+
+def supervisor_input(est: EstimatorOutput, device_flags: int) -> SupervisorInput:
+    """The estimator core's output as the supervisor core takes it (the node does the same from the bus)."""
+    s = est.sensor
+    return SupervisorInput(seq=est.seq, device_time_us=est.device_time_us, x1_m=est.fused.x1_m,
+                           coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
+                           sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2], sensor_offset_m=s.x1_m - s.x2_m,
+                           fused_offset_sigma_m=est.offset_sigma_m, device_flags=device_flags)
+
+
+def apply_scheduler_action(scheduler: TrajectoryScheduler, action: str, from_m: float | None) -> None:
+    if action == "start":
+        scheduler.start()  # in-process the scheduler autostarts at the supervisor's first step: a no-op there
+    elif action == "pause":
+        scheduler.pause()
+    elif action == "resume":
+        scheduler.resume()
+    elif action == "replan" and from_m is not None:
+        scheduler.replan_from(from_m, 0.0)
+    elif action == "stop":
+        scheduler.stop()
+
+
+def safety_figures(supervisor: SupervisorCore, episodes: list[list]) -> dict:
+    """Match the supervisor's detections to the true detachments (offset past the critical offset)."""
+    detections = [t.device_time_us * 1e-6 for t in supervisor.history if t.trigger == Trigger.DETACHED]
+    reattachments = [t.device_time_us * 1e-6 for t in supervisor.history if t.trigger == Trigger.REATTACHED]
+    faults = [t.reason for t in supervisor.history if t.state == State.FAULT and t.previous != State.FAULT]
+    return {**match_detachments(episodes, detections, reattachments), "faults": faults,
+            "transitions": len(supervisor.history)}
+
+
+def summarize(results: list[dict]) -> dict:
+    """Average each RMSE over the scenarios (None where no scenario had data)."""
+    out: dict[str, dict] = {}
+    for table in ("rmse_m", "rmse_coupled_m"):
+        t: dict[str, dict[str, float | None]] = {}
+        for name, axes in results[0][table].items():
+            t[name] = {}
+            for axis in axes:
+                vals = [r[table][name][axis] for r in results if r[table][name][axis] is not None]
+                t[name][axis] = sum(vals) / len(vals) if vals else None
+        out[table] = t
+    out["scenarios"] = len(results)
+    return out
+
+
+def _run_job(job: tuple[PlatformParams, Scenario, TrajectoryProtocol]) -> dict:
+    return run_scenario(*job)
+
+
+def evaluate(params: PlatformParams, paths: list[Path], protocol_path: Path | None,
+             default_protocol: Path, jobs: int = 1) -> dict:
+    """Run every scenario; ``jobs`` > 1 runs them in that many processes (results identical, in order)."""
+    files = scenario_files(paths)
+    scenarios = [load_scenario(f) for f in files]  # validate all before running any
+    protocol_cache: dict[Path, TrajectoryProtocol] = {}
+
+    def protocol_for(sc: Scenario) -> TrajectoryProtocol:
+        p = protocol_path or _scenario_protocol(sc) or default_protocol
+        if p not in protocol_cache:
+            protocol_cache[p] = load_protocol(p, params)
+        return protocol_cache[p]
+
+    work = [(params, sc, protocol_for(sc)) for sc in scenarios]
+    if jobs > 1 and len(work) > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("fork").Pool(min(jobs, len(work))) as pool:
+            results = pool.map(_run_job, work, chunksize=1)
+    else:
+        results = [_run_job(w) for w in work]
+    return {"scenarios": results, "summary": summarize(results)}
+
+
+def _scenario_protocol(sc: Scenario) -> Path | None:
+    proto = getattr(sc, "protocol", None)
+    if not proto:
+        return None
+    p = Path(proto)
+    if not p.is_absolute():
+        p = Path(sc.path).parent / p
+    return p

@@ -1,0 +1,282 @@
+"""The replay node: a recording's samples and set-points back on the bus, in place of the driver and scheduler.
+
+``python -m magrehab.nodes.replay --session S --recording FILE [--speed X|max] [--from S] [--to S] [--loop]
+[--window N] [--drain-timeout S] [common node flags]``
+
+A thin shell around ``magrehab.viz.replay.ReplaySchedule`` (what, in which order, when). Why it behaves like this
+(docs/replay.md):
+
+* liveliness ``driver`` (the node's own token) and ``scheduler`` (a second token): the supervisor watches
+  both, and downstream cannot tell a replay from a session (DESIGN §5). Open loop: commands are watched,
+  never applied;
+* **flow control by the supervisor's commands**: at most ``--window`` samples (128) are published beyond the
+  last one the supervisor has commanded. Zenoh's BLOCK congestion control only pushes back when a socket is
+  full, and every node queues what it receives; without a window a ``--speed max`` flood would run
+  thousands of samples ahead and the supervisor's 256-sample set-point ring (``input_pairing.KEPT``)
+  would pair estimates with the wrong set-points. With it, the decisions are the same on every replay;
+* **barriers** (operator controls, the driver's link events) wait until every sample published before them
+  has been commanded, and the next sample waits until the supervisor has counted the barrier
+  (``SupervisorState.barriers_applied``), so it lands between the same two estimates every time;
+* an ``inputs_through`` Event (every sample and set-point up to seq N is out) before a barrier, at the end
+  and when the window has been full for a while: the supervisor then stops waiting for a set-point that
+  the recording does not have (its replay ``--pair-wait`` is long: the wait must never run out by the
+  clock, or one replay would pair differently from the next);
+* at the end it waits (at most ``--drain-timeout``) until the last sample's estimate and command have been
+  seen, prints ``magrehab-replay: done ...`` and stays up (tokens alive) until told to stop, so the launcher
+  can stop the supervisor first and no "driver vanished" fault enters the recording.
+
+Stdout lines: ``magrehab-replay: schedule ...``, ``start``, ``progress ...`` (5 a second), ``done ...``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+from magrehab.contracts.bundle import BUNDLE_MAX_SAMPLES
+from magrehab.contracts.bus_security import REPLAY_OPEN_TOPICS
+from magrehab.contracts.errors import UserInputError
+from magrehab.contracts.messages import NO_DEVICE_TIME_US, Command, Event, SupervisorState
+from magrehab.contracts.node_args import node_main, node_parser, open_node, parse_node_args
+from magrehab.contracts.node_status import final_status_line
+from magrehab.supervisor.input_pairing import EARLIER_SETPOINT_SPAN, KEPT
+from magrehab.viz.raw_messages import MESSAGE_OF_KIND
+from magrehab.viz.recordings import read_recording
+from magrehab.viz.replay import REPLAYED_KINDS, ReplaySchedule, build_schedule, due_s
+
+NODE_NAME = "driver"
+"""The replay node's liveliness name: it publishes the samples the driver would."""
+SCHEDULER_TOKEN = "scheduler"
+BUNDLE_SENDER = "replay"
+"""Bundles go under the node's bus identity (the ACL accepts ``bundle/replay`` only from ``replay``)."""
+LINE_PREFIX = "magrehab-replay: "
+WINDOW_SAMPLES = 128
+"""Samples published beyond the last commanded one: well inside the supervisor's 256-sample pairing ring."""
+WINDOW_MAX = KEPT - EARLIER_SETPOINT_SPAN
+"""The largest window that keeps a replay deterministic: the supervisor's ring keeps ``KEPT`` set-points and an
+unpaired estimate looks ``EARLIER_SETPOINT_SPAN`` back for an earlier one; a window beyond the difference lets
+set-points ahead overwrite slots that search reads, so the result would depend on how far ahead they got."""
+DRAIN_TIMEOUT_S = 30.0
+PEERS = ("estimator", "supervisor", "viz")
+PEERS_TIMEOUT_S = 20.0
+SETTLE_S = 0.5
+"""After the peers' tokens are seen: time for their subscriber declarations to reach this node."""
+POLL_S = 0.002
+TOPICS = {("events" if k == "event" else k): t for k, t in MESSAGE_OF_KIND.items()}
+INPUTS_THROUGH_KIND = "inputs_through"
+"""``supervisor_node.INPUTS_THROUGH_KIND`` (not imported: a replay node stands in for a driver, DESIGN §2a)."""
+BLOCKED_HINT_S = 0.02
+"""Window full this long: say ``inputs_through`` (a missing set-point may be what the supervisor waits for)."""
+PROGRESS_PERIOD_S = 0.2
+"""A ``progress`` stdout line this often: the launcher draws the progress bar from it."""
+
+
+def _say(text: str) -> None:
+    print(LINE_PREFIX + text, flush=True)
+
+
+def parse_speed(text: str) -> float:
+    """``max`` → inf, else a finite number > 0 (a multiple of real time)."""
+    if text.strip().lower() == "max":
+        return math.inf
+    try:
+        v = float(text)
+    except ValueError:
+        raise UserInputError(f"--speed {text!r}: expected a number > 0 or 'max'") from None
+    if not (math.isfinite(v) and v > 0):
+        raise UserInputError(f"--speed {text!r}: expected a number > 0 or 'max'")
+    return v
+
+
+class _Progress:
+    """What the supervisor and estimator have done so far (fed by the node's handler thread)."""
+
+    def __init__(self) -> None:
+        self.commanded_seq = -1
+        self.decided = 0
+        """Samples the supervisor has decided (a command with a new source_seq: one per estimate, in order)."""
+        self.barriers_applied = 0
+
+    def on_command(self, c: Command) -> None:
+        if c.source_seq > self.commanded_seq:
+            self.commanded_seq = c.source_seq
+            self.decided += 1
+
+    def on_state(self, s: SupervisorState) -> None:
+        self.barriers_applied = max(self.barriers_applied, s.barriers_applied)
+
+
+def _wait(node: Any, until: Any, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not until():
+        if node.stopping or time.monotonic() > deadline:
+            return False
+        node.poll(POLL_S)
+    return True
+
+
+def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window: int,
+           drain_timeout_s: float) -> int:
+    """Publish the schedule; returns the exit code (0: every sample estimated and commanded)."""
+    keys = node.keys
+    node.bundle_as(BUNDLE_SENDER)
+    progress = _Progress()
+    node.subscribe(keys.command, Command, progress.on_command, bundled=True)
+    # Not the estimates: a command per estimate says as much, and each subscription costs the pipeline CPU.
+    node.subscribe(keys.supervisor_state, SupervisorState, progress.on_state)
+    for topic in TOPICS:  # declared now, not on first use: a fresh publisher's first put can lag (seen)
+        node.publisher(getattr(keys, topic), TOPICS[topic])
+    alive: set[str] = set()
+    node.watch_liveliness(lambda name, up: alive.add(name) if up else alive.discard(name))
+    if not _wait(node, lambda: all(p in alive for p in PEERS), PEERS_TIMEOUT_S):
+        _say(f"error: peers not up: {', '.join(p for p in PEERS if p not in alive)}")
+        return 1
+    _wait(node, lambda: False, SETTLE_S)
+    in_flight: deque[int] = deque()
+    published = 0
+    barriers = 0
+    last_seq = -1
+    said_through = -1
+
+    def say_through() -> None:
+        nonlocal said_through
+        if last_seq > said_through:
+            node.publish(keys.events, Event(device_time_us=NO_DEVICE_TIME_US, wall_ns=time.time_ns(),
+                                            source="replay", kind=INPUTS_THROUGH_KIND, level="info",
+                                            text=f"replayed inputs through seq {last_seq}", data={"seq": last_seq}))
+            said_through = last_seq
+
+    def room() -> bool:
+        while in_flight and in_flight[0] <= progress.commanded_seq:
+            in_flight.popleft()
+        return len(in_flight) < window
+
+    node.start_bundle()  # samples, set-points and truth go out BUNDLE_MAX_SAMPLES samples to a put
+    bundled = 0
+    _say("start")
+    t_start = time.monotonic()
+    next_report = t_start + PROGRESS_PERIOD_S
+    for _k, item in schedule.passes(loop):
+        if node.stopping:
+            break
+        if item.topic == "sample":
+            due = t_start + due_s(item.device_time_us, schedule.first_time_us, speed)
+            if bundled >= BUNDLE_MAX_SAMPLES or (bundled and (time.monotonic() < due or not room())):
+                node.flush_bundle()  # full, or about to wait: what is collected must be out first
+                bundled = 0
+            while time.monotonic() < due and not node.stopping:
+                node.poll(min(POLL_S, max(0.0, due - time.monotonic())))
+            if not room() and not _wait(node, room, BLOCKED_HINT_S):
+                say_through()
+                _wait(node, room, math.inf)
+        elif item.barrier:
+            node.flush_bundle()
+            bundled = 0
+            say_through()
+            decided = last_seq
+            _wait(node, lambda d=decided: progress.commanded_seq >= d, drain_timeout_s)
+            barriers += 1
+            node.publish(getattr(keys, item.topic), item.message)
+            _wait(node, lambda b=barriers: progress.barriers_applied >= b, drain_timeout_s)
+            continue
+        node.publish(getattr(keys, item.topic), item.message)
+        if item.topic == "sample":
+            in_flight.append(item.seq)
+            last_seq = item.seq
+            published += 1
+            bundled += 1
+            if published % 16 == 0:
+                node.poll(0.0)
+            now = time.monotonic()
+            if now >= next_report:
+                _say(f"progress samples={published} device_s={_device_span_s(schedule, published):.3f} "
+                     f"wall_s={now - t_start:.3f}")
+                next_report = now + PROGRESS_PERIOD_S
+    node.flush_bundle(keep_bundling=False)
+    t_published = time.monotonic()
+    say_through()
+    drained = _wait(node, lambda: progress.commanded_seq >= last_seq,
+                    drain_timeout_s)
+    t_end = time.monotonic()
+    wall_s = max(t_end - t_start, 1e-9)
+    device_s = _device_span_s(schedule, published)
+    _say(f"done samples={published} decided={progress.decided} last_seq={last_seq} "
+         f"commanded_seq={progress.commanded_seq} "
+         f"publish_s={t_published - t_start:.3f} wall_s={wall_s:.3f} device_s={device_s:.3f} "
+         f"speed_x={device_s / wall_s:.2f} samples_per_s={published / wall_s:.0f} drained={drained}")
+    ok = drained and progress.decided >= published
+    if not ok:
+        _say("warning: not every published sample was estimated and commanded in time")
+    return 0 if ok else 1
+
+
+def _device_span_s(schedule: ReplaySchedule, published: int) -> float:
+    """Device time covered by ``published`` samples (whole passes included)."""
+    if schedule.samples <= 1:
+        return 0.0
+    period_s = schedule.time_period_us * 1e-6 / schedule.samples
+    return published * period_s
+
+
+def _accepting_commands(args: Any) -> Any:
+    """The node args with the ACL opened for the supervisor's commands (``bus_security.REPLAY_OPEN_TOPICS``)."""
+    auth = args.bus.auth
+    if auth is None or auth.policy is None:
+        return args
+    senders = {t: who for t, who in auth.policy.senders.items() if t not in REPLAY_OPEN_TOPICS}
+    policy = dataclasses.replace(auth.policy, senders=senders,
+                                 open_bundles=(*auth.policy.open_bundles, "supervisor"))
+    return dataclasses.replace(args, bus=dataclasses.replace(args.bus, auth=dataclasses.replace(auth, policy=policy)))
+
+
+def _parser() -> Any:
+    p = node_parser("magrehab.nodes.replay", "Replay a recording's samples and set-points on a session's bus.")
+    p.add_argument("--recording", type=Path, required=True, metavar="FILE", help="The .rrd to replay.")
+    p.add_argument("--speed", default="1", help="Multiple of real time, or 'max' (default 1).")
+    p.add_argument("--from", dest="from_s", type=float, default=0.0, metavar="S",
+                   help="Start this many seconds of device time after the first sample.")
+    p.add_argument("--to", dest="to_s", type=float, default=math.inf, metavar="S",
+                   help="End this many seconds of device time after the first sample.")
+    p.add_argument("--loop", action="store_true", help="Start over at the end (each pass shifted in time).")
+    p.add_argument("--window", type=int, default=WINDOW_SAMPLES,
+                   help=f"Samples ahead of the commands (1-{WINDOW_MAX}).")
+    p.add_argument("--drain-timeout", type=float, default=DRAIN_TIMEOUT_S, metavar="S",
+                   help="Longest wait at the end for the last estimate and command.")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = parse_node_args(_parser(), argv)
+    ns = args.extra
+    speed = parse_speed(ns.speed)
+    if not 1 <= ns.window <= WINDOW_MAX:
+        raise UserInputError(f"--window {ns.window}: expected 1-{WINDOW_MAX} (the supervisor keeps {KEPT} set-points "
+                             f"and looks {EARLIER_SETPOINT_SPAN} back for an earlier one)")
+    if not (ns.from_s >= 0 and ns.to_s > ns.from_s):
+        raise UserInputError(f"--from {ns.from_s:g} --to {ns.to_s:g}: expected 0 ≤ from < to")
+    rec = read_recording(ns.recording, kinds=REPLAYED_KINDS)  # not the outputs the replay recomputes
+    try:
+        schedule = build_schedule(rec, ns.from_s, ns.to_s)
+    except ValueError as e:
+        raise UserInputError(f"{ns.recording}: {e}") from None
+    _say(f"schedule samples={schedule.samples} items={len(schedule.items)} seq={schedule.first_seq}.."
+         f"{schedule.last_seq} span_s={schedule.span_s:.3f}")
+    node = open_node(_accepting_commands(args), NODE_NAME)
+    token = node.session.liveliness().declare_token(node.keys.alive(SCHEDULER_TOKEN))
+    code = 1
+    try:
+        code = replay(node, schedule, speed, ns.loop, ns.window, ns.drain_timeout)
+        node.run()  # stay up (tokens alive) until the launcher stops us
+    finally:
+        final_status_line(node)
+        token.undeclare()
+        node.close()
+    return code
+
+
+if __name__ == "__main__":
+    node_main(main, "magrehab.nodes.replay")

@@ -1,0 +1,356 @@
+"""The safety supervisor node: the session's only command authority, a thin shell around ``SupervisorCore``.
+
+``python -m magrehab.nodes.supervisor --session S --peak-force-n F --critical-offset-m D [--expect NODES]
+[common node flags]``
+
+Why it looks like this (DESIGN §3.3-3.4, docs/architecture.md):
+
+* **One command per estimate** (= the sample rate): ``Command(seq=counter, source_seq=estimate.seq, ...)`` —
+  these are also the driver's heartbeat. Estimate N is decided with set-point N and sample N's device
+  flags, **paired by seq** (``input_pairing.InputPairing``): it waits until they are here or will not come
+  (at most ``--pair-wait``: 10 ms live, as long as it takes in a replay, whose ``inputs_through`` Events
+  end a wait for one the recording lacks), so the same samples give the same decisions live and in replay,
+  whichever message happens to arrive first.
+* **Faults from outside the estimate stream** (wall clock, liveliness, link) go to ``core.set_fault`` and are
+  answered at once with a zero, disabled command — the next estimate may never come: estimates silent
+  → ``estimates_stale`` (a hung estimator keeps its token for the whole lease, so freshness is watched, and
+  zero commands keep the driver's heartbeat while the motor stays stopped); set-points silent while running
+  → ``setpoints_stale``; an expected node's token gone → ``node_<name>`` (active until it is back; reset
+  still needed); the driver's ``link_fault`` / ``link_restored`` → ``link``.
+* **A restart latches** (DESIGN §3): no autostart before the driver's first ``LinkStatus``; when its
+  ``supervisor_losses`` says a supervisor was lost before this one, ``supervisor_restarted`` is latched until
+  an operator reset: a plan that ran under another supervisor is never resumed unasked.
+* **Operator Controls** (``origin="operator"``: pause, resume, stop, reset) → ``core.operator``; a refusal is
+  published as an Event. The core's orders to the scheduler go out as Controls with ``origin="supervisor"``
+  (the scheduler obeys only those; we ignore our own).
+* **State out**: ``SupervisorState`` on every transition and every ``STATE_PERIOD_S``, each transition also
+  as ``Event(kind="transition")`` for the timeline.
+* The detachment limits come in as flags (the launcher derives them from the model): nothing here imports
+  ``estimation/`` (DESIGN §2a).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+from magrehab.contracts.awake_clock import AwakeClock
+from magrehab.contracts.bus import Node
+from magrehab.contracts.config import load_platform
+from magrehab.contracts.errors import UserInputError
+from magrehab.contracts.keys import check_name
+from magrehab.contracts.messages import (
+    NO_DEVICE_TIME_US,
+    Command,
+    Control,
+    Estimate,
+    Event,
+    EventLevel,
+    LinkStatus,
+    Sample,
+    Setpoint,
+    SupervisorState,
+)
+from magrehab.contracts.node_args import node_main, node_parser, open_node, parse_node_args
+from magrehab.contracts.node_status import final_status_line, report_status_every
+from magrehab.supervisor.input_freshness import InputFreshness
+from magrehab.supervisor.input_pairing import PENDING_MAX, InputPairing
+from magrehab.supervisor.safety_states import State, Transition
+from magrehab.supervisor.supervisor_core import SUPERVISOR_RESTARTED, SetpointInput, SupervisorCore, SupervisorInput
+from magrehab.supervisor.watchdog import SafetyLimits
+
+NODE_NAME = "supervisor"
+ORIGIN = "supervisor"
+"""``Control.origin`` of the orders this node gives the scheduler."""
+DEFAULT_EXPECTED = ("driver", "estimator", "scheduler")
+INPUT_STALE_S = 0.150
+"""Estimates or set-points older than this (awake time) are stale: 30 periods at 200 Hz. Not 100 ms: on this VM
+one vCPU — and the processes on it, the simulated device's too — is now and then descheduled for up to ~130 ms
+(docs/performance.md, "Host stalls"), which latched ``estimates_stale`` in soaks; 150 ms + the 20 ms watch still
+stops the motor within the 200 ms deadline for a hung estimator."""
+WATCH_PERIOD_S = 0.020
+"""Freshness check and, while estimates are stale, stop-command heartbeat: 5x inside the driver's 100 ms."""
+STATE_PERIOD_S = 0.5
+AWAKE_MAX_GAP_S = 0.050
+"""Between two readings of our clock (the watch timer reads it every 20 ms), more than this is a host stall."""
+PAIR_WAIT_S = 0.010
+"""How long an estimate waits for the set-point of its own sample (both leave their nodes ~together)."""
+INPUTS_THROUGH_KIND = "inputs_through"
+"""Event kind (``data={"seq": N}``): every sample and set-point up to seq N has been published."""
+OPERATOR_ACTIONS = ("pause", "resume", "stop", "reset")
+DRIVER_LINK_EVENTS = {"link_fault", "link_restored"}
+LINK_STATUS_HOLD = "link_status"
+"""``SupervisorCore.hold_start`` key: no autostart before the driver's first ``LinkStatus`` has said whether a
+supervisor was lost before this one (``LinkStatus.supervisor_losses``). The driver publishes one as its port
+opens, before its first sample, so a fresh session starts as before; a restarted supervisor waits ≤ 1 s."""
+_LEVEL_BY_STATE: dict[State, EventLevel] = {State.FAULT: "error", State.ESTOP: "warning",
+                                            State.RECOVERING: "warning", State.WARNING: "warning"}
+
+
+def supervisor_input(est: Estimate, device_flags: int) -> SupervisorInput:
+    """A bus ``Estimate`` as the core takes it (the same mapping ``evaluation.supervisor_input`` does)."""
+    s = est.sensor
+    return SupervisorInput(seq=est.seq, device_time_us=est.device_time_us, x1_m=est.fused.x1_m,
+                           coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
+                           sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2] if len(s.sigma) > 2 else math.nan,
+                           sensor_offset_m=s.x1_m - s.x2_m, fused_offset_sigma_m=est.offset_sigma_m,
+                           device_flags=device_flags)
+
+
+def transition_event(tr: Transition) -> Event:
+    return Event(device_time_us=tr.device_time_us, wall_ns=time.time_ns(), source=NODE_NAME, kind="transition",
+                 level=_LEVEL_BY_STATE.get(tr.state, "info"), text=tr.reason,
+                 data={"from": str(tr.previous), "trigger": str(tr.trigger), "to": str(tr.state)})
+
+
+class SupervisorShell:
+    """Wires a SupervisorCore to a bus Node (every handler runs on the node's one handler thread)."""
+
+    def __init__(self, node: Node, core: SupervisorCore, expected: tuple[str, ...],
+                 input_stale_s: float = INPUT_STALE_S, driver: str = "driver", pair_wait_s: float = PAIR_WAIT_S,
+                 restart_check: bool = True, pending_max: int = PENDING_MAX) -> None:
+        """``restart_check``: latch ``supervisor_restarted`` when the driver lost a supervisor before this one
+        (off in a replay: there is no driver, and the recording's decisions are the reference)."""
+        self.node, self.core, self.keys = node, core, node.keys
+        self.restart_check = restart_check
+        self.expected = expected
+        self.driver = driver
+        self.fresh = InputFreshness(input_stale_s)
+        self.clock = AwakeClock(AWAKE_MAX_GAP_S)
+        self.pairing: InputPairing[Estimate, Setpoint] = InputPairing(pair_wait_s, pending_max)
+        self.barriers_applied = 0
+        self.seen_nodes: set[str] = set()
+        self._last_est: Estimate | None = None
+        self._cmd_seq = 0
+        self._published = 0  # transitions of core.history already published
+
+    def _now(self) -> float:
+        """Awake time (awake_clock.py): a host stall that froze us too does not make our inputs stale."""
+        t = self.clock.now(time.monotonic())
+        self.node.counters["host_stalls"] = self.clock.stalls
+        return t
+
+    def start(self) -> None:
+        node, k = self.node, self.keys
+        for key, type_ in ((k.command, Command), (k.supervisor_state, SupervisorState), (k.events, Event),
+                           (k.control, Control)):
+            node.publisher(key, type_)
+        node.subscribe(k.sample, Sample, self.on_sample, bundled=True)
+        node.subscribe(k.estimate, Estimate, self.on_estimate, bundled=True)
+        node.subscribe(k.setpoint, Setpoint, self.on_setpoint, bundled=True)
+        node.subscribe(k.control, Control, self.on_control)
+        node.subscribe(k.events, Event, self.on_event)
+        if self.restart_check:
+            self.core.hold_start(LINK_STATUS_HOLD, "waiting for the driver's link status")
+            node.subscribe(k.link_status, LinkStatus, self.on_link_status)
+        node.watch_liveliness(self.on_alive)
+        node.every(WATCH_PERIOD_S, self.watch)
+        node.every(STATE_PERIOD_S, self.publish_state)
+        report_status_every(node)
+        self.publish_state()
+
+    # -- inputs ----------------------------------------------------------------------------------------
+    def on_sample(self, s: Sample) -> None:
+        self.fresh.arrived("samples", self._now())
+        self.pairing.sample(s.seq, s.flags)
+
+    def on_estimate(self, e: Estimate) -> None:
+        now = self._now()
+        if self.fresh.arrived("estimates", now):
+            self.core.clear_fault("estimates_stale")
+        self.pairing.estimate(e, now)
+        self._decide_pending(now)
+
+    def _decide_pending(self, now: float) -> None:
+        """Decide every estimate the pairing hands out (input_pairing.py: by seq, in seq order)."""
+        for p in self.pairing.ready(now, self.fresh.is_fresh("setpoints", now)):
+            self._decide(p.estimate, p.setpoint, p.flags)
+        self.node.counters["unpaired_estimates"] = self.pairing.unpaired
+
+    def _decide(self, e: Estimate, sp: Setpoint | None, flags: int) -> None:
+        self._last_est = e
+        step = self.core.step(supervisor_input(e, flags),
+                              None if sp is None else SetpointInput(sp.velocity_mps, sp.done))
+        self._command(e.seq, e.device_time_us, step.command.velocity_mps, step.command.enable)
+        for action, from_m in step.scheduler_actions:
+            self.node.publish(self.keys.control, Control(action=action, from_m=from_m,  # type: ignore[arg-type]
+                                                         wall_ns=time.time_ns(), origin=ORIGIN))
+        self._publish_transitions()
+
+    def on_setpoint(self, sp: Setpoint) -> None:
+        now = self._now()
+        self.pairing.setpoint(sp)
+        if self.fresh.arrived("setpoints", now):
+            self.core.clear_fault("setpoints_stale")
+        self._decide_pending(now)
+
+    def on_control(self, c: Control) -> None:
+        if c.origin == ORIGIN or c.action not in OPERATOR_ACTIONS:
+            return  # our own orders to the scheduler, or one that is the scheduler's alone (replan)
+        self.barriers_applied += 1
+        tr = self.core.operator(c.action)
+        if tr is None:
+            self._event("operator_refused", "warning", self.core.refusal, {"action": c.action})
+        elif tr.state not in (State.RUNNING, State.WARNING, State.PAUSED, State.RECOVERING):
+            self._stop_now()
+        self._publish_transitions()
+        self.publish_state()  # carries barriers_applied: a replay waits for it
+
+    def on_event(self, ev: Event) -> None:
+        if ev.kind == INPUTS_THROUGH_KIND:
+            seq = ev.data.get("seq")
+            if isinstance(seq, int) and not isinstance(seq, bool):
+                self.pairing.inputs_through(seq)
+                self._decide_pending(self._now())
+            return
+        if ev.source != self.driver or ev.kind not in DRIVER_LINK_EVENTS:
+            return
+        self.barriers_applied += 1
+        if ev.kind == "link_fault":
+            self._fault("link", ev.text)
+        else:
+            self.core.clear_fault("link")
+            self.publish_state()
+
+    def on_link_status(self, st: LinkStatus) -> None:
+        """Only the first matters: is this supervisor the session's first? (DESIGN §3: a restart latches.)"""
+        if LINK_STATUS_HOLD not in self.core.start_holds:
+            return
+        self.core.release_start(LINK_STATUS_HOLD)
+        n = st.supervisor_losses
+        if n > 0:
+            self._fault(SUPERVISOR_RESTARTED, f"the driver lost {n} supervisor{'s' if n > 1 else ''} before this "
+                        "one: the motor stays stopped until an operator reset")
+
+    def on_alive(self, name: str, alive: bool) -> None:
+        if name not in self.expected:
+            return
+        key = f"node_{name}"
+        if alive:
+            self.seen_nodes.add(name)
+            if key in self.core.active_faults:
+                self.core.clear_fault(key)
+                self.publish_state()
+        elif name in self.seen_nodes:
+            self._fault(key, f"{name}'s liveliness token vanished")
+
+    # -- wall-clock watch ------------------------------------------------------------------------------
+    def watch(self) -> None:
+        now = self._now()
+        self._decide_pending(now)
+        fresh = self.fresh
+        if fresh.went_stale("estimates", now):
+            upstream = "" if fresh.is_fresh("samples", now) else " (no samples either: driver, link or device)"
+            self._fault("estimates_stale", f"no estimate for {fresh.stale_after_s * 1000:.0f} ms{upstream}")
+        elif not fresh.is_fresh("estimates", now):
+            self._stop_now()  # the driver's heartbeat, motor stopped (also before the first estimate)
+        if self.core.state in (State.RUNNING, State.WARNING) and fresh.went_stale("setpoints", now):
+            self._fault("setpoints_stale", f"no set-point for {fresh.stale_after_s * 1000:.0f} ms while running")
+
+    # -- outputs ---------------------------------------------------------------------------------------
+    def publish_state(self) -> None:
+        e, core = self._last_est, self.core
+        self.node.publish(self.keys.supervisor_state, SupervisorState(
+            seq=e.seq if e else -1, device_time_us=e.device_time_us if e else NO_DEVICE_TIME_US,
+            state=str(core.state), reason=core.machine.reason, faults=dict(core.active_faults),
+            barriers_applied=self.barriers_applied))
+
+    def _fault(self, key: str, reason: str) -> None:
+        self.core.set_fault(key, reason)
+        self._stop_now()
+        self._publish_transitions()
+        self.publish_state()  # the active causes changed even when the state did not
+
+    def _stop_now(self) -> None:
+        """A zero, disabled command now, without waiting for an estimate that may never come."""
+        e = self._last_est
+        cmd = self.core.idle_command(e.device_time_us if e else 0)
+        self._command(e.seq if e else -1, e.device_time_us if e else NO_DEVICE_TIME_US, cmd.velocity_mps,
+                      cmd.enable)
+
+    def _command(self, source_seq: int, device_time_us: int, velocity_mps: float, enable: bool) -> None:
+        self._cmd_seq += 1
+        self.node.publish(self.keys.command, Command(seq=self._cmd_seq, source_seq=source_seq,
+                                                     device_time_us=device_time_us, velocity_mps=velocity_mps,
+                                                     enable=enable))
+
+    def _publish_transitions(self) -> None:
+        history = self.core.history
+        if self._published == len(history):
+            return
+        for tr in history[self._published:]:
+            self.node.publish(self.keys.events, transition_event(tr))
+        self._published = len(history)
+        self.publish_state()
+
+    def _event(self, kind: str, level: EventLevel, text: str, data: dict | None = None) -> None:
+        e = self._last_est
+        self.node.publish(self.keys.events, Event(
+            device_time_us=e.device_time_us if e else NO_DEVICE_TIME_US, wall_ns=time.time_ns(),
+            source=NODE_NAME, kind=kind, level=level, text=text, data=data or {}))
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return v
+
+
+def _count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 1 <= v <= 100_000:
+        raise argparse.ArgumentTypeError(f"expected 1-100000, got {v}")
+    return v
+
+
+def _node_list(text: str) -> tuple[str, ...]:
+    try:
+        return tuple(check_name(n.strip(), "--expect node") for n in text.split(",") if n.strip())
+    except UserInputError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def main(argv: list[str]) -> int:
+    parser = node_parser("magrehab.nodes.supervisor", "The safety supervisor node (the only command authority).")
+    parser.add_argument("--peak-force-n", type=_positive, required=True, metavar="N",
+                        help="The coupling's peak force (the model's; the launcher derives it).")
+    parser.add_argument("--critical-offset-m", type=_positive, required=True, metavar="M",
+                        help="The offset at the force peak (the model's; the launcher derives it).")
+    parser.add_argument("--expect", type=_node_list, default=DEFAULT_EXPECTED, metavar="NODES",
+                        help="Comma-separated nodes whose liveliness is watched (default driver,estimator,scheduler).")
+    parser.add_argument("--input-stale", type=_positive, default=INPUT_STALE_S, metavar="S",
+                        help=f"Seconds of silence after which estimates / set-points are stale "
+                             f"(default {INPUT_STALE_S:g}).")
+    parser.add_argument("--pair-wait", type=_positive, default=PAIR_WAIT_S, metavar="S",
+                        help="Longest wait of an estimate for its set-point and sample (default 0.01; replay: long).")
+    parser.add_argument("--pending-max", type=_count, default=PENDING_MAX, metavar="N",
+                        help=f"Estimates that may wait for their set-points (default {PENDING_MAX}; replay: more "
+                             "than its window).")
+    parser.add_argument("--no-restart-check", dest="restart_check", action="store_false",
+                        help="Start without the driver's word on earlier supervisors (a replay: there is no driver).")
+    args = parse_node_args(parser, argv)
+    ns = args.extra
+    core = SupervisorCore(load_platform(args.platform), SafetyLimits(ns.peak_force_n, ns.critical_offset_m))
+    node = open_node(args, NODE_NAME)
+    shell = SupervisorShell(node, core, ns.expect, ns.input_stale, pair_wait_s=ns.pair_wait,
+                            restart_check=ns.restart_check, pending_max=ns.pending_max)
+    try:
+        shell.start()
+        node.run()
+        shell._stop_now()  # leaving: the last command says stop (the driver stops on our token going anyway)
+    finally:
+        final_status_line(node)
+        node.close()
+    return 0
+
+
+if __name__ == "__main__":
+    node_main(main, "magrehab.nodes.supervisor")

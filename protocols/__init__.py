@@ -1,0 +1,1 @@
+"""Shipped protocol files (TOML): the operator's trajectories, read with importlib.resources."""

@@ -1,0 +1,1 @@
+"""Shipped scenario files (TOML): simulated participants and platforms, read with importlib.resources."""

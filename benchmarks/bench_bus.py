@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
 from magrehab.contracts.keys import SessionKeys  # noqa: E402
 from magrehab.contracts.messages import Control, Event  # noqa: E402
+from ping_pong import p50_p99_us, round_trips_ns, wait_matched  # noqa: E402
 
 N_WARMUP = 500
 N_ROUNDS = 5000
@@ -69,26 +70,15 @@ def measure(variant: str) -> dict[str, float]:
         got = threading.Event()
         sub = s.declare_subscriber(f"{prefix}/pong", lambda _smp: got.set())
         ping = _pub(s, f"{prefix}/ping")
-        deadline = time.monotonic() + 10
-        while not ping.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.01)
-        rtts = []
-        for i in range(N_WARMUP + N_ROUNDS):
-            got.clear()
-            t0 = time.perf_counter_ns()
-            ping.put(PAYLOAD)
-            if not got.wait(2.0):
-                raise RuntimeError(f"{variant}: no pong for ping {i}")
-            if i >= N_WARMUP:
-                rtts.append(time.perf_counter_ns() - t0)
+        wait_matched(ping)
+        rtts = round_trips_ns(ping, got, PAYLOAD, N_WARMUP, N_ROUNDS, variant)
         sub.undeclare()
         ping.undeclare()
         s.close()
     finally:
         child.stdin.close()
         child.wait(timeout=10)
-    rtts.sort()
-    return {"p50_us": rtts[len(rtts) // 2] / 1e3, "p99_us": rtts[int(len(rtts) * 0.99)] / 1e3}
+    return p50_p99_us(rtts)
 
 
 def measure_node_runtime() -> dict[str, float]:

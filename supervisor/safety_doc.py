@@ -12,15 +12,14 @@ from magrehab.supervisor.watchdog import WatchdogTuning
 _INTRO = """\
 # Safety: states, detachment watchdog, recovery, arbitration
 
-*Generated from `supervisor/safety_states.py`, `watchdog.py`, `recovery.py`, `arbiter.py` by
-`magrehab docs safety` — do not edit by hand; `tests/unit/test_safety_states.py` checks it is current.*
+*Generated from `supervisor/` by `magrehab docs safety > docs/safety.md`; do not edit by hand
+(`tests/unit/test_safety_states.py` checks it is current).*
 
-Safety is layered (DESIGN.md §3): the **firmware** stops the motor at an end stop (latched until RESET) and
-when COMMANDs stop for 250 ms; the **driver** validates every command (speed, travel, sequence, sender's
-liveliness) and stops the motor when the supervisor's commands are stale for 100 ms or its liveliness token
-vanishes; the **supervisor** (this document) handles detachment, recovery, the liveness and freshness of
-every node and input, and latches faults until an operator resets. Any fault ends in the same safe state:
-motor stopped, fault recorded (an event with its reason), recording intact.
+Safety is layered, each layer stopping the motor on its own: the **firmware** at an end stop and when
+COMMANDs stop for 250 ms; the **driver** on an invalid command, on commands stale for 100 ms and when the
+supervisor's liveliness token vanishes (docs/architecture.md); the **supervisor**, described here, on
+detachment and on any node or input that goes silent, latching faults until an operator resets. Every fault
+ends the same way: motor stopped, an event with its reason, the recording intact.
 
 ## States
 
@@ -35,8 +34,17 @@ motor stopped, fault recorded (an event with its reason), recording intact.
 | `estop` | stopped, disabled | operator emergency stop; `reset` leads to `paused` |
 | `done` | stopped, disabled | the protocol finished |
 
-Every transition is published as an event with its reason. A trigger that the table below does not list
-for the current state is refused (counted; the state does not change).
+Every transition is published as an event with its reason; a trigger the table does not list for the
+current state is refused and counted.
+
+## Faults
+
+A fault latches under a key (`SupervisorState.faults`) until its cause has cleared and an operator resets:
+`estimates_stale` (no estimate for 150 ms of awake time), `setpoints_stale` (no set-point while running),
+`node_<name>` (an expected node's token gone), `link` (the driver lost the port), `device_end_stop` and
+`device_timeout_stop` (the firmware's latched stops), `estimator_health` (an estimate not finite, or its σ
+of the offset above the critical offset), `recovery` (a recovery that failed) and `supervisor_restarted` (a
+supervisor started after the driver lost its predecessor: it never resumes a plan on its own).
 
 ## Transitions
 
@@ -45,11 +53,11 @@ for the current state is refused (counted; the state does not change).
 _WATCHDOG = """
 ## Detachment watchdog
 
-The estimated offset alone cannot show a detachment: at the force peak the slope is zero, so a force below
-the peak fits two offsets and the sensorless filter stays on the attached branch (DESIGN.md §6). The
-watchdog watches the **coupling force seen through the bottom magnet** (motor force − m1·a1 − b1·v1,
-published by the estimator as `coupling_force_n`), with thresholds that are fractions of the model's
-**peak force Fp** (13.78 N with the shipped parameters), derived at start-up from the platform file:
+The estimated offset alone cannot show a detachment: the coupling force is flat at its peak, so a force
+below the peak fits two offsets and the sensorless filter stays on the attached branch. The watchdog watches
+the **coupling force seen through the bottom magnet** (motor force − m1·a1 − b1·v1, the estimator's
+`coupling_force_n`), with thresholds that are fractions of the model's **peak force Fp** (13.78 N with the
+shipped parameters):
 
 - pre-alarm at {prealarm_fraction:.0%} of Fp (→ `warning`: the motor slows), cleared below
   {prealarm_clear_fraction:.0%} of Fp once the force has fallen slowly;
@@ -61,14 +69,12 @@ published by the estimator as `coupling_force_n`), with thresholds that are frac
 - or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
   offset (the force is flat at its peak and cannot see an offset that passes it and comes back).
 
-A force that stays above the pre-alarm without collapsing is a patient resisting the motion (spasticity),
-not a parting: the warning stays on and the motor stays slowed. A strong spasm that the coupling only just
-holds can fade as fast as a slow parting; we accept that rare false alarm (a recovery that finds the
-magnets together within a second) rather than confirm a real parting late. In nominal use (no spasm) the
-shipped 48 four-minute scenarios give no false alarm.
-
-On the shipped spasm scenarios the confirmation comes 20–35 ms after the true crossing of the critical
-offset (`magrehab evaluate scenarios/spasms`).
+A force that stays above the pre-alarm without collapsing is a patient resisting the motion, not a parting:
+the warning stays on, the motor slowed. A strong spasm the coupling only just holds can fade as fast as a
+slow parting; that rare false alarm (a recovery that finds the magnets together) is accepted rather than a
+real parting confirmed late. Figures: no false alarm in 48 four-minute nominal sessions
+(`magrehab evaluate scenarios/nominal-48`); confirmation 20–35 ms after the true crossing of the critical
+offset on the shipped spasms (`magrehab evaluate scenarios/spasms`).
 
 ## Recovery (P-controller)
 
@@ -83,12 +89,11 @@ Not re-attached within {timeout_s:.1f} s → `fault`.
 
 ## Command arbitration
 
-The supervisor is the only publisher of motor commands, one per estimate (the sample rate), which are also
-the driver's heartbeat: the set-point when `running`, × {warning_factor} in `warning`, the recovery
-controller's in `recovering`, a ramp to zero when `paused`, zero with the motor disabled otherwise. Every
-command is clamped to `limits.max_speed_mps`, to `limits.max_accel_mps2` per device-time step, and to the
-travel soft limits (no velocity further out past a soft limit; braking distance respected before it).
-When estimates stop arriving the supervisor latches a fault and keeps sending zero commands.
+The supervisor is the only publisher of motor commands, one per estimate, which are also the driver's
+heartbeat: the set-point when `running`, × {warning_factor} in `warning`, the recovery controller's in
+`recovering`, a ramp to zero when `paused`, zero with the motor disabled otherwise. Every command is clamped
+to `limits.max_speed_mps`, to `limits.max_accel_mps2` per device-time step, and to the travel soft limits
+(braking distance respected). Without estimates it latches a fault and sends zero commands at 50 Hz.
 """
 
 

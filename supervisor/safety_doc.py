@@ -15,24 +15,25 @@ _INTRO = """\
 *Generated from `supervisor/` by `magrehab docs safety > docs/safety.md`; do not edit by hand
 (`tests/unit/test_safety_states.py` checks it is current).*
 
-Safety is layered, each layer stopping the motor on its own: the **firmware** at an end stop and when
-COMMANDs stop for 250 ms; the **driver** on an invalid command, on commands stale for 100 ms and when the
-supervisor's liveliness token vanishes (docs/architecture.md); the **supervisor**, described here, on
-detachment and on any node or input that goes silent, latching faults until an operator resets. Every fault
+Each layer stops the motor on its own: the **firmware** at an end stop and without COMMANDs for 250 ms; the
+**driver** on an invalid command, without valid commands for 100 ms or without the supervisor's token
+(docs/architecture.md); the **supervisor**, here, on detachment and on any silent node or input. Every fault
 ends the same way: motor stopped, an event with its reason, the recording intact.
 
 ## States
 
 | state | motor | meaning |
 |---|---|---|
-| `idle` | stopped, disabled | session open, waiting for fresh inputs |
+| `idle` | stopped | waiting for fresh inputs |
 | `running` | scheduler's set-point | following the protocol |
 | `warning` | set-point × {warning_factor} | coupling force near its peak (pre-alarm) |
 | `paused` | ramps to zero | operator pause; the plan is kept |
 | `recovering` | P-controller | detachment confirmed: bring the bottom magnet under the top one |
-| `fault` | stopped, disabled | latched; `reset` only once every cause has cleared |
-| `estop` | stopped, disabled | operator emergency stop; `reset` leads to `paused` |
-| `done` | stopped, disabled | the protocol finished |
+| `fault` | stopped | latched; `reset` once every cause has cleared |
+| `estop` | stopped | operator emergency stop; `reset` leads to `paused` |
+| `done` | stopped | the protocol finished |
+
+"Stopped" is zero velocity with the motor disabled.
 
 Every transition is published as an event with its reason; a trigger the table does not list for the
 current state is refused and counted.
@@ -40,11 +41,10 @@ current state is refused and counted.
 ## Faults
 
 A fault latches under a key (`SupervisorState.faults`) until its cause has cleared and an operator resets:
-`estimates_stale` (no estimate for 150 ms of awake time), `setpoints_stale` (no set-point while running),
-`node_<name>` (an expected node's token gone), `link` (the driver lost the port), `device_end_stop` and
-`device_timeout_stop` (the firmware's latched stops), `estimator_health` (an estimate not finite, or its σ
-of the offset above the critical offset), `recovery` (a recovery that failed) and `supervisor_restarted` (a
-supervisor started after the driver lost its predecessor: it never resumes a plan on its own).
+`estimates_stale` (none for 150 ms of awake time), `setpoints_stale` (while running), `node_<name>` (an
+expected node's token gone), `link` (the driver lost the port), `device_end_stop`, `device_timeout_stop`
+(the firmware's latches), `estimator_health` (an estimate not finite, or σ of the offset above the critical
+offset), `recovery` (it failed), `supervisor_restarted` (a new supervisor never resumes a plan by itself).
 
 ## Transitions
 
@@ -62,10 +62,9 @@ shipped parameters):
 - pre-alarm at {prealarm_fraction:.0%} of Fp (→ `warning`: the motor slows), cleared below
   {prealarm_clear_fraction:.0%} of Fp once the force has fallen slowly;
 - confirmed detachment when the force collapses to {collapse_fraction:.0%} of the peak it reached within
-  {collapse_window_ms:.0f} ms of that peak (a parting collapses at 100–450 N/s, a voluntary push loses
-  < 16 % in that time),
-  the peak having reached at least {confirm_min_peak_fraction:.0%} of Fp (a real parting passes the
-  coupling's peak; an arm resisting the motion near the pre-alarm level does not);
+  {collapse_window_ms:.0f} ms of that peak (a parting collapses at 100–450 N/s, a push loses < 16 % in that
+  time), the peak having reached {confirm_min_peak_fraction:.0%} of Fp (a parting passes the coupling's peak,
+  an arm resisting near the pre-alarm does not);
 - or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
   offset (the force is flat at its peak and cannot see an offset that passes it and comes back).
 

@@ -68,18 +68,17 @@ shipped parameters):
 - or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
   offset (the force is flat at its peak and cannot see an offset that passes it and comes back).
 
-A force that stays above the pre-alarm without collapsing is a patient resisting the motion, not a parting:
-the warning stays on, the motor slowed. A strong spasm the coupling only just holds can fade as fast as a
-slow parting; that rare false alarm (a recovery that finds the magnets together) is accepted rather than a
-real parting confirmed late. Figures: no false alarm in 48 four-minute nominal sessions
-(`magrehab evaluate scenarios/nominal-48`); confirmation 20–35 ms after the true crossing of the critical
-offset on the shipped spasms (`magrehab evaluate scenarios/spasms`).
+A force that stays above the pre-alarm without collapsing is a patient resisting the motion: the warning
+stays on, the motor slowed. A strong spasm the coupling only just holds can fade like a slow parting; that
+rare false alarm is accepted rather than a real parting confirmed late. Figures: no false alarm in 48
+four-minute nominal sessions (`magrehab evaluate scenarios/nominal-48`); confirmation 20–35 ms after the true
+crossing of the critical offset on the shipped spasms (`magrehab evaluate scenarios/spasms`).
 
 ## Recovery (P-controller)
 
 1. `locate`: motor held at zero for at least {min_locate_s:.2f} s and until the laser is healthy and the
-   sensor-based σ(x2) ≤ {max_position_sigma_mm:.1f} mm; not within {locate_timeout_s:.1f} s → `fault`
-   ("top magnet position not known well enough"). Without the laser we never recover to a guess.
+   sensor-based σ(x2) ≤ {max_position_sigma_mm:.1f} mm; not within {locate_timeout_s:.1f} s → `fault`:
+   without the laser there is no recovery to a guess.
 2. `approach`: v = {kp_per_s:.1f} /s × (x2 − x1), at most {max_speed_mps:.3f} m/s (and the arbiter's clamps).
    Losing the laser for more than {lost_grace_s:.2f} s → `fault`.
 3. `hold`: re-attached when |offset| < {band_fraction:.0%} of the critical offset and the force is below

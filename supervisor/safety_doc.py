@@ -71,8 +71,9 @@ shipped parameters):
 A force that stays above the pre-alarm without collapsing is a patient resisting the motion: the warning
 stays on, the motor slowed. A strong spasm the coupling only just holds can fade like a slow parting; that
 rare false alarm is accepted rather than a real parting confirmed late. Figures: no false alarm in 48
-four-minute nominal sessions (`magrehab evaluate scenarios/nominal-48`); confirmation 20–35 ms after the true
-crossing of the critical offset on the shipped spasms (`magrehab evaluate scenarios/spasms`).
+four-minute nominal sessions (`magrehab evaluate scenarios/nominal-48`); on the shipped spasms
+(`magrehab evaluate scenarios/spasms`) all 20 partings confirmed between 25 ms before and 30 ms after the
+true offset crossed the critical offset, with one false detection.
 
 ## Recovery (P-controller)
 

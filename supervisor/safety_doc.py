@@ -12,31 +12,39 @@ from magrehab.supervisor.watchdog import WatchdogTuning
 _INTRO = """\
 # Safety: states, detachment watchdog, recovery, arbitration
 
-*Generated from `supervisor/safety_states.py`, `watchdog.py`, `recovery.py`, `arbiter.py` by
-`magrehab docs safety` — do not edit by hand; `tests/unit/test_safety_states.py` checks it is current.*
+*Generated from `supervisor/` by `magrehab docs safety > docs/safety.md`; do not edit by hand
+(`tests/unit/test_safety_states.py` checks it is current).*
 
-Safety is layered (DESIGN.md §3): the **firmware** stops the motor at an end stop (latched until RESET) and
-when COMMANDs stop for 250 ms; the **driver** validates every command (speed, travel, sequence, sender's
-liveliness) and stops the motor when the supervisor's commands are stale for 100 ms or its liveliness token
-vanishes; the **supervisor** (this document) handles detachment, recovery, the liveness and freshness of
-every node and input, and latches faults until an operator resets. Any fault ends in the same safe state:
-motor stopped, fault recorded (an event with its reason), recording intact.
+Each layer stops the motor on its own: the **firmware** at an end stop and without COMMANDs for 250 ms; the
+**driver** on an invalid command, without valid commands for 100 ms or without the supervisor's token
+(docs/architecture.md); the **supervisor**, here, on detachment and on any silent node or input. Every fault
+ends the same way: motor stopped, an event with its reason, the recording intact.
 
 ## States
 
 | state | motor | meaning |
 |---|---|---|
-| `idle` | stopped, disabled | session open, waiting for fresh inputs |
+| `idle` | stopped | waiting for fresh inputs |
 | `running` | scheduler's set-point | following the protocol |
 | `warning` | set-point × {warning_factor} | coupling force near its peak (pre-alarm) |
 | `paused` | ramps to zero | operator pause; the plan is kept |
 | `recovering` | P-controller | detachment confirmed: bring the bottom magnet under the top one |
-| `fault` | stopped, disabled | latched; `reset` only once every cause has cleared |
-| `estop` | stopped, disabled | operator emergency stop; `reset` leads to `paused` |
-| `done` | stopped, disabled | the protocol finished |
+| `fault` | stopped | latched; `reset` once every cause has cleared |
+| `estop` | stopped | operator emergency stop; `reset` leads to `paused` |
+| `done` | stopped | the protocol finished |
 
-Every transition is published as an event with its reason. A trigger that the table below does not list
-for the current state is refused (counted; the state does not change).
+"Stopped" is zero velocity with the motor disabled.
+
+Every transition is published as an event with its reason; a trigger the table does not list for the
+current state is refused and counted.
+
+## Faults
+
+A fault latches under a key (`SupervisorState.faults`) until its cause has cleared and an operator resets:
+`estimates_stale` (none for 150 ms of awake time), `setpoints_stale` (while running), `node_<name>` (an
+expected node's token gone), `link` (the driver lost the port), `device_end_stop`, `device_timeout_stop`
+(the firmware's latches), `estimator_health` (an estimate not finite, or σ of the offset above the critical
+offset), `recovery` (it failed), `supervisor_restarted` (a new supervisor never resumes a plan by itself).
 
 ## Transitions
 
@@ -45,36 +53,33 @@ for the current state is refused (counted; the state does not change).
 _WATCHDOG = """
 ## Detachment watchdog
 
-The estimated offset alone cannot show a detachment: at the force peak the slope is zero, so a force below
-the peak fits two offsets and the sensorless filter stays on the attached branch (DESIGN.md §6). The
-watchdog watches the **coupling force seen through the bottom magnet** (motor force − m1·a1 − b1·v1,
-published by the estimator as `coupling_force_n`), with thresholds that are fractions of the model's
-**peak force Fp** (13.78 N with the shipped parameters), derived at start-up from the platform file:
+The estimated offset alone cannot show a detachment: the coupling force is flat at its peak, so a force
+below the peak fits two offsets and the sensorless filter stays on the attached branch. The watchdog watches
+the **coupling force seen through the bottom magnet** (motor force − m1·a1 − b1·v1, the estimator's
+`coupling_force_n`), with thresholds that are fractions of the model's **peak force Fp** (13.78 N with the
+shipped parameters):
 
 - pre-alarm at {prealarm_fraction:.0%} of Fp (→ `warning`: the motor slows), cleared below
   {prealarm_clear_fraction:.0%} of Fp once the force has fallen slowly;
 - confirmed detachment when the force collapses to {collapse_fraction:.0%} of the peak it reached within
-  {collapse_window_ms:.0f} ms of that peak (a parting collapses at 100–450 N/s, a voluntary push loses
-  < 16 % in that time),
-  the peak having reached at least {confirm_min_peak_fraction:.0%} of Fp (a real parting passes the
-  coupling's peak; an arm resisting the motion near the pre-alarm level does not);
+  {collapse_window_ms:.0f} ms of that peak (a parting collapses at 100–450 N/s, a push loses < 16 % in that
+  time), the peak having reached {confirm_min_peak_fraction:.0%} of Fp (a parting passes the coupling's peak,
+  an arm resisting near the pre-alarm does not);
 - or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
   offset (the force is flat at its peak and cannot see an offset that passes it and comes back).
 
-A force that stays above the pre-alarm without collapsing is a patient resisting the motion (spasticity),
-not a parting: the warning stays on and the motor stays slowed. A strong spasm that the coupling only just
-holds can fade as fast as a slow parting; we accept that rare false alarm (a recovery that finds the
-magnets together within a second) rather than confirm a real parting late. In nominal use (no spasm) the
-shipped 48 four-minute scenarios give no false alarm.
-
-On the shipped spasm scenarios the confirmation comes 20–35 ms after the true crossing of the critical
-offset (`magrehab evaluate scenarios/spasms`).
+A force that stays above the pre-alarm without collapsing is a patient resisting the motion: the warning
+stays on, the motor slowed. A strong spasm the coupling only just holds can fade like a slow parting; that
+rare false alarm is accepted rather than a real parting confirmed late. Figures: no false alarm in 48
+four-minute nominal sessions (`magrehab evaluate scenarios/nominal-48`); on the shipped spasms
+(`magrehab evaluate scenarios/spasms`) all 20 partings confirmed between 25 ms before and 30 ms after the
+true offset crossed the critical offset, with one false detection.
 
 ## Recovery (P-controller)
 
 1. `locate`: motor held at zero for at least {min_locate_s:.2f} s and until the laser is healthy and the
-   sensor-based σ(x2) ≤ {max_position_sigma_mm:.1f} mm; not within {locate_timeout_s:.1f} s → `fault`
-   ("top magnet position not known well enough"). Without the laser we never recover to a guess.
+   sensor-based σ(x2) ≤ {max_position_sigma_mm:.1f} mm; not within {locate_timeout_s:.1f} s → `fault`:
+   without the laser there is no recovery to a guess.
 2. `approach`: v = {kp_per_s:.1f} /s × (x2 − x1), at most {max_speed_mps:.3f} m/s (and the arbiter's clamps).
    Losing the laser for more than {lost_grace_s:.2f} s → `fault`.
 3. `hold`: re-attached when |offset| < {band_fraction:.0%} of the critical offset and the force is below
@@ -83,12 +88,11 @@ Not re-attached within {timeout_s:.1f} s → `fault`.
 
 ## Command arbitration
 
-The supervisor is the only publisher of motor commands, one per estimate (the sample rate), which are also
-the driver's heartbeat: the set-point when `running`, × {warning_factor} in `warning`, the recovery
-controller's in `recovering`, a ramp to zero when `paused`, zero with the motor disabled otherwise. Every
-command is clamped to `limits.max_speed_mps`, to `limits.max_accel_mps2` per device-time step, and to the
-travel soft limits (no velocity further out past a soft limit; braking distance respected before it).
-When estimates stop arriving the supervisor latches a fault and keeps sending zero commands.
+The supervisor is the only publisher of motor commands, one per estimate, which are also the driver's
+heartbeat: the set-point when `running`, × {warning_factor} in `warning`, the recovery controller's in
+`recovering`, a ramp to zero when `paused`, zero with the motor disabled otherwise. Every command is clamped
+to `limits.max_speed_mps`, to `limits.max_accel_mps2` per device-time step, and to the travel soft limits
+(braking distance respected). Without estimates it latches a fault and sends zero commands at 50 Hz.
 """
 
 

@@ -81,55 +81,30 @@ class CouplingEKF(ExtendedKalmanFilter):
         self._motor_force_n = 0.0
         self._critical_m = model.critical_offset_m
         self.detached = False
+        # The model's equations (magrehab.estimation.dynamics): RK4 step and Jacobian, bound once.
+        dyn = model.smoothed(tuning.friction_smoothing_mps)
+        self._step = dyn.step
+        self._jacobian = dyn.jacobian
+        self._decay_per_s = 1.0 / tuning.detached_velocity_decay_s
+        self._dist_gain = 1.0 / model.m2_kg
+        self._a = np.zeros((N_STATES, N_STATES))  # J·dt of the last transition
 
     # -- prediction ---------------------------------------------------------------------------------------
-    def _substep(self, s: list[float], u: float, h: float) -> list[float]:
-        """One RK4 step of the smoothed model (``PlatformModel.derivatives``, inlined: the hot path)."""
-        m = self.model
-        force = m.coupling.force
-        fr = m.top_friction
-        smooth = self.tuning.friction_smoothing_mps
-        b1, inv_m1, inv_m2 = m.bottom_viscous_ns_per_m, 1.0 / m.m1_kg, 1.0 / m.m2_kg
-        fc_n, fs_n, vs, kv = fr.kinetic_n, fr.static_n, fr.stribeck_velocity_mps, fr.viscous_ns_per_m
-        dist = s[DIST]
-        exp, tanh = math.exp, math.tanh
-        decay = 1.0 / self.tuning.detached_velocity_decay_s if self.detached else 0.0
-
-        def acc(x1: float, v1: float, x2: float, v2: float) -> tuple[float, float]:
-            f = force(x1 - x2)
-            r = v2 / vs
-            fric = (fc_n + (fs_n - fc_n) * exp(-r * r)) * tanh(v2 / smooth) + kv * v2
-            return (u - f - b1 * v1) * inv_m1, (f - fric + dist) * inv_m2 - decay * v2
-
-        x1, v1, x2, v2 = s[X1], s[V1], s[X2], s[V2]
-        a1, a2 = acc(x1, v1, x2, v2)
-        hh = 0.5 * h
-        b1_, b2_ = acc(x1 + hh * v1, v1 + hh * a1, x2 + hh * v2, v2 + hh * a2)
-        v1b, v2b = v1 + hh * a1, v2 + hh * a2
-        c1, c2 = acc(x1 + hh * v1b, v1 + hh * b1_, x2 + hh * v2b, v2 + hh * b2_)
-        v1c, v2c = v1 + hh * b1_, v2 + hh * b2_
-        d1, d2 = acc(x1 + h * v1c, v1 + h * c1, x2 + h * v2c, v2 + h * c2)
-        v1d, v2d = v1 + h * c1, v2 + h * c2
-        w = h / 6.0
-        return [x1 + w * (v1 + 2 * v1b + 2 * v1c + v1d),
-                v1 + w * (a1 + 2 * b1_ + 2 * c1 + d1),
-                x2 + w * (v2 + 2 * v2b + 2 * v2c + v2d),
-                v2 + w * (a2 + 2 * b2_ + 2 * c2 + d2),
-                dist]
-
     def _transition(self, s: list[float], dt: float) -> np.ndarray:
         """Discrete transition Jacobian over ``dt``: exp(J·dt) to fourth order (RK4's), J at the start.
 
-        The coupling mode has ω·dt ≈ 0.7 at 200 Hz, so a second-order series would be 8 % off.
+        The coupling mode has ω·dt ≈ 0.7 at 200 Hz, so a second-order series would be 8 % off. ``J·dt`` is
+        written into a kept array (rows 0, 2 and 4 never change), then two 5×5 products.
         """
-        r0, r1, r2, r3 = self.model.jacobian((s[X1], s[V1], s[X2], s[V2]), self.tuning.friction_smoothing_mps)
+        _r0, r1, _r2, r3 = self._jacobian(s[X1], s[X2], s[V2])
+        a = self._a
+        a[0, 1] = a[2, 3] = dt
+        a[1, :3] = (r1[0] * dt, r1[1] * dt, r1[2] * dt)
+        a[3, 0] = r3[0] * dt
         if self.detached:
-            r3 = (*r3[:3], r3[3] - 1.0 / self.tuning.detached_velocity_decay_s)
-            dist_gain = 0.0
+            a[3, 2:] = (r3[2] * dt, (r3[3] - self._decay_per_s) * dt, 0.0)
         else:
-            dist_gain = 1.0 / self.model.m2_kg
-        # One array built from Python floats (numpy's per-call overhead dominates at 5×5).
-        a = np.array(((*r0, 0.0), (*r1, 0.0), (*r2, 0.0), (*r3, dist_gain), (0.0, 0.0, 0.0, 0.0, 0.0))) * dt
+            a[3, 2:] = (r3[2] * dt, r3[3] * dt, self._dist_gain * dt)
         a2 = a @ a
         return _EYE + a + a2 @ (_HALF_EYE + a * (1.0 / 6.0) + a2 * (1.0 / 24.0))
 
@@ -140,9 +115,13 @@ class CouplingEKF(ExtendedKalmanFilter):
         h = dt / n
         s = self.x[:, 0].tolist()
         self.F = self._transition(s, dt)
+        x1, v1, x2, v2, dist = s
+        force_n = self._motor_force_n
+        decay = self._decay_per_s if self.detached else 0.0
+        step = self._step
         for _ in range(n):
-            s = self._substep(s, self._motor_force_n, h)
-        self.x = np.array(s).reshape(N_STATES, 1)
+            x1, v1, x2, v2 = step(x1, v1, x2, v2, force_n, dist, decay, h)
+        self.x = np.array(((x1,), (v1,), (x2,), (v2,), (dist,)))
 
     def _process_noise(self, dt: float) -> np.ndarray:
         t = self.tuning

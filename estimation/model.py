@@ -10,18 +10,20 @@ slope (zero) and curvature at the peak and decays like two dipoles (∝ 1/D⁴).
 curvature, so the continuation has no free parameter. Peak force and critical offset are derived here,
 never typed in anywhere else.
 
-Everything is scalar ``math`` (no numpy): the simulated platform calls it ~4000 times per simulated second.
+The closed forms live in ``dynamics.py`` (the one implementation the estimator and the simulated plant call
+too); this module binds them to the platform file's parameters.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 from magrehab.contracts.config import PlatformParams
+from magrehab.estimation import dynamics
+from magrehab.estimation.dynamics import SmoothedDynamics, StickSlipDynamics
 
-# Bisection on the force slope: 200 halvings of a ~1 cm bracket is far below float resolution.
-_PEAK_SEARCH_ITERATIONS = 200
+_PEAK_SEARCH_ITERATIONS = dynamics.PEAK_SEARCH_ITERATIONS
 
 
 @dataclass(frozen=True)
@@ -34,27 +36,27 @@ class CouplingForce:
     peak_offset_m: float  # Dp: critical offset, where the force peaks
     peak_force_n: float  # Fp
     tail_length_m: float  # L of the continuation past the peak
+    # The closed forms of magrehab.estimation.dynamics, bound to the fields above.
+    force: dynamics.Scalar = field(init=False, repr=False, compare=False)
+    """Force on the top magnet (N), positive towards +x when the bottom magnet is ahead (D > 0)."""
+    slope: dynamics.Scalar = field(init=False, repr=False, compare=False)
+    """dF/dD (N/m): continuous everywhere, zero at ±critical offset."""
+
+    def __post_init__(self) -> None:
+        shape = (self.gain_n, self.a_per_m2, self.separation_m, self.peak_offset_m, self.peak_force_n,
+                 self.tail_length_m)
+        object.__setattr__(self, "force", dynamics.coupling_force_fn(*shape))
+        object.__setattr__(self, "slope", dynamics.coupling_slope_fn(*shape))
 
     @classmethod
     def from_params(cls, params: PlatformParams) -> CouplingForce:
         m = params.magnet
-        d, h = m.separation_m, m.thickness_m
-        a = 1.0 / d**2 + 1.0 / (d + 2 * h) ** 2 - 2.0 / (d + h) ** 2
+        d = m.separation_m
+        a = dynamics.coupling_a_per_m2(d, m.thickness_m)
         if a <= 0:
             raise ValueError("magnet geometry gives A <= 0: no attractive coupling")
-        gain = math.pi * m.energy_constant_n_per_m2 * m.radius_m**4 / 2.0 * a
-        zero_crossing_m = math.sqrt(1.0 / (1.5 * a))
-        lo, hi = 0.0, zero_crossing_m
-        for _ in range(_PEAK_SEARCH_ITERATIONS):
-            mid = 0.5 * (lo + hi)
-            if _formula_slope(gain, a, d, mid) > 0:
-                lo = mid
-            else:
-                hi = mid
-        dp = 0.5 * (lo + hi)
-        fp = _formula(gain, a, d, dp)
-        curvature = _formula_curvature(gain, a, d, dp)
-        tail = math.sqrt(-4.0 * fp / curvature)
+        gain = dynamics.coupling_gain_n(m.energy_constant_n_per_m2, m.radius_m, a)
+        dp, fp, tail = dynamics.coupling_peak(gain, a, d)
         return cls(gain_n=gain, a_per_m2=a, separation_m=d, peak_offset_m=dp, peak_force_n=fp,
                    tail_length_m=tail)
 
@@ -62,23 +64,6 @@ class CouplingForce:
     def stiffness_n_per_m(self) -> float:
         """dF/dD at zero offset: the coupling's spring constant while well attached."""
         return self.slope(0.0)
-
-    def force(self, offset_m: float) -> float:
-        """Force on the top magnet (N), positive towards +x when the bottom magnet is ahead (D > 0)."""
-        ad = abs(offset_m)
-        if ad <= self.peak_offset_m:
-            return _formula(self.gain_n, self.a_per_m2, self.separation_m, offset_m)
-        u = (ad - self.peak_offset_m) / self.tail_length_m
-        f = self.peak_force_n / (1.0 + u * u) ** 2
-        return f if offset_m > 0 else -f
-
-    def slope(self, offset_m: float) -> float:
-        """dF/dD (N/m): continuous everywhere, zero at ±critical offset."""
-        ad = abs(offset_m)
-        if ad <= self.peak_offset_m:
-            return _formula_slope(self.gain_n, self.a_per_m2, self.separation_m, offset_m)
-        u = (ad - self.peak_offset_m) / self.tail_length_m
-        return -4.0 * self.peak_force_n * u / (self.tail_length_m * (1.0 + u * u) ** 3)
 
     def offset_for_force(self, force_n: float) -> float | None:
         """The attached-branch offset (|D| ≤ Dp) that produces ``force_n``; None beyond the peak."""
@@ -96,22 +81,6 @@ class CouplingForce:
         return d if force_n >= 0 else -d
 
 
-def _formula(gain: float, a: float, d: float, x: float) -> float:
-    return gain * (1.0 - 1.5 * x * x * a) * math.atan(x / d)
-
-
-def _formula_slope(gain: float, a: float, d: float, x: float) -> float:
-    g = 1.0 - 1.5 * a * x * x
-    return gain * (-3.0 * a * x * math.atan(x / d) + g * d / (d * d + x * x))
-
-
-def _formula_curvature(gain: float, a: float, d: float, x: float) -> float:
-    g, g1, g2 = 1.0 - 1.5 * a * x * x, -3.0 * a * x, -3.0 * a
-    den = d * d + x * x
-    h, h1, h2 = math.atan(x / d), d / den, -2.0 * d * x / den**2
-    return gain * (g2 * h + 2.0 * g1 * h1 + g * h2)
-
-
 @dataclass(frozen=True)
 class StribeckFriction:
     """Eq. 3 for the top magnet: Coulomb + Stribeck peak at rest + viscous; normal load in the coefficients."""
@@ -120,6 +89,21 @@ class StribeckFriction:
     static_n: float  # Fs = μs·N
     stribeck_velocity_mps: float
     viscous_ns_per_m: float
+    magnitude: dynamics.Scalar = field(init=False, repr=False, compare=False)
+    """Coulomb + Stribeck part at |v| (N), without the sign."""
+    force: dynamics.Scalar = field(init=False, repr=False, compare=False)
+    """Friction force opposing motion (N), with the exact sign: used by the stick-slip plant."""
+    smooth_force: Callable[[float, float], float] = field(init=False, repr=False, compare=False)
+    """``(v, smoothing)``: sgn(v) replaced by tanh(v/smoothing): differentiable, for the estimator."""
+    smooth_slope: Callable[[float, float], float] = field(init=False, repr=False, compare=False)
+    """``(v, smoothing)``: d smooth_force / dv (N·s/m)."""
+
+    def __post_init__(self) -> None:
+        c = (self.kinetic_n, self.static_n, self.stribeck_velocity_mps)
+        object.__setattr__(self, "magnitude", dynamics.friction_magnitude_fn(*c))
+        object.__setattr__(self, "force", dynamics.friction_force_fn(*c, self.viscous_ns_per_m))
+        object.__setattr__(self, "smooth_force", dynamics.smooth_friction_fn(*c, self.viscous_ns_per_m))
+        object.__setattr__(self, "smooth_slope", dynamics.smooth_friction_slope_fn(*c, self.viscous_ns_per_m))
 
     @classmethod
     def for_top(cls, params: PlatformParams, hand_load_kg: float) -> StribeckFriction:
@@ -127,30 +111,6 @@ class StribeckFriction:
         normal_n = (params.mass.top_carriage_kg + hand_load_kg) * params.mass.gravity_mps2
         return cls(kinetic_n=f.top_kinetic_coeff * normal_n, static_n=f.top_static_coeff * normal_n,
                    stribeck_velocity_mps=f.stribeck_velocity_mps, viscous_ns_per_m=f.top_viscous_ns_per_m)
-
-    def magnitude(self, speed_mps: float) -> float:
-        """Coulomb + Stribeck part at |v| (N), without the sign."""
-        r = speed_mps / self.stribeck_velocity_mps
-        return self.kinetic_n + (self.static_n - self.kinetic_n) * math.exp(-r * r)
-
-    def force(self, v_mps: float) -> float:
-        """Friction force opposing motion (N), with the exact sign: used by the stick-slip plant."""
-        if v_mps == 0.0:
-            return 0.0
-        c = self.magnitude(abs(v_mps))
-        return (c if v_mps > 0 else -c) + self.viscous_ns_per_m * v_mps
-
-    def smooth_force(self, v_mps: float, smoothing_mps: float) -> float:
-        """sgn(v) replaced by tanh(v/smoothing): differentiable, for the estimator."""
-        return self.magnitude(v_mps) * math.tanh(v_mps / smoothing_mps) + self.viscous_ns_per_m * v_mps
-
-    def smooth_slope(self, v_mps: float, smoothing_mps: float) -> float:
-        """d smooth_force / dv (N·s/m)."""
-        r = v_mps / self.stribeck_velocity_mps
-        mag = self.magnitude(v_mps)
-        dmag = (self.static_n - self.kinetic_n) * math.exp(-r * r) * (-2.0 * r / self.stribeck_velocity_mps)
-        t = math.tanh(v_mps / smoothing_mps)
-        return dmag * t + mag * (1.0 - t * t) / smoothing_mps + self.viscous_ns_per_m
 
 
 @dataclass(frozen=True)
@@ -163,6 +123,7 @@ class PlatformModel:
     m1_kg: float
     m2_kg: float
     hand_load_kg: float
+    _smoothed: dict[float, SmoothedDynamics] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def from_params(cls, params: PlatformParams, hand_load_kg: float | None = None) -> PlatformModel:
@@ -181,28 +142,36 @@ class PlatformModel:
     def peak_force_n(self) -> float:
         return self.coupling.peak_force_n
 
+    def smoothed(self, smoothing_mps: float) -> SmoothedDynamics:
+        """Eqs. 6–8 with tanh-smoothed friction (the estimator's model), for this smoothing."""
+        dyn = self._smoothed.get(smoothing_mps)
+        if dyn is None:
+            fr = self.top_friction
+            dyn = SmoothedDynamics(self.coupling.force, self.coupling.slope, fr.kinetic_n, fr.static_n,
+                                   fr.stribeck_velocity_mps, fr.viscous_ns_per_m, self.bottom_viscous_ns_per_m,
+                                   self.m1_kg, self.m2_kg, smoothing_mps)
+            self._smoothed[smoothing_mps] = dyn
+        return dyn
+
+    def stick_slip(self, stick_band_mps: float) -> StickSlipDynamics:
+        """Eqs. 6–8 with the exact friction and Karnopp sticking (the simulated plant's world)."""
+        fr = self.top_friction
+        return StickSlipDynamics(self.coupling.force, fr.kinetic_n, fr.static_n, fr.stribeck_velocity_mps,
+                                 fr.viscous_ns_per_m, self.bottom_viscous_ns_per_m, self.m1_kg, self.m2_kg,
+                                 stick_band_mps)
+
     def derivatives(self, state: tuple[float, float, float, float], motor_force_n: float,
                     hand_force_n: float, smoothing_mps: float) -> tuple[float, float, float, float]:
         """d/dt of the state with smoothed friction (eqs. 6–8 plus an external force on the top magnet)."""
         x1, v1, x2, v2 = state
-        fc = self.coupling.force(x1 - x2)
-        a1 = (motor_force_n - fc - self.bottom_viscous_ns_per_m * v1) / self.m1_kg
-        a2 = (fc - self.top_friction.smooth_force(v2, smoothing_mps) + hand_force_n) / self.m2_kg
+        a1, a2 = self.smoothed(smoothing_mps).accelerations(x1, v1, x2, v2, motor_force_n, hand_force_n, 0.0)
         return v1, a1, v2, a2
 
     def jacobian(self, state: tuple[float, float, float, float], smoothing_mps: float
                  ) -> tuple[tuple[float, ...], ...]:
         """∂(derivatives)/∂state, 4×4, analytic (row i = derivative of component i)."""
         x1, _v1, x2, v2 = state
-        k = self.coupling.slope(x1 - x2)
-        b1, m1, m2 = self.bottom_viscous_ns_per_m, self.m1_kg, self.m2_kg
-        c2 = self.top_friction.smooth_slope(v2, smoothing_mps)
-        return (
-            (0.0, 1.0, 0.0, 0.0),
-            (-k / m1, -b1 / m1, k / m1, 0.0),
-            (0.0, 0.0, 0.0, 1.0),
-            (k / m2, 0.0, -k / m2, -c2 / m2),
-        )
+        return self.smoothed(smoothing_mps).jacobian(x1, x2, v2)
 
     def input_jacobian(self) -> tuple[tuple[float, float], ...]:
         """∂(derivatives)/∂[motor_force_n, hand_force_n], 4×2."""

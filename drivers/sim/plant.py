@@ -3,8 +3,9 @@
 This is the "real world" of the simulated platform, so it uses the exact (non-smoothed) friction: the top
 magnet sticks (Karnopp model) while |v2| is inside a tiny band and the applied force is below static
 friction — smoothing sgn(v) with tanh instead would make the system too stiff for RK4 at 1 kHz
-(DESIGN.md §6). The motor is a PI velocity servo (the drive's own loop) with a force limit; its force is
-held constant over a physics step (zero-order hold, as a drive updates its current loop).
+(DESIGN.md §6). The equations are the estimator's own (magrehab.estimation.dynamics, ``StickSlipDynamics``).
+The motor is a PI velocity servo (the drive's own loop) with a force limit; its force is held constant over
+a physics step (zero-order hold, as a drive updates its current loop).
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ class SimulatedPlant:
         self.motor_force_n = 0.0
         self._integral_mps_s = 0.0
         self._stick_band_mps = params.friction.stick_velocity_mps
+        # Eqs. 6–8 with exact friction (magrehab.estimation.dynamics, the estimator's equations too).
+        self._dynamics = self.model.stick_slip(self._stick_band_mps)
+        self._step = self._dynamics.step
         self._rail_length_m = params.rail.length_m
         m = params.motor
         self._kp, self._ki, self._limit = m.velocity_kp_ns_per_m, m.velocity_ki_n_per_m, m.force_limit_n
@@ -57,49 +61,18 @@ class SimulatedPlant:
             return force
         return self._limit if force > 0 else -self._limit
 
-    def _derivatives(self, x1: float, v1: float, x2: float, v2: float, motor_n: float, hand_n: float
-                     ) -> tuple[float, float, float, float]:
-        m = self.model
-        fc = m.coupling.force(x1 - x2)
-        a1 = (motor_n - fc - m.bottom_viscous_ns_per_m * v1) / m.m1_kg
-        applied = fc + hand_n
-        fr = m.top_friction
-        if -self._stick_band_mps < v2 < self._stick_band_mps:
-            if -fr.static_n <= applied <= fr.static_n:
-                return v1, a1, v2, 0.0  # stuck: static friction balances whatever is applied
-            friction = fr.static_n if applied > 0 else -fr.static_n  # breaking away
-        else:
-            friction = fr.force(v2)
-        return v1, a1, v2, (applied - friction) / m.m2_kg
-
-    def _sticks(self, offset_m: float, hand_force_n: float) -> bool:
-        applied = self.model.coupling.force(offset_m) + hand_force_n
-        return -self.model.top_friction.static_n <= applied <= self.model.top_friction.static_n
-
     def step(self, velocity_setpoint_mps: float, hand_force_n: float) -> PlantState:
         """Advance one physics step: servo update, then RK4 with the motor force held."""
         motor = self._servo(velocity_setpoint_mps)
         self.motor_force_n = motor
         s, h = self.state, self.dt_s
-        x1, v1, x2, v2 = s.x1_m, s.v1_mps, s.x2_m, s.v2_mps
-        d = self._derivatives
-        k1 = d(x1, v1, x2, v2, motor, hand_force_n)
-        k2 = d(x1 + 0.5 * h * k1[0], v1 + 0.5 * h * k1[1], x2 + 0.5 * h * k1[2], v2 + 0.5 * h * k1[3],
-               motor, hand_force_n)
-        k3 = d(x1 + 0.5 * h * k2[0], v1 + 0.5 * h * k2[1], x2 + 0.5 * h * k2[2], v2 + 0.5 * h * k2[3],
-               motor, hand_force_n)
-        k4 = d(x1 + h * k3[0], v1 + h * k3[1], x2 + h * k3[2], v2 + h * k3[3], motor, hand_force_n)
-        w = h / 6.0
-        x1 += w * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        v1 += w * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        x2 += w * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-        v2 += w * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
+        x1, v1, x2, v2 = self._step(s.x1_m, s.v1_mps, s.x2_m, s.v2_mps, motor, hand_force_n, h)
         # Hard mechanical limits of the rail (the frame): a crash stop, not a control action.
         if x1 < 0.0 or x1 > self._rail_length_m:
             x1, v1 = min(max(x1, 0.0), self._rail_length_m), 0.0
         if x2 < 0.0 or x2 > self._rail_length_m:
             x2, v2 = min(max(x2, 0.0), self._rail_length_m), 0.0
-        if -self._stick_band_mps < v2 < self._stick_band_mps and self._sticks(x1 - x2, hand_force_n):
+        if -self._stick_band_mps < v2 < self._stick_band_mps and self._dynamics.sticks(x1 - x2, hand_force_n):
             v2 = 0.0  # Karnopp: inside the band and below breakaway, the top magnet is at rest
         s.x1_m, s.v1_mps, s.x2_m, s.v2_mps = x1, v1, x2, v2
         self.time_s += h

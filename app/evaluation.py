@@ -31,6 +31,7 @@ from magrehab.estimation.estimator import (
     EstimatorOutput,
     EstimatorTuning,
 )
+from magrehab.scheduler.actions import apply_action
 from magrehab.scheduler.protocol_file import TrajectoryProtocol, load_protocol
 from magrehab.scheduler.trajectory import TrajectoryScheduler
 from magrehab.supervisor.safety_states import State, Trigger
@@ -101,7 +102,7 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
             protocol_done = protocol_done or sp.done
             step = supervisor.step(supervisor_input(est, msg.flags), SetpointInput(sp.velocity_mps, sp.done))
             for action, from_m in step.scheduler_actions:
-                apply_scheduler_action(scheduler, action, from_m)
+                apply_action(scheduler, action, from_m)  # as the scheduler node does
             command_seq += 1
             fw.handle(Command(command_seq, step.command.velocity_mps, step.command.enable))
             truth = fw.truth()
@@ -147,19 +148,6 @@ def supervisor_input(est: EstimatorOutput, device_flags: int) -> SupervisorInput
                            coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
                            sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2], sensor_offset_m=s.x1_m - s.x2_m,
                            fused_offset_sigma_m=est.offset_sigma_m, device_flags=device_flags)
-
-
-def apply_scheduler_action(scheduler: TrajectoryScheduler, action: str, from_m: float | None) -> None:
-    if action == "start":
-        scheduler.start()  # in-process the scheduler autostarts at the supervisor's first step: a no-op there
-    elif action == "pause":
-        scheduler.pause()
-    elif action == "resume":
-        scheduler.resume()
-    elif action == "replan" and from_m is not None:
-        scheduler.replan_from(from_m, 0.0)
-    elif action == "stop":
-        scheduler.stop()
 
 
 def safety_figures(supervisor: SupervisorCore, episodes: list[list]) -> dict:

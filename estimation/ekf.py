@@ -26,6 +26,7 @@ H_ENCODER = np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
 H_LASER = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
 _EYE = np.eye(N_STATES)
 _HALF_EYE = 0.5 * _EYE
+_outer = np.multiply.outer
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,14 @@ class CouplingEKF(ExtendedKalmanFilter):
         self._decay_per_s = 1.0 / tuning.detached_velocity_decay_s
         self._dist_gain = 1.0 / model.m2_kg
         self._a = np.zeros((N_STATES, N_STATES))  # J·dt of the last transition
+        self.Q = self._q = np.zeros((N_STATES, N_STATES))  # rewritten in place by _process_noise
+        self._force_noise_n, self._force_noise_fraction = tuning.motor_force_noise_n, tuning.motor_force_noise_fraction
+        self._q_bottom = tuning.accel_noise_bottom_mps2_per_rthz**2
+        self._q_top = tuning.accel_noise_top_mps2_per_rthz**2
+        self._q_top_detached = tuning.accel_noise_top_detached_mps2_per_rthz**2
+        self._q_dist = tuning.disturbance_walk_n_per_rthz**2
+        self._vmax = tuning.max_top_speed_mps
+        self._cap_m2 = tuning.max_position_sigma_m**2
 
     # -- prediction ---------------------------------------------------------------------------------------
     def _transition(self, s: list[float], dt: float) -> np.ndarray:
@@ -121,20 +130,24 @@ class CouplingEKF(ExtendedKalmanFilter):
         step = self._step
         for _ in range(n):
             x1, v1, x2, v2 = step(x1, v1, x2, v2, force_n, dist, decay, h)
+        vmax = self._vmax
+        if v2 > vmax or v2 < -vmax:  # _bound_top_speed, on the scalar
+            v2 = vmax if v2 > 0 else -vmax
         self.x = np.array(((x1,), (v1,), (x2,), (v2,), (dist,)))
 
     def _process_noise(self, dt: float) -> np.ndarray:
-        t = self.tuning
+        """Q over ``dt``, written into the kept array (only its five 2×2 / 1×1 blocks are ever non-zero)."""
         u = abs(self._motor_force_n)
-        force_sigma_n = t.motor_force_noise_n + t.motor_force_noise_fraction * u
-        q_v1 = (force_sigma_n * dt / self.model.m1_kg) ** 2 + t.accel_noise_bottom_mps2_per_rthz**2 * dt
-        q_top = t.accel_noise_top_detached_mps2_per_rthz if self.detached else t.accel_noise_top_mps2_per_rthz
-        q_v2 = q_top**2 * dt
-        q = np.zeros((N_STATES, N_STATES))
+        force_sigma_n = self._force_noise_n + self._force_noise_fraction * u
+        q_v1 = (force_sigma_n * dt / self.model.m1_kg) ** 2 + self._q_bottom * dt
+        q_v2 = (self._q_top_detached if self.detached else self._q_top) * dt
+        q = self._q
         # Position noise from velocity noise over the interval (white-acceleration model, first order).
-        q[X1, X1], q[X1, V1], q[V1, X1], q[V1, V1] = q_v1 * dt * dt / 3, q_v1 * dt / 2, q_v1 * dt / 2, q_v1
-        q[X2, X2], q[X2, V2], q[V2, X2], q[V2, V2] = q_v2 * dt * dt / 3, q_v2 * dt / 2, q_v2 * dt / 2, q_v2
-        q[DIST, DIST] = 0.0 if self.detached else t.disturbance_walk_n_per_rthz**2 * dt
+        q[X1, :2] = (q_v1 * dt * dt / 3, q_v1 * dt / 2)
+        q[V1, :2] = (q_v1 * dt / 2, q_v1)
+        q[X2, 2:4] = (q_v2 * dt * dt / 3, q_v2 * dt / 2)
+        q[V2, 2:4] = (q_v2 * dt / 2, q_v2)
+        q[DIST, DIST] = 0.0 if self.detached else self._q_dist * dt
         return q
 
     def propagate(self, dt_s: float, motor_force_n: float) -> None:
@@ -148,12 +161,11 @@ class CouplingEKF(ExtendedKalmanFilter):
         self._dt_s = dt_s
         self._motor_force_n = motor_force_n
         self.Q = self._process_noise(dt_s)
-        self.predict()
-        self._bound_top_speed()
+        self.predict()  # predict_x bounds the top magnet's speed
         if self.detached:  # frozen: the disturbance neither moves nor correlates with the rest
             self.P[DIST, :DIST] = 0.0
             self.P[:DIST, DIST] = 0.0
-        cap = self.tuning.max_position_sigma_m**2
+        cap = self._cap_m2
         if self.P[X2, X2] > cap:
             self.P[X2, :] *= math.sqrt(cap / self.P[X2, X2])
             self.P[:, X2] *= math.sqrt(cap / self.P[X2, X2])
@@ -168,26 +180,24 @@ class CouplingEKF(ExtendedKalmanFilter):
 
         Same algebra as filterpy's ``update`` (tests/unit/test_ekf.py checks it to 1e-12), without its per-call
         overhead (deepcopy, a general matrix inverse): ~4× cheaper, which is what lets ``evaluate`` run
-        two filters at 200 Hz far faster than real time.
+        two filters at 200 Hz far faster than real time. filterpy's per-update records (``y``, ``S``, ``K``)
+        are not kept: ``innovation`` gives the innovation and its variance.
         """
         p = self.P
-        pht = p[:, index].copy()
+        pht = p[:, index]
         s = pht[index] + r
         k = pht / s
-        y = z - self.x[index, 0]
-        self.x[:, 0] += k * y
-        p -= np.outer(k, pht)
+        x = self.x
+        x[:, 0] += k * (z - x[index, 0])
+        p = p - _outer(k, pht)
         self.P = 0.5 * (p + p.T)
-        self.y = np.array([[y]])
-        self.S = np.array([[s]])
-        self.K = k.reshape(N_STATES, 1)
         self._bound_top_speed()
         if self.detached:
             self.P[DIST, :DIST] = 0.0
             self.P[:DIST, DIST] = 0.0
 
     def _bound_top_speed(self) -> None:
-        vmax = self.tuning.max_top_speed_mps
+        vmax = self._vmax
         v2 = self.x[V2, 0]
         if v2 > vmax or v2 < -vmax:
             self.x[V2, 0] = vmax if v2 > 0 else -vmax
@@ -223,7 +233,8 @@ class CouplingEKF(ExtendedKalmanFilter):
 
     @property
     def sigma(self) -> tuple[float, ...]:
-        return tuple(np.sqrt(np.maximum(np.diag(self.P), 0.0)).tolist())
+        sqrt = math.sqrt
+        return tuple([sqrt(max(v, 0.0)) for v in self.P.diagonal().tolist()])
 
     @property
     def offset_sigma_m(self) -> float:

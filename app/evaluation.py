@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from magrehab.app.metrics import FILTERS, CoupledTracker, match_detachments
+from magrehab.app.metrics import CoupledTracker, match_detachments
 from magrehab.app.metrics import RmseAccumulator as _Rmse
 from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.errors import UserInputError
@@ -37,6 +37,11 @@ from magrehab.scheduler.trajectory import TrajectoryScheduler
 from magrehab.supervisor.safety_states import State, Trigger
 from magrehab.supervisor.supervisor_core import SetpointInput, SupervisorCore, SupervisorInput
 from magrehab.supervisor.watchdog import SafetyLimits
+
+# The RMSE keys in the order run_scenario computes the errors (metrics.FILTERS' names: a renamed filter
+# fails loudly in RmseAccumulator.table()).
+_ERROR_KEYS = ("sensor.x1", "sensor.x2", "sensorless.x1", "sensorless.x2", "fused.x1", "fused.x2",
+               "follow_baseline.x2")
 
 # After the protocol ends, keep running briefly so the last move's settling is part of the run.
 END_MARGIN_S = 1.0
@@ -108,13 +113,15 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
             truth = fw.truth()
             assert truth is not None
             is_coupled = tracker.step(t_s, truth.x1_m - truth.x2_m, truth.laser_blocked)
+            tx1, tx2 = truth.x1_m, truth.x2_m
+            sen, sel, fus = est.sensor, est.sensorless, est.fused
+            errors = (sen.x1_m - tx1, sen.x2_m - tx2, sel.x1_m - tx1, sel.x2_m - tx2, fus.x1_m - tx1,
+                      fus.x2_m - tx2, x1 - tx2)
             for acc in (whole, coupled) if is_coupled else (whole,):
                 acc.n += 1
-                for name in FILTERS:
-                    f = getattr(est, name)
-                    acc.add(f"{name}.x1", f.x1_m - truth.x1_m)
-                    acc.add(f"{name}.x2", f.x2_m - truth.x2_m)
-                acc.add("follow_baseline.x2", x1 - truth.x2_m)
+                sums = acc.sums  # RmseAccumulator.add, unrolled over the keys
+                for key, err in zip(_ERROR_KEYS, errors, strict=True):
+                    sums[key] = sums.get(key, 0.0) + err * err
             if prev_mode is not None and est.mode != prev_mode:
                 # The jump a switch makes: the two filters' x2 on the same sample, in the new one's σ.
                 mode_switches += 1

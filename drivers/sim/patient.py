@@ -69,7 +69,11 @@ class PatientModel:
         self._spasms.sort(key=lambda s: s.at_s)
 
     def voluntary_force_n(self, t_s: float) -> float:
-        return sum(a * math.sin(w * t_s + ph) for w, ph, a in self._components)
+        total = 0  # summed in component order, as sum() did
+        sin = math.sin
+        for w, ph, a in self._components:
+            total += a * sin(w * t_s + ph)
+        return total
 
     def spasm_force_n(self, t_s: float) -> float:
         total = 0.0

@@ -74,6 +74,7 @@ class SensorSuite:
         self._force_floor_n = params.motor.force_noise_n
         self._interrupters_m = params.rail.photo_interrupters_m
         self._half_width_m = params.rail.interrupter_half_width_m
+        self._interrupter_bits = tuple((1 << i, self._interrupters_m[i]) for i in range(INTERRUPTER_COUNT))
         self.laser = LaserReading(LASER_INVALID_RANGE_MM, LASER_SIGNAL_FAIL, 0)  # nothing measured yet
         self._laser_count = 0
 
@@ -83,9 +84,10 @@ class SensorSuite:
     def interrupters(self, x1_m: float) -> int:
         """Bit mask, bit i = interrupter i blocked by the slider's flag."""
         mask = 0
-        for i in range(INTERRUPTER_COUNT):
-            if abs(x1_m - self._interrupters_m[i]) < self._half_width_m:
-                mask |= 1 << i
+        half_width = self._half_width_m
+        for bit, at_m in self._interrupter_bits:
+            if abs(x1_m - at_m) < half_width:
+                mask |= bit
         return mask
 
     def laser_reading(self, x2_m: float, blocked: bool) -> LaserReading:

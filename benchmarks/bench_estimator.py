@@ -1,6 +1,9 @@
 """Cost of the estimator: one EKF step (predict + encoder update) of our filterpy-based filter against a
-minimal numpy implementation of the same step, and the whole dual estimator's CPU share at 200 Hz and
-1 kHz samples. Prints ONE JSON line; ratios, not absolute times, are what to compare across machines.
+minimal numpy implementation of the same step (the baseline, measured in the same run), the model's share
+of it (prediction: RK4 + transition Jacobian), and the whole dual estimator (both EKFs predict + update +
+fusion) per sample and as a CPU share at 200 Hz and 1 kHz. Prints ONE JSON line; ratios, not absolute
+times, are what to compare across machines. CPU time (process_time), so a loaded host inflates less.
+Target: dual step ≤ 40 µs.
 """
 
 from __future__ import annotations
@@ -48,10 +51,10 @@ def _minimal_step(x, p, q, r, dt, u, model, smooth):
 
 
 def _per_call_us(fn, n=N) -> float:
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for i in range(n):
         fn(i)
-    return (time.perf_counter() - t0) / n * 1e6
+    return (time.process_time() - t0) / n * 1e6
 
 
 def main() -> None:
@@ -71,12 +74,16 @@ def main() -> None:
         state["x"], state["p"] = _minimal_step(state["x"], state["p"], q, 1e-10, 0.005, 1.0, model,
                                                tuning.friction_smoothing_mps)
 
+    def model_only(_i):  # what the model costs inside the step: RK4 prediction + transition Jacobian
+        ekf._dt_s, ekf._motor_force_n = 0.005, 1.0
+        ekf.predict_x()
+
     ours_us = min(_per_call_us(ours) for _ in range(3))
     minimal_us = min(_per_call_us(minimal) for _ in range(3))
+    model_us = min(_per_call_us(model_only) for _ in range(3))
 
-    est = DualEstimator(params)
     result = {"bench": "estimator", "ekf_step_us": round(ours_us, 2), "minimal_numpy_step_us": round(minimal_us, 2),
-              "ratio_ours_to_minimal": round(ours_us / minimal_us, 3)}
+              "ratio_ours_to_minimal": round(ours_us / minimal_us, 3), "model_predict_x_us": round(model_us, 2)}
     for rate in (200, 1000):
         period_us = round(1e6 / rate)
         est = DualEstimator(params)
@@ -88,6 +95,8 @@ def main() -> None:
         cpu_s = time.process_time() - t0
         result[f"dual_step_us_{rate}hz"] = round(cpu_s / n * 1e6, 2)
         result[f"estimator_cpu_fraction_{rate}hz"] = round(cpu_s / (n / rate), 4)
+    result["ratio_dual_step_to_minimal"] = round(result["dual_step_us_200hz"] / minimal_us, 3)
+    result["target_dual_step_us"] = 40
     print(json.dumps(result))
 
 

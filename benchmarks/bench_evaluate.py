@@ -2,7 +2,8 @@
 
 Prints ONE JSON line. Baseline in the same run: the simulated platform's firmware core alone over the same
 device time (the floor evaluate cannot go below), so the ratio says what the estimator, scheduler and the
-closed loop add. Target (issue 3): evaluate ≥ 50× real time.
+closed loop add. Then a second run with each part timed (``share``: where the CPU goes, in % of that run;
+the timing itself adds ~1 µs per call). CPU time (process_time). Target: evaluate ≥ 100× real time.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from magrehab.app import evaluation  # noqa: E402
 from magrehab.app.evaluation import run_scenario  # noqa: E402
 from magrehab.contracts.config import load_platform  # noqa: E402
 from magrehab.drivers.protocol import Command  # noqa: E402
@@ -26,6 +28,41 @@ from magrehab.scheduler.protocol_file import load_protocol  # noqa: E402
 
 SCENARIO = ROOT / "scenarios" / "paper-12" / "participant-02.toml"
 PROTOCOL = ROOT / "protocols" / "paper-25rpm.toml"
+PARTS = {"firmware": (evaluation.SimulatedFirmware, ("tick", "handle")),
+         "estimator": (evaluation.DualEstimator, ("step",)),
+         "supervisor": (evaluation.SupervisorCore, ("step",)),
+         "scheduler": (evaluation.TrajectoryScheduler, ("step",))}
+
+
+def _shares(params, scenario, protocol) -> dict[str, float]:
+    """One more run with the parts' methods wrapped in CPU timers; % of the run per part, the rest is the loop."""
+    spent = dict.fromkeys(PARTS, 0.0)
+    saved = []
+    clock = time.process_time
+
+    def timed(part, fn):
+        def wrapper(*a, **k):
+            t0 = clock()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[part] += clock() - t0
+        return wrapper
+
+    for part, (cls, names) in PARTS.items():
+        for name in names:
+            saved.append((cls, name, getattr(cls, name)))
+            setattr(cls, name, timed(part, getattr(cls, name)))
+    try:
+        t0 = clock()
+        run_scenario(params, scenario, protocol)
+        total = clock() - t0
+    finally:
+        for cls, name, fn in saved:
+            setattr(cls, name, fn)
+    out = {part: round(100 * s / total, 1) for part, s in spent.items()}
+    out["loop"] = round(100 - sum(out.values()), 1)
+    return out
 
 
 def main() -> None:
@@ -49,14 +86,17 @@ def main() -> None:
     firmware_cpu_s = time.process_time() - t0
 
     speed = result["duration_s"] / evaluate_cpu_s
+    samples = result["samples"]
     print(json.dumps({
         "bench": "evaluate_speed",
         "scenario": SCENARIO.name,
         "device_s": result["duration_s"],
         "evaluate_speed_x": round(speed, 1),
+        "evaluate_us_per_sample": round(evaluate_cpu_s / samples * 1e6, 1),
         "firmware_only_speed_x": round(args.device_seconds / firmware_cpu_s, 1),
         "ratio_to_firmware_only": round(firmware_cpu_s / evaluate_cpu_s, 3),
-        "target_x": 50,
+        "share_pct": _shares(params, scenario, protocol),
+        "target_x": 100,
     }))
 
 

@@ -86,13 +86,16 @@ def main() -> None:
               "ratio_ours_to_minimal": round(ours_us / minimal_us, 3), "model_predict_x_us": round(model_us, 2)}
     for rate in (200, 1000):
         period_us = round(1e6 / rate)
-        est = DualEstimator(params)
-        t0 = time.process_time()
         n = 5 * rate
-        for i in range(n):
-            est.step(EstimatorInput(i, i * period_us, 0.3 + 1e-4 * math.sin(i / rate), 0.3, 0, i * 33 // rate,
-                                    1.0))
-        cpu_s = time.process_time() - t0
+        inputs = [EstimatorInput(i, i * period_us, 0.3 + 1e-4 * math.sin(i / rate), 0.3, 0, i * 33 // rate, 1.0)
+                  for i in range(n)]
+        cpu_s = math.inf
+        for _ in range(3):  # the best of three: the host is shared
+            est = DualEstimator(params)
+            t0 = time.process_time()
+            for s in inputs:
+                est.step(s)
+            cpu_s = min(cpu_s, time.process_time() - t0)
         result[f"dual_step_us_{rate}hz"] = round(cpu_s / n * 1e6, 2)
         result[f"estimator_cpu_fraction_{rate}hz"] = round(cpu_s / (n / rate), 4)
     result["ratio_dual_step_to_minimal"] = round(result["dual_step_us_200hz"] / minimal_us, 3)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from magrehab.app.metrics import FILTERS, CoupledTracker, match_detachments
+from magrehab.app.metrics import CoupledTracker, match_detachments
 from magrehab.app.metrics import RmseAccumulator as _Rmse
 from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.errors import UserInputError
@@ -31,11 +31,17 @@ from magrehab.estimation.estimator import (
     EstimatorOutput,
     EstimatorTuning,
 )
+from magrehab.scheduler.actions import apply_action
 from magrehab.scheduler.protocol_file import TrajectoryProtocol, load_protocol
 from magrehab.scheduler.trajectory import TrajectoryScheduler
 from magrehab.supervisor.safety_states import State, Trigger
 from magrehab.supervisor.supervisor_core import SetpointInput, SupervisorCore, SupervisorInput
 from magrehab.supervisor.watchdog import SafetyLimits
+
+# The RMSE keys in the order run_scenario computes the errors (metrics.FILTERS' names: a renamed filter
+# fails loudly in RmseAccumulator.table()).
+_ERROR_KEYS = ("sensor.x1", "sensor.x2", "sensorless.x1", "sensorless.x2", "fused.x1", "fused.x2",
+               "follow_baseline.x2")
 
 # After the protocol ends, keep running briefly so the last move's settling is part of the run.
 END_MARGIN_S = 1.0
@@ -101,19 +107,21 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
             protocol_done = protocol_done or sp.done
             step = supervisor.step(supervisor_input(est, msg.flags), SetpointInput(sp.velocity_mps, sp.done))
             for action, from_m in step.scheduler_actions:
-                apply_scheduler_action(scheduler, action, from_m)
+                apply_action(scheduler, action, from_m)  # as the scheduler node does
             command_seq += 1
             fw.handle(Command(command_seq, step.command.velocity_mps, step.command.enable))
             truth = fw.truth()
             assert truth is not None
             is_coupled = tracker.step(t_s, truth.x1_m - truth.x2_m, truth.laser_blocked)
+            tx1, tx2 = truth.x1_m, truth.x2_m
+            sen, sel, fus = est.sensor, est.sensorless, est.fused
+            errors = (sen.x1_m - tx1, sen.x2_m - tx2, sel.x1_m - tx1, sel.x2_m - tx2, fus.x1_m - tx1,
+                      fus.x2_m - tx2, x1 - tx2)
             for acc in (whole, coupled) if is_coupled else (whole,):
                 acc.n += 1
-                for name in FILTERS:
-                    f = getattr(est, name)
-                    acc.add(f"{name}.x1", f.x1_m - truth.x1_m)
-                    acc.add(f"{name}.x2", f.x2_m - truth.x2_m)
-                acc.add("follow_baseline.x2", x1 - truth.x2_m)
+                sums = acc.sums  # RmseAccumulator.add, unrolled over the keys
+                for key, err in zip(_ERROR_KEYS, errors, strict=True):
+                    sums[key] = sums.get(key, 0.0) + err * err
             if prev_mode is not None and est.mode != prev_mode:
                 # The jump a switch makes: the two filters' x2 on the same sample, in the new one's σ.
                 mode_switches += 1
@@ -147,19 +155,6 @@ def supervisor_input(est: EstimatorOutput, device_flags: int) -> SupervisorInput
                            coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
                            sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2], sensor_offset_m=s.x1_m - s.x2_m,
                            fused_offset_sigma_m=est.offset_sigma_m, device_flags=device_flags)
-
-
-def apply_scheduler_action(scheduler: TrajectoryScheduler, action: str, from_m: float | None) -> None:
-    if action == "start":
-        scheduler.start()  # in-process the scheduler autostarts at the supervisor's first step: a no-op there
-    elif action == "pause":
-        scheduler.pause()
-    elif action == "resume":
-        scheduler.resume()
-    elif action == "replan" and from_m is not None:
-        scheduler.replan_from(from_m, 0.0)
-    elif action == "stop":
-        scheduler.stop()
 
 
 def safety_figures(supervisor: SupervisorCore, episodes: list[list]) -> dict:

@@ -182,6 +182,9 @@ def session_start(
     allow_fault_injection: Annotated[bool, typer.Option(
         "--allow-fault-injection", help="Real hardware: accept software-side fault injection (laser mask in the "
         "driver, kill NODE). Always allowed with --sim.")] = False,
+    isolate: Annotated[bool, typer.Option(
+        "--isolate", help="One process per component (driver, estimator, scheduler, supervisor) instead of the one "
+        "control loop (docs/control-loop.md).")] = False,
 ) -> None:
     """Start a session: launch the nodes, show their status, stop the motor and the nodes at the end."""
     from magrehab.app.session import SessionOptions, default_session_name, run_session
@@ -192,7 +195,7 @@ def session_start(
         scenario=scenario, rate_hz=rate, duration_s=duration, platform=platform, connect=tuple(connect or ()),
         status_panel=not no_status and sys.stdout.isatty(), run_dir=run_dir, viewer=viewer, bind=bind,
         record=record, participant=participant, recover=recover,
-        allow_fault_injection=allow_fault_injection)
+        allow_fault_injection=allow_fault_injection, isolate=isolate)
     raise SystemExit(run_session(opts))
 
 
@@ -388,7 +391,7 @@ def node_cmd(
         raise UserInputError(f"node {name!r}: expected one of {', '.join(NODE_MODULES)}")
     module, lead = NODE_MODULES[name]
     extra = list(ctx.args)
-    if name == "supervisor":
+    if name in ("supervisor", "control"):
         extra = _supervisor_limit_args(extra) + extra
     argv = [sys.executable, "-m", module, *lead, *extra]
     sys.stdout.flush()

@@ -48,7 +48,7 @@ from magrehab.contracts.messages import (
     Setpoint,
     SupervisorState,
 )
-from magrehab.contracts.node_names import CLI_NODE, NODE_MODULES
+from magrehab.contracts.node_names import CLI_NODE, COMPOSED, NODE_MODULES
 from magrehab.drivers.protocol import FLAG_MOTOR_ENABLED
 
 SIM_DEVICE_PREFIX = "magrehab-sim: device "  # drivers/sim/simulated.py DEVICE_LINE_PREFIX (not imported: a node)
@@ -110,6 +110,9 @@ class SessionOptions:
     """Repair footer-less recordings found in the recordings folder at start (else: one line suggesting it)."""
     allow_fault_injection: bool = False
     """Real hardware only: accept software-side fault injection (always possible on the simulated platform)."""
+    isolate: bool = False
+    """One process per component (driver, estimator, scheduler, supervisor: the multi-host shape); default: the
+    four in one ``control`` process, one loop thread (nodes/control.py, docs/control-loop.md)."""
     credentials: Path | None = None
     """Bus credentials directory as ``session_credentials.generate`` writes it (multi-host: shared with the
     remote nodes); default: fresh random ones in ``<run dir>/credentials/``."""
@@ -120,11 +123,18 @@ class SessionOptions:
         return "sim" if self.sim else "hardware"
 
     @property
+    def composed(self) -> bool:
+        """The four components in one control process: needs the port here (a remote driver means isolated)."""
+        return not self.isolate and (self.sim or self.port is not None)
+
+    @property
     def local_nodes(self) -> list[str]:
         """Nodes this host launches, stopped in the reverse of this order (``_stop_order``); launched in it but
         for the scheduler, which starts with the estimator and the supervisor, before the driver."""
         nodes = ["viz"]  # first up, last down: it records every message of the session
         nodes += ["sim"] if self.sim else []
+        if self.composed:
+            return [*nodes, "control"]
         nodes += ["estimator", "supervisor"]
         if self.sim or self.port is not None:
             nodes.append("driver")
@@ -134,6 +144,8 @@ class SessionOptions:
     def expected_nodes(self) -> tuple[str, ...]:
         """Nodes whose liveliness the session needs (a remote driver included)."""
         nodes = self.local_nodes
+        if self.composed:  # its components' tokens, as the isolated nodes hold them: observers see no difference
+            nodes[-1:] = ["estimator", "supervisor", "driver", "scheduler"]
         if "driver" not in nodes:
             nodes.insert(-1, "driver")
         return tuple(nodes)
@@ -311,11 +323,19 @@ class SessionLauncher:
         return [f"--peak-force-n={model.peak_force_n!r}", f"--critical-offset-m={model.critical_offset_m!r}",
                 f"--expect={','.join(watched)}"]
 
+    def _control_args(self, port: str) -> list[str]:
+        """The control process: port, protocol and the model's derived limits (as the isolated nodes get them)."""
+        limits = [a for a in self._supervisor_args() if not a.startswith("--expect=")]
+        inject = ["--allow-inject"] if self.opts.allow_fault_injection and not self.opts.sim else []
+        return [f"--port={port}", f"--protocol={self.opts.protocol}", *limits, *inject]
+
     def _start_nodes(self) -> bool:
         opts = self.opts
         port = opts.port
         if not self._start_viz():
             return False
+        if opts.composed:
+            return self._start_composed()
         if opts.sim:
             link = self.run_dir / "device"
             extra = [f"--link={link}"]
@@ -346,6 +366,35 @@ class SessionLauncher:
         self._protocol_started_s = time.monotonic()
         self.status.started_s = self._protocol_started_s
         self._say(f"all nodes up; protocol {opts.protocol.name} started")
+        return True
+
+    def _start_composed(self) -> bool:
+        """Simulator (its pty), then the control process on its port; up when its components' tokens are."""
+        opts = self.opts
+        port = opts.port
+        if opts.sim:
+            link = self.run_dir / "device"
+            extra = [f"--link={link}"]
+            if opts.scenario is not None:
+                extra.append(f"--scenario={opts.scenario}")
+            if opts.rate_hz is not None:
+                extra.append(f"--rate={opts.rate_hz:g}")
+            sim = self._launch("sim", extra)
+            line = sim.wait_stdout_line(SIM_DEVICE_PREFIX, SIM_START_TIMEOUT_S)
+            if line is None:
+                self.outcome.reason = "the simulator did not announce its device"
+                return False
+            port = str(link)
+            self._say(f"simulated platform on {line[len(SIM_DEVICE_PREFIX):]} (link {link})")
+            if not self._wait_alive(["sim"]):
+                return False
+        assert port is not None
+        self._launch("control", self._control_args(port))
+        if not self._wait_alive(["control", *COMPOSED]):
+            return False
+        self._protocol_started_s = time.monotonic()
+        self.status.started_s = self._protocol_started_s
+        self._say(f"all nodes up (composed: one control loop); protocol {opts.protocol.name} started")
         return True
 
     def _start_viz(self) -> bool:
@@ -519,8 +568,8 @@ class SessionLauncher:
             if self._motor_stopped(stop_seq):
                 self._say("motor stopped")
                 return
-            if not any(p.returncode is None for p in self.procs if p.name == "driver") and "driver" in \
-                    self.opts.local_nodes:
+            host = "control" if self.opts.composed else "driver"
+            if not any(p.returncode is None for p in self.procs if p.name == host) and host in self.opts.local_nodes:
                 break
         if self._recent_samples:
             self._say("warning: samples did not show the motor stopped in time; terminating the nodes anyway")

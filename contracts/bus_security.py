@@ -33,10 +33,10 @@ from typing import Any
 from magrehab.contracts.keys import SessionKeys
 
 SENDERS: Mapping[str, tuple[str, ...]] = {
-    "command": ("supervisor",),
+    "command": ("control", "supervisor"),
     # Operator Controls come from the CLI; the supervisor orders the scheduler; a replay republishes the
     # recorded ones (the identity ``replay`` exists only in a replay session: credentials are per session).
-    "control": ("cli", "replay", "supervisor"),
+    "control": ("cli", "control", "replay", "supervisor"),
     "inject": ("cli", "replay"),
 }
 """Topic (``SessionKeys`` attribute) → the only identities whose puts on it a receiving node accepts."""
@@ -94,9 +94,9 @@ class AccessPolicy:
                 "policies": policies}
 
 
-DIAL_FIRST = ("cli", "replay", "supervisor")
-"""Senders of restricted keys, in dialling order: ``cli`` and ``replay`` send Controls to the supervisor, so
-they come first."""
+DIAL_FIRST = ("cli", "replay", "control", "supervisor")
+"""Senders of restricted keys, in dialling order: ``cli`` and ``replay`` send Controls to the supervisor (or the
+``control`` process hosting it), so they come first."""
 
 
 def dial_targets(node: str, nodes: Iterable[str]) -> list[str]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 NODE_MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
     "sim": ("magrehab.app.cli", ("sim",)),
+    "control": ("magrehab.nodes.control", ()),
     "driver": ("magrehab.nodes.driver", ()),
     "estimator": ("magrehab.nodes.estimator", ()),
     "scheduler": ("magrehab.nodes.scheduler", ()),
@@ -17,6 +18,9 @@ NODE_MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
     "replay": ("magrehab.nodes.replay", ()),
 }
 """Node name → (module, leading arguments)."""
+
+COMPOSED = ("driver", "estimator", "scheduler", "supervisor")
+"""The components the ``control`` process hosts in one loop (nodes/control.py); it holds their liveliness tokens."""
 
 CLI_NODE = "cli"
 """The launcher's own liveliness name (it watches the others and sends operator Controls)."""

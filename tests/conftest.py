@@ -12,3 +12,13 @@ from magrehab.contracts.config import PlatformParams, load_platform
 def params() -> PlatformParams:
     """The shipped platform file, loaded once (frozen: safe to share)."""
     return load_platform()
+
+
+DEPLOYMENTS = {"composed": (), "isolated": ("--isolate",)}
+"""``session start`` flags of each deployment: the control loop (default), one process per component."""
+
+
+@pytest.fixture(params=sorted(DEPLOYMENTS))
+def deployment(request: pytest.FixtureRequest) -> tuple[str, tuple[str, ...]]:
+    """(name, extra ``session start`` flags): a test using it runs against both deployments."""
+    return request.param, DEPLOYMENTS[request.param]

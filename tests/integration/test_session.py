@@ -38,10 +38,12 @@ def _lines(stream, into: list[str]) -> None:
         into.append(line.rstrip("\n"))
 
 
-def test_simulated_session_runs_and_stops_the_motor(tmp_path: Path) -> None:
+def test_simulated_session_runs_and_stops_the_motor(tmp_path: Path, deployment: tuple[str, tuple[str, ...]]
+                                                   ) -> None:
+    """Both deployments: the observer, the recording and the launcher see the same session."""
     session = f"test-{uuid.uuid4().hex[:8]}"
     proc = subprocess.Popen(
-        [str(MAGREHAB), "session", "start", "--sim", "--duration", f"{SESSION_S:g}", "--no-status",
+        [str(MAGREHAB), "session", "start", "--sim", *deployment[1], "--duration", f"{SESSION_S:g}", "--no-status",
          "--session", session, "--run-dir", str(tmp_path / "run"), "--viewer", "none",
          "--record", str(tmp_path / "session.rrd")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -151,13 +153,16 @@ def test_a_scenario_shorter_than_the_session_ends_it_normally(tmp_path: Path) ->
     assert "died unexpectedly" not in r.stdout + r.stderr
 
 
-def test_a_node_that_never_joins_the_bus_is_started_again(tmp_path: Path) -> None:
+def test_a_node_that_never_joins_the_bus_is_started_again(tmp_path: Path, deployment: tuple[str, tuple[str, ...]]
+                                                         ) -> None:
     """A node hung before it joined (Zenoh's start-up deadlock; here: SIGSTOPped the moment it is launched)
     is killed after ``JOIN_RESTART_S`` and started again: the session comes up and ends normally."""
     from magrehab.app.session import JOIN_RESTART_S
 
     run = tmp_path / "run"
-    proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", "--duration", "3", "--no-status",
+    hung = "control" if deployment[0] == "composed" else "driver"
+    proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", *deployment[1], "--duration", "3",
+                             "--no-status",
                              "--run-dir", str(run), "--viewer", "none", "--record", str(tmp_path / "s.rrd")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -166,10 +171,10 @@ def test_a_node_that_never_joins_the_bus_is_started_again(tmp_path: Path) -> Non
         stopped = None
         while stopped is None and time.monotonic() < deadline and proc.poll() is None:
             with contextlib.suppress(OSError, ValueError):  # not written yet, or being replaced
-                stopped = json.loads(pids.read_text()).get("driver")
+                stopped = json.loads(pids.read_text()).get(hung)
             if stopped is None:
                 time.sleep(0.005)
-        assert stopped is not None, "the driver was never launched"
+        assert stopped is not None, f"the {hung} was never launched"
         os.kill(stopped, signal.SIGSTOP)  # before its imports are done: it never reaches the bus
         out, err = proc.communicate(timeout=JOIN_RESTART_S + 90)
     finally:
@@ -177,10 +182,10 @@ def test_a_node_that_never_joins_the_bus_is_started_again(tmp_path: Path) -> Non
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, out[-2000:] + err[-2000:]
-    assert f"warning: node driver had not joined the bus {JOIN_RESTART_S:g} s after its start" in out, out
+    assert f"warning: node {hung} had not joined the bus {JOIN_RESTART_S:g} s after its start" in out, out
     assert "all nodes up" in out and "died unexpectedly" not in out + err, out
-    assert json.loads(pids.read_text())["driver"] != stopped
-    assert not Path(f"/proc/{stopped}").exists(), "the hung driver is still running"  # killed and reaped
+    assert json.loads(pids.read_text())[hung] != stopped
+    assert not Path(f"/proc/{stopped}").exists(), f"the hung {hung} is still running"  # killed and reaped
 
 
 @pytest.mark.parametrize("how", ["stdout closed", "SIGHUP"])

@@ -19,9 +19,11 @@ transport between them is a function call (ROS 2 component composition; docs/con
   and publishes a ``node_status`` for each, so the launcher, ``session status`` and observers see the session
   they see from the isolated deployment.
 * **Independent stops**: a watchdog thread writes a STOP frame itself when the loop has not completed a cycle
-  for ``--loop-deadline`` of awake time (contracts/awake_clock.py), and the loop latches ``loop_deadline`` when
-  it wakes; device staleness (no sample for ``--input-stale``) is measured by the loop; below that the
-  firmware's command timeout and end stops; above it the launcher, which ends the session if this process dies.
+  for ``--loop-deadline`` of awake time (contracts/awake_clock.py), and the loop reports it when it runs again
+  (``loop_deadline_missed``; like the isolated driver's stale stop it does not latch: the next command moves
+  again, unless the supervisor decided otherwise); device staleness (no sample for ``--input-stale``) is
+  measured by the loop; below these the firmware's command timeout and end stops; above them the launcher,
+  which ends the session if this process dies.
 """
 
 from __future__ import annotations
@@ -97,7 +99,6 @@ READ_CHUNK = 4096
 SWITCH_INTERVAL_S = 0.0005
 """The GIL is handed over at most this late (CPython's default 5 ms would let the publisher thread hold the loop
 back for a whole sample period at 200 Hz)."""
-LOOP_DEADLINE_FAULT = "loop_deadline"
 
 
 class Outbox:
@@ -307,8 +308,9 @@ class ControlLoop:
                 self.gc_collections += 1
             if self.watchdog_stops != self._watchdog_seen:
                 self._watchdog_seen = self.watchdog_stops
-                self._fault(LOOP_DEADLINE_FAULT, f"the control loop missed its {self.loop_deadline_s * 1000:.0f} ms "
-                            "deadline: the watchdog stopped the motor")
+                self._event("control", "loop_deadline_missed", "warning", f"the control loop missed its "
+                            f"{self.loop_deadline_s * 1000:.0f} ms deadline: the watchdog stopped the motor",
+                            {"watchdog_stops": self.watchdog_stops})
             self.beat += 1
             outbox.wake()
         self._shutdown()
@@ -540,7 +542,7 @@ class LoopWatchdog:
     """A thread of its own: when the loop completes no cycle for ``deadline_s`` of awake time, STOP to the port.
 
     It writes the frame itself (the loop may be stuck anywhere), once per missed deadline, and counts it in
-    ``loop.watchdog_stops``; the loop latches ``loop_deadline`` when it runs again. It needs the GIL like any
+    ``loop.watchdog_stops``; the loop publishes ``loop_deadline_missed`` when it runs again. It needs the GIL like any
     Python thread: a loop stuck in C code holding it stalls this too, and the firmware's command timeout is the
     stop below (docs/control-loop.md)."""
 

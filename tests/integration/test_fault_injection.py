@@ -69,7 +69,8 @@ def _speed_mps(samples: list) -> float:
 class LiveSession:
     """One launched session plus an observer node recording everything relevant (wall receive times too)."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, extra_args: tuple[str, ...] = ("--isolate",)) -> None:
+        self.composed = "--isolate" not in extra_args
         self.name = f"fi-{uuid.uuid4().hex[:8]}"
         self.run_dir = tmp / self.name
         proto = tmp / "long-strokes.toml"
@@ -77,7 +78,7 @@ class LiveSession:
         self.proc = subprocess.Popen(
             [str(MAGREHAB), "session", "start", "--sim", "--no-status", "--session", self.name, "--run-dir",
              str(self.run_dir), "--protocol", str(proto), "--duration", "120", "--viewer", "none",
-             "--record", str(self.run_dir / "session.rrd")],
+             "--record", str(self.run_dir / "session.rrd"), *extra_args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         first = self.proc.stdout.readline()
         assert " endpoints " in first, first + self.proc.stderr.read()
@@ -216,7 +217,27 @@ class LiveSession:
 
 @pytest.fixture
 def live(tmp_path: Path):
+    """The isolated deployment: one process per component (the node-kill tests need the processes)."""
     s = LiveSession(tmp_path)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def live_any(tmp_path: Path, deployment: tuple[str, tuple[str, ...]]):
+    """Either deployment."""
+    s = LiveSession(tmp_path, deployment[1])
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def live_composed(tmp_path: Path):
+    s = LiveSession(tmp_path, ())
     try:
         yield s
     finally:
@@ -333,13 +354,30 @@ def test_sigkill_of_the_driver_the_firmware_stops_the_motor(live: LiveSession) -
     assert live.fault_reason(t_ns).startswith("node_driver:")
 
 
-def test_unplug_blocklaser_rogue_and_operator_actions_on_one_session(live: LiveSession) -> None:
-    """Non-destructive faults in sequence on one session (each leaves it running again)."""
+def test_sigkill_of_the_control_process_ends_the_session(live_composed: LiveSession) -> None:
+    """Composed: the loop and its watchdog die together. The launcher ends the session (exit 1, naming the
+    process) instead of running on without a control loop; the firmware's command timeout, which stops the motor
+    below any host process, is measured by ``test_sigkill_of_the_driver_the_firmware_stops_the_motor``."""
+    live = live_composed
+    live.wait_moving()
+    t0 = time.monotonic()
+    os.kill(live.pids["control"], signal.SIGKILL)
+    code = live.proc.wait(30)
+    out = "\n".join(live.out + live.err)
+    print(f"kill control: the launcher ended the session {time.monotonic() - t0:.2f} s later, exit {code}")
+    assert code == 1, out[-2000:]
+    assert "ended: node control died unexpectedly (exit code -9)" in out, out[-2000:]
+
+
+def test_unplug_blocklaser_rogue_and_operator_actions_on_one_session(live_any: LiveSession) -> None:
+    """Non-destructive faults in sequence on one session (each leaves it running again), in both deployments."""
+    live = live_any
     _unplug_then_reset(live)
     _rogue_commands(live)
     _operator_actions(live)
     _block_laser(live)
-    _kill_through_the_cli(live)
+    if not live.composed:  # composed: no scheduler process (killing the control process: the test above)
+        _kill_through_the_cli(live)
 
 
 def _kill_through_the_cli(live: LiveSession) -> None:
@@ -364,8 +402,8 @@ def _unplug_then_reset(live: LiveSession) -> None:
     # staleness (also 100 ms) may latch first. Either way the link fault must be among the active causes.
     live.wait_for(lambda: any(t > t_ns and "link" in st.faults for t, st in live.states), 3.0, "the link fault")
     live.wait_for(lambda: any(e.kind == "link_restored" for e in live.events), 5.0, "link_restored")
-    live.wait_for(lambda: live.state() is not None and "link" not in live.state().faults
-                  and "estimates_stale" not in live.state().faults, 3.0, "the causes cleared")
+    live.wait_for(lambda: live.state() is not None and not ({"link", *STALL_FAULTS} & set(live.state().faults)),
+                  3.0, "the causes cleared")
     out = live.cli("session", "reset")
     assert "→ running" in out, out
     live.wait_moving()
@@ -438,7 +476,8 @@ def _rogue_commands(live: LiveSession) -> None:
     fastest = max(abs(b.x1_m - a.x1_m) / ((b.device_time_us - a.device_time_us) * 1e-6)
                   for a, b in zip(window, window[10:], strict=False))
     print(f"rogue: {sent} sent, {rejected} rejected, fastest x1 {fastest * 1000:.1f} mm/s")
-    assert rejected >= sent
+    # Isolated: the driver's checks reject them. Composed: the loop takes no command from the bus at all.
+    assert rejected == 0 if live.composed else rejected >= sent
     assert fastest < 0.05 * 1.05  # never faster than the speed limit: the 1 m/s commands did not drive it
     transitions = [e for e in live.events[n_ev:] if e.kind == "transition"]
     if _only_stalls(transitions):

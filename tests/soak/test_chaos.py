@@ -77,13 +77,16 @@ to_m = 0.30
 speed_mps = 0.03
 """
 KINDS = ("kill estimator", "kill scheduler", "kill supervisor", "unplug", "block-laser", "spasm")
+COMPOSED_KINDS = ("unplug", "block-laser", "spasm")
+"""The composed deployment has no estimator, scheduler or supervisor process to kill (one control loop: killing
+it ends the session, tests/integration/test_fault_injection.py)."""
 
 
-def schedule(seed: int, n: int) -> list[tuple[str, float]]:
+def schedule(seed: int, n: int, kinds_of: tuple[str, ...] = KINDS) -> list[tuple[str, float]]:
     """(kind, parameter) × n: every kind at least twice, the rest drawn at random, in random order."""
     rng = random.Random(seed)
-    kinds = [*KINDS, *KINDS]
-    kinds += [rng.choice(KINDS) for _ in range(max(0, n - len(kinds)))]
+    kinds = [*kinds_of, *kinds_of]
+    kinds += [rng.choice(kinds_of) for _ in range(max(0, n - len(kinds)))]
     rng.shuffle(kinds)
     out = []
     for k in kinds:
@@ -410,15 +413,15 @@ def inject(chaos: Chaos, kind: str, p: float) -> dict:
 
 
 @pytest.mark.timeout(420)
-def test_chaos(tmp_path: Path) -> None:
+def test_chaos(tmp_path: Path, deployment: tuple[str, tuple[str, ...]]) -> None:
     from magrehab.contracts.config import load_platform
     from magrehab.estimation.model import PlatformModel
 
     assert abs(PlatformModel.from_params(load_platform(None)).critical_offset_m - CRITICAL_OFFSET_M) < 1e-9
-    plan = schedule(SEED, N_FAULTS)
-    print(f"\nchaos: MAGREHAB_CHAOS_SEED={SEED} MAGREHAB_CHAOS_FAULTS={N_FAULTS}: {plan}")
+    plan = schedule(SEED, N_FAULTS, COMPOSED_KINDS if deployment[0] == "composed" else KINDS)
+    print(f"\nchaos ({deployment[0]}): MAGREHAB_CHAOS_SEED={SEED} MAGREHAB_CHAOS_FAULTS={N_FAULTS}: {plan}")
     t_start = time.monotonic()
-    live = LiveSession(tmp_path, "chaos", PROTOCOL, duration_s=900, keep_truth=True)
+    live = LiveSession(tmp_path, "chaos", PROTOCOL, duration_s=900, keep_truth=True, extra_args=deployment[1])
     chaos = Chaos(live)
     results = []
     last_fault_seen: list[int] = []

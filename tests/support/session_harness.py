@@ -59,7 +59,7 @@ def py_spy_dump(pid: int) -> str:
     return r.stdout + r.stderr
 
 
-STALL_FAULTS = ("estimates_stale", "setpoints_stale")
+STALL_FAULTS = ("estimates_stale", "setpoints_stale", "samples_stale")
 """Fault keys a stall of this shared 2-core machine can latch with every input healthy (docs/performance.md)."""
 
 _STALL_LOOP = """
@@ -191,7 +191,8 @@ def cpu_s(pid: int) -> float | None:
 
 class LiveSession:
     def __init__(self, tmp: Path, prefix: str, protocol: str, *, rate_hz: int | None = None,
-                 duration_s: float = 600.0, keep_samples: bool = True, keep_truth: bool = False) -> None:
+                 duration_s: float = 600.0, keep_samples: bool = True, keep_truth: bool = False,
+                 extra_args: tuple[str, ...] = ()) -> None:
         self.name = f"{prefix}-{uuid.uuid4().hex[:8]}"
         self.run_dir = tmp / self.name
         self.record = self.run_dir / "session.rrd"
@@ -202,6 +203,7 @@ class LiveSession:
                 "--record", str(self.record)]
         if rate_hz is not None:
             argv += ["--rate", str(rate_hz)]
+        argv += list(extra_args)  # e.g. --isolate (the deployment)
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         first = self.proc.stdout.readline()
         assert " endpoints " in first, first + self.proc.stderr.read()

@@ -157,10 +157,12 @@ def test_replaying_the_sample_twice_gives_identical_estimates_and_decisions(tmp_
 
 
 @pytest.mark.integration
-def test_replay_of_a_fresh_live_session_reproduces_its_live_estimates(tmp_path: Path) -> None:
+def test_replay_of_a_fresh_live_session_reproduces_its_live_estimates(tmp_path: Path,
+                                                                     deployment: tuple[str, tuple[str, ...]]) -> None:
+    """Deterministic whichever deployment recorded it: the replay's estimates are the live ones."""
     live = tmp_path / "R.rrd"
-    r = subprocess.run([str(MAGREHAB), "session", "start", "--sim", "--duration", "5", "--viewer", "none",
-                        "--no-status", "--record", str(live), "--run-dir", str(tmp_path / "run-live"),
+    r = subprocess.run([str(MAGREHAB), "session", "start", "--sim", *deployment[1], "--duration", "5", "--viewer",
+                        "none", "--no-status", "--record", str(live), "--run-dir", str(tmp_path / "run-live"),
                         "--scenario", str(ROOT / "scenarios" / "spasm.toml"), "--protocol",
                         str(ROOT / "protocols" / "short-demo.toml")],
                        capture_output=True, text=True, env=_env(tmp_path), timeout=120, check=False)

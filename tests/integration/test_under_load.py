@@ -1,0 +1,69 @@
+"""A 200 Hz session under ordinary load: ``session status`` every few seconds (as an operator would, not niced)
+and one busy-loop process at default priority beside it. Nothing may latch a fault and no sample may be lost.
+
+The short version of the 10-minute run in docs/control-loop.md; it runs against the default (composed)
+deployment, which is what ``session start`` and ``make run`` give a new user.
+"""
+
+from __future__ import annotations
+
+import itertools
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from support.session_harness import MAGREHAB, LiveSession
+
+pytestmark = pytest.mark.integration
+
+SESSION_S = 24.0
+STATUS_EVERY_S = 4.0
+STATUS_TIMEOUT_S = 30.0
+PROTOCOL = """name = "under load: strokes"
+repeat = 20
+start_m = 0.30
+
+[[step]]
+kind = "move"
+to_m = 0.55
+speed_mps = 0.03
+
+[[step]]
+kind = "move"
+to_m = 0.30
+speed_mps = 0.03
+"""
+BUSY = "while True:\n    pass\n"
+
+
+def test_a_200hz_session_with_status_queries_and_a_busy_process_latches_nothing(tmp_path: Path) -> None:
+    busy = subprocess.Popen([sys.executable, "-c", BUSY])
+    live = LiveSession(tmp_path, "load", PROTOCOL, rate_hz=200, duration_s=600, keep_samples=False)
+    statuses: list[int] = []
+    try:
+        end = time.monotonic() + SESSION_S
+        while time.monotonic() < end:
+            r = subprocess.run([str(MAGREHAB), "session", "status", "--endpoints", str(live.endpoints)],
+                               capture_output=True, text=True, timeout=STATUS_TIMEOUT_S)
+            statuses.append(r.returncode)
+            assert r.returncode == 0, r.stdout + r.stderr
+            time.sleep(STATUS_EVERY_S)
+        states = [st for _, st in live.states]
+        seqs = list(live.sample_seqs)
+        link = live.link[-1][1] if live.link else None
+        code = live.stop()
+    finally:
+        busy.kill()
+        busy.wait()
+        live.close()
+    faults = [(st.state, st.reason) for st in states if st.state == "fault" or st.faults]
+    print(f"under load: {len(statuses)} status queries, {len(seqs)} samples seen, states "
+          f"{sorted({st.state for st in states})}, link gaps {link.seq_gaps if link else '-'}")
+    assert code == 0, live.out[-5:] + live.err
+    assert any(st.state == "running" for st in states)
+    assert not faults, faults[:5]
+    assert link is not None and link.seq_gaps == 0, link
+    gaps = [(a, b) for a, b in itertools.pairwise(seqs) if b != a + 1]
+    assert not gaps, gaps[:10]

@@ -1,20 +1,25 @@
-"""Closed-loop latency of a live session beside a raw Zenoh round trip over the same number of hops.
+"""Closed-loop latency of a live session, composed and isolated, beside the host's floor and a raw Zenoh round trip.
 
-Prints one JSON line. For each SAMPLE rate (200 Hz, 1 kHz) a whole simulated session runs
-(``magrehab session start --sim --rate R``, every process of it), and the driver measures, for every accepted
-command, the time from its sample's arrival at the driver (``Sample.host_rx_ns``) to the COMMAND frame with
-``source_seq`` == that sample's seq being written to the port (``LinkStatus.loop_latency_us``): driver →
-estimator → supervisor → driver, 3 bus hops plus decoding, the EKF, the safety core and encoding. In the same
-run, at the same rate, a ping goes round a chain of 3 processes (this one → relay → relay → this one) with plain
-Zenoh callbacks on the same transport configuration (``BusConfig``): the transport's share of the loop.
+Prints one JSON line. First the host floor (benchmarks/bench_host_freeze.py's measurement, ``--floor`` s: how
+late this machine alone makes periodic deadlines). Then for each SAMPLE rate (200 Hz, 1 kHz) two whole simulated
+sessions run (``magrehab session start --sim --rate R``, the viz node recording): the **composed** deployment
+(one control loop, the default) and the **isolated** one (``--isolate``: one process per component). Both
+measure, for every accepted command, the time from its sample's bytes being read (``Sample.host_rx_ns``) to the
+COMMAND frame with ``source_seq`` == that sample's seq being written to the port (``LinkStatus.loop_latency_us``,
+the loop's own clock): in the composed loop a function call chain, in the isolated one driver → estimator →
+supervisor → driver, 3 bus hops. Beside the isolated session a ping goes round a chain of 3 processes with plain
+Zenoh callbacks on the same transport configuration: the transport's share. CPU: the session's processes (the
+launcher, viz, the control process or the four nodes) over the measured window, the simulated platform excluded,
+in cores.
 
-``python benchmarks/bench_closed_loop.py [--duration S]`` (default 20 s per rate; ~1.5 minutes in all).
+``python benchmarks/bench_closed_loop.py [--duration S] [--floor S]`` (default 20 s per session, 10 s floor).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -32,6 +37,9 @@ from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
 from magrehab.contracts.keys import SessionKeys  # noqa: E402
 from magrehab.contracts.messages import LinkStatus  # noqa: E402
 from magrehab.contracts.session_credentials import join_auth  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from bench_host_freeze import implied_quantile_ms, overshoots_ms  # noqa: E402
 
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 RATES_HZ = (200.0, 1000.0)
@@ -127,8 +135,17 @@ def ping_chain(rate_hz: float, duration_s: float, stop: threading.Event) -> list
     return rtts
 
 
-def session_loop(rate_hz: float, duration_s: float, tmp: Path) -> tuple[list[int], dict]:
-    """Run a simulated session at ``rate_hz``; the driver's closed-loop latencies (µs) over ``duration_s``."""
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of ``pid`` (0 if gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def session_loop(rate_hz: float, duration_s: float, tmp: Path, extra: tuple[str, ...]) -> tuple[list[int], dict]:
+    """Run a simulated session at ``rate_hz``; its closed-loop latencies (µs) over ``duration_s`` and stats."""
     name = f"bench-{uuid.uuid4().hex[:8]}"
     proto = tmp / "strokes.toml"
     proto.write_text(PROTOCOL)
@@ -136,7 +153,7 @@ def session_loop(rate_hz: float, duration_s: float, tmp: Path) -> tuple[list[int
     proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", "--rate", f"{rate_hz:g}", "--no-status",
                              "--session", name, "--run-dir", str(run_dir), "--protocol", str(proto),
                              "--duration", f"{duration_s + SETTLE_S + 10:g}", "--viewer", "none",
-                             "--record", str(run_dir / "bench.rrd")],
+                             "--record", str(run_dir / "bench.rrd"), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         first = proc.stdout.readline()
@@ -146,8 +163,9 @@ def session_loop(rate_hz: float, duration_s: float, tmp: Path) -> tuple[list[int
                 raise RuntimeError("the session ended before all nodes were up")
         threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
         latencies: list[int] = []
-        stats = {"commands_rejected": 0, "stale_stops": 0}
+        stats = {"commands_rejected": 0, "stale_stops": 0, "seq_gaps": 0}
         run = Path(first.split(" endpoints ", 1)[1].strip()).parent
+        pids = [proc.pid, *(p for n, p in json.loads((run / "pids.json").read_text()).items() if n != "sim")]
         node = Node(BusConfig.joiner(tuple(info["endpoints"].values()),
                                      auth=join_auth(run, SessionKeys(name))), SessionKeys(name), "bench").open()
         collecting = False
@@ -155,16 +173,18 @@ def session_loop(rate_hz: float, duration_s: float, tmp: Path) -> tuple[list[int
         def on_status(m: LinkStatus) -> None:
             if collecting:
                 latencies.extend(m.loop_latency_us)
-                stats.update(commands_rejected=m.commands_rejected, stale_stops=m.stale_stops)
+                stats.update(commands_rejected=m.commands_rejected, stale_stops=m.stale_stops, seq_gaps=m.seq_gaps)
 
         node.subscribe(node.keys.link_status, LinkStatus, on_status)
         end = time.monotonic() + SETTLE_S
         while time.monotonic() < end:
             node.poll(0.05)
         collecting = True
-        end = time.monotonic() + duration_s
+        cpu0, t0 = sum(_cpu_s(p) for p in pids), time.monotonic()
+        end = t0 + duration_s
         while time.monotonic() < end:
             node.poll(0.05)
+        stats["cpu_cores"] = round((sum(_cpu_s(p) for p in pids) - cpu0) / (time.monotonic() - t0), 3)
         node.poll(1.1)  # the status that closes the window
         node.close()
         return latencies, stats
@@ -173,37 +193,61 @@ def session_loop(rate_hz: float, duration_s: float, tmp: Path) -> tuple[list[int
         proc.wait(30)
 
 
+def host_floor(duration_s: float) -> dict:
+    """bench_host_freeze's figures for this run: the p99/p99.9 no periodic task here can beat."""
+    over, wall_ms = overshoots_ms(duration_s)
+    return {"duration_s": duration_s, "implied_p99_ms": implied_quantile_ms(over, wall_ms, 0.01),
+            "implied_p999_ms": implied_quantile_ms(over, wall_ms, 0.001),
+            "longest_freeze_ms": round(max(over, default=0.0), 1)}
+
+
+DEPLOYMENTS = {"composed": (), "isolated": ("--isolate",)}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--duration", type=float, default=20.0, help="seconds measured per rate (default 20)")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds measured per session (default 20)")
+    p.add_argument("--floor", type=float, default=10.0, help="seconds of host-floor measurement (default 10)")
     p.add_argument("--relay", nargs=4, metavar=("LISTEN", "CONNECT", "IN", "OUT"), help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.relay:
         listen, connect, in_key, out_key = a.relay
         relay(int(listen), [int(c) for c in connect.split(",")], in_key, out_key)
         return
-    result: dict = {"bench": "closed_loop", "duration_s": a.duration, "hops": 3}
+    result: dict = {"bench": "closed_loop", "duration_s": a.duration, "hops": 3, "host_floor": host_floor(a.floor)}
     with tempfile.TemporaryDirectory() as tmp:
         for rate in RATES_HZ:
-            stop = threading.Event()
-            raw: list[int] = []
-            chain = threading.Thread(target=lambda r=rate, raw=raw, stop=stop: raw.extend(
-                ping_chain(r, a.duration + SETTLE_S, stop)))
-            loop_thread_result: dict = {}
-
-            def run_session(r: float = rate, out: dict = loop_thread_result) -> None:
-                out["lat"], out["stats"] = session_loop(r, a.duration, Path(tmp))
-
-            sess = threading.Thread(target=run_session)
-            sess.start()
-            time.sleep(6.0)  # the session's processes are starting: let them settle before the pings begin
-            chain.start()
-            sess.join()
-            stop.set()
-            chain.join()
             key = f"{rate:g}hz"
-            result[key] = {"closed_loop": percentiles_us(loop_thread_result["lat"]),
-                           "raw_zenoh_3hop": percentiles_us(raw), **loop_thread_result["stats"]}
+            entry: dict = {}
+            for deployment, extra in DEPLOYMENTS.items():
+                out: dict = {}
+                raw: list[int] = []
+                stop = threading.Event()
+
+                def run_session(r: float = rate, out: dict = out, extra: tuple[str, ...] = extra) -> None:
+                    out["lat"], out["stats"] = session_loop(r, a.duration, Path(tmp), extra)
+
+                sess = threading.Thread(target=run_session)
+                sess.start()
+                chain = None
+                if deployment == "isolated":  # the transport's share, beside the deployment that uses it
+                    time.sleep(6.0)  # the session's processes are starting: let them settle first
+                    chain = threading.Thread(target=lambda r=rate, raw=raw, stop=stop: raw.extend(
+                        ping_chain(r, a.duration + SETTLE_S, stop)))
+                    chain.start()
+                sess.join()
+                stop.set()
+                if chain is not None:
+                    chain.join()
+                    entry["raw_zenoh_3hop"] = percentiles_us(raw)
+                entry[deployment] = {"closed_loop": percentiles_us(out["lat"]), **out["stats"]}
+            comp, iso = entry["composed"]["closed_loop"], entry["isolated"]["closed_loop"]
+            entry["closed_loop"] = comp  # the default deployment's
+            if comp["p99_us"] and iso["p99_us"]:
+                entry["ratio_p99_isolated_to_composed"] = round(iso["p99_us"] / comp["p99_us"], 1)
+                floor_us = result["host_floor"]["implied_p99_ms"] * 1000
+                entry["composed_p99_beyond_floor_us"] = round(comp["p99_us"] - floor_us, 1)
+            result[key] = entry
     sys.stdout.write(json.dumps(result) + "\n")
 
 

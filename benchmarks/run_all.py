@@ -48,6 +48,10 @@ def summary(results: dict[str, dict]) -> dict[str, object]:
     }
     return {
         "closed_loop_latency_ms": {r: _ms(loop.get(r, {}).get("closed_loop")) for r in ("200hz", "1000hz")},
+        "closed_loop_latency_isolated_ms": {r: _ms(loop.get(r, {}).get("isolated", {}).get("closed_loop"))
+                                            for r in ("200hz", "1000hz")},
+        "session_cpu_cores": {f"{d}_{r}": loop.get(r, {}).get(d, {}).get("cpu_cores")
+                              for r in ("200hz", "1000hz") for d in ("composed", "isolated")},
         "zenoh_roundtrip_ms": {r: _ms(loop.get(r, {}).get("raw_zenoh_3hop")) for r in ("200hz", "1000hz")},
         # The highest rate measured without a sequence gap (the simulated platform tops out at its 1 kHz physics).
         "max_sustained_rate_hz": sustained,

@@ -246,10 +246,17 @@ def session_reset(session: SessionNameOpt = None, endpoints: EndpointsOpt = None
 def session_status_cmd(session: SessionNameOpt = None, endpoints: EndpointsOpt = None,
                        watch: Annotated[bool, typer.Option("--watch", help="Print again every second.")] = False,
                        ) -> None:
-    """State and reason, active faults, node liveliness, rates, link."""
+    """State and reason, active faults, node liveliness, rates, link; exit 1 if the session is not running."""
+    from magrehab.app.run_dir import is_running
+
+    info = _running(session, endpoints)
+    if not is_running(info.run_dir):  # before joining (and importing) the bus: a stale run dir answers at once
+        sys.stderr.write(f"magrehab: session {info.session} is not running (its launcher has exited; run dir "
+                         f"{info.run_dir})\n")
+        raise SystemExit(1)
     from magrehab.app.operator_cli import status
 
-    raise SystemExit(status(_running(session, endpoints), watch=watch))
+    raise SystemExit(status(info, watch=watch))
 
 
 inject_app = typer.Typer(help="Fault injection into a running session (refused on real hardware unless the "

@@ -42,8 +42,10 @@ DECLARATIONS_GRACE_S = 0.1
 ANSWER_TIMEOUT_S = 2.0
 FLUSH_S = 0.2
 """Time for a last put to leave before the session closes."""
-STATUS_WINDOW_S = 1.2
-"""``status`` listens this long: one full rate window (session_status.RATE_WINDOW_S) and a state message."""
+STATUS_WINDOW_S = 0.5
+"""``status`` listens at most this long (it answers ≤ 1 s, start-up included): until a SupervisorState (every
+0.5 s) and one closed rate window of ``STATUS_RATE_WINDOW_S``, or this."""
+STATUS_RATE_WINDOW_S = 0.2
 KILL_ANNOUNCE_S = 0.2
 """The injection Event goes out this long before the SIGKILL, so the launcher knows the death is expected."""
 SIM_ONLY = ("spasm", "unplug_serial")
@@ -126,8 +128,9 @@ def operator_action(info: RunningSession, action: str, out: TextIO = sys.stdout)
 
 # -- status ------------------------------------------------------------------------------------------------
 def _expected(info: RunningSession) -> tuple[str, ...]:
+    composed = "control" in info.endpoints or "control" in info.pids  # it holds its components' tokens
     names = [n for n in ("sim", "driver", "estimator", "scheduler", "supervisor") if n in info.endpoints
-             or n in info.pids]
+             or n in info.pids or (composed and n != "sim")]
     return tuple(names) or ("driver", "estimator", "scheduler", "supervisor")
 
 
@@ -155,6 +158,8 @@ def status(info: RunningSession, watch: bool = False, out: TextIO = sys.stdout) 
     keys = SessionKeys(info.session)
     node = Node(_bus(info, keys), keys, f"{CLI_NODE_PREFIX}-{os.getpid()}", ordered=False)
     st = SessionStatus(info.session, _expected(info))
+    for meter in (st.samples, st.estimates, st.setpoints):
+        meter.window_s = STATUS_RATE_WINDOW_S
     now = time.monotonic
     node.open()
     try:
@@ -167,7 +172,7 @@ def status(info: RunningSession, watch: bool = False, out: TextIO = sys.stdout) 
         node.subscribe(keys.events, Event, st.on_event)
         while True:
             end = now() + STATUS_WINDOW_S
-            while now() < end:
+            while now() < end and not (st.supervisor is not None and st.samples.rate_hz > 0):
                 node.poll(0.02)
                 st.tick(now())
             out.write(status_text(st, now()))
@@ -175,6 +180,10 @@ def status(info: RunningSession, watch: bool = False, out: TextIO = sys.stdout) 
             if not watch:
                 return 0
             out.write("\n")
+            end += 1.0  # once a second
+            while now() < end:
+                node.poll(0.02)
+                st.tick(now())
     except KeyboardInterrupt:
         return 0
     finally:

@@ -74,6 +74,10 @@ its panel, its end line and its motor-stopped check need no more, and at 1 kHz e
 ~20 % of a core that the 2-core pipeline needs."""
 DOWNSAMPLED_TOPICS = ("sample", "estimate", "setpoint")
 LAUNCHER_LINE_PREFIX = "magrehab-session: "
+RAN_STATES = ("running", "warning", "paused", "recovering")
+FAULT_SHARE_FAILS = 0.5
+"""A session that spent at least this share of its watched time latched in a fault did not run its protocol: it
+ends with exit code 1 and says so (so does one whose supervisor was never running)."""
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 """Each ends the session cleanly (motor stop, nodes stopped, recording closed). SIGHUP too: an operator's SSH
 session that drops would otherwise kill the launcher and leave the nodes running the protocol unwatched."""
@@ -162,6 +166,8 @@ def prepare(opts: SessionOptions) -> SessionOptions:
 
     if opts.sim and opts.port is not None:
         raise UserInputError("--sim and --port: choose one (the simulated platform, or the real one's port)")
+    if opts.port is not None and "://" not in opts.port and not Path(opts.port).exists():
+        raise UserInputError(f"--port {opts.port}: no such device (is the platform plugged in?)")
     if not opts.sim and opts.port is None and not opts.connect:
         raise UserInputError("expected --sim, --port PATH, or --connect EP of a driver running elsewhere")
     if not opts.sim and (opts.scenario is not None or opts.rate_hz is not None):
@@ -216,6 +222,11 @@ class SessionLauncher:
         self._device_ended = False
         """The simulator exited at its scenario's end: nothing left to stop."""
         self._bus_open = False
+        self._ran = False
+        """The supervisor was seen running the protocol (running, warning, paused or recovering) at least once."""
+        self._fault_s = 0.0
+        self._watched_s = 0.0
+        self._last_fault_reason = ""
         from magrehab.app.viz_launch import default_recording_path
 
         self.record_path = opts.record or default_recording_path(RECORDINGS_DIR, opts.participant)
@@ -502,11 +513,14 @@ class SessionLauncher:
                 self._say(self.status.line(now_s))
             period = LINE_PERIOD_S
         next_show = time.monotonic() + period
+        last = time.monotonic()
         try:
             while True:
                 self.node.poll(POLL_S)
                 now = time.monotonic()
                 self.status.tick(now)
+                self._account(now - last)
+                last = now
                 if now >= next_show:
                     show(now)
                     next_show = now + period
@@ -526,6 +540,31 @@ class SessionLauncher:
             if live is not None:
                 live.update(self.status.render(time.monotonic()))
                 live.stop()
+
+    def _account(self, dt_s: float) -> None:
+        """Time watched, and time the supervisor said it was latched in a fault (the end's verdict)."""
+        self._watched_s += dt_s
+        sup = self.status.supervisor
+        if sup is None:
+            return
+        if sup.state in RAN_STATES:
+            self._ran = True
+        elif sup.state == "fault":
+            self._fault_s += dt_s
+            self._last_fault_reason = sup.reason
+
+    def _verdict(self) -> str | None:
+        """Why a session that ended normally still did not do its job (exit 1), or None."""
+        if self._protocol_started_s is None or self.outcome.failures:
+            return None  # it never came up, or already failed for a reason of its own
+        if not self._ran and not self._device_ended:
+            sup = self.status.supervisor
+            why = f"{sup.state}: {sup.reason}" if sup else "no supervisor state heard"
+            return f"the protocol never ran (the supervisor was never running; last {why})"
+        if self._watched_s > 0 and self._fault_s >= FAULT_SHARE_FAILS * self._watched_s:
+            return (f"latched in a fault for {self._fault_s:.1f} of {self._watched_s:.1f} s "
+                    f"({self._last_fault_reason or 'fault'})")
+        return None
 
     def _check_processes(self) -> bool:
         """True if a node died without being asked to (recorded as a failure), or the simulated device
@@ -625,6 +664,9 @@ class SessionLauncher:
             self._say(f"warning: recording {self.record_path}: {line}; `magrehab recover` makes a verified copy")
 
     def _report(self) -> int:
+        verdict = self._verdict()
+        if verdict is not None:
+            self.outcome.failures.append(verdict)
         c = self._node_counters
         samples = c.get("estimator", {}).get("received.sample", 0)
         estimates = c.get("supervisor", {}).get("received.estimate", 0)

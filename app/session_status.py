@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from magrehab.contracts.device import FLAG_END_STOP_LATCHED, FLAG_MOTOR_ENABLED, FLAG_TIMEOUT_STOP
 from magrehab.contracts.messages import Estimate, Event, LinkStatus, Sample, Setpoint, SupervisorState
-from rich.table import Table
+
+if TYPE_CHECKING:
+    from rich.table import Table
 
 RATE_WINDOW_S = 1.0
 MM_PER_M = 1000.0
@@ -26,7 +29,8 @@ class RateMeter:
     so a message that advances seq by 10 stands for 10 messages.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, window_s: float = RATE_WINDOW_S) -> None:
+        self.window_s = window_s
         self.count = 0
         self.rate_hz = 0.0
         self._window_start_s: float | None = None
@@ -47,7 +51,7 @@ class RateMeter:
             self._window_start_s = now_s
             return
         elapsed = now_s - self._window_start_s
-        if elapsed >= RATE_WINDOW_S:
+        if elapsed >= self.window_s:
             self.rate_hz = self._window_count / elapsed
             self._window_start_s, self._window_count = now_s, 0
 
@@ -130,6 +134,8 @@ class SessionStatus:
 
     def render(self, now_s: float) -> Table:
         """The live panel."""
+        from rich.table import Table  # here: `session status` (a line of text) answers faster without rich
+
         t = 0.0 if self.started_s is None else now_s - self.started_s
         s, e, sp, link = self.sample, self.estimate, self.setpoint, self.link
         table = Table(title=f"magrehab session {self.session}  t = {t:.1f} s", show_header=False, expand=False)

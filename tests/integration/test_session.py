@@ -229,3 +229,23 @@ def test_losing_the_operator_console_ends_the_session_cleanly(tmp_path: Path, ho
     else:
         assert "warning: the launcher's output went away (stdout closed): stopping the session" in err, err
     assert has_footer(rec)  # closed and finalized, as after any normal end
+
+
+def test_a_missing_port_is_one_line_and_exit_2_before_anything_starts(tmp_path: Path) -> None:
+    r = _start("--port", "/dev/nonexistent-magrehab", "--run-dir", str(tmp_path / "run"))
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "no such device" in r.stderr, r.stderr
+    assert "all nodes up" not in r.stdout and not (tmp_path / "run").exists()
+
+
+def test_status_of_a_session_that_is_not_running_says_so_and_exits_1(tmp_path: Path) -> None:
+    run = tmp_path / "old"
+    run.mkdir()
+    (run / "endpoints.json").write_text(json.dumps({"session": "old", "endpoints": {"cli": "tcp/127.0.0.1:9"}}))
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    (run / "session.json").write_text(json.dumps({"session": "old", "mode": "sim", "launcher_pid": dead.pid}))
+    r = subprocess.run([str(MAGREHAB), "session", "status", "--endpoints", str(run / "endpoints.json")],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "session old is not running" in r.stderr, r.stderr

@@ -1,0 +1,132 @@
+"""The control process's pieces without a bus or a port: the publisher queue, the loop watchdog, the launcher's
+end verdict. (The loop itself runs in the integration tests: tests/integration/test_session.py and others.)"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+from magrehab.app.session import SessionLauncher, SessionOptions
+from magrehab.contracts.messages import SupervisorState
+from magrehab.drivers import protocol as proto
+from magrehab.nodes.control import LoopWatchdog, Outbox
+
+
+class _Publisher:
+    """Stands in for the bus Node: records what the side thread publishes; can be held up."""
+
+    def __init__(self) -> None:
+        self.published: list[tuple[str, object]] = []
+        self.gate = threading.Event()
+        self.gate.set()
+
+    def publish(self, key: str, msg: object) -> None:
+        self.gate.wait()
+        self.published.append((key, msg))
+
+
+def _wait(cond, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+
+
+def test_outbox_publishes_in_order_from_its_own_thread() -> None:
+    pub = _Publisher()
+    box = Outbox(pub, maxlen=8)  # type: ignore[arg-type]
+    box.start()
+    for i in range(5):
+        box.put("k", i)
+    box.wake()
+    _wait(lambda: len(pub.published) == 5)
+    box.close()
+    assert [m for _, m in pub.published] == [0, 1, 2, 3, 4]
+    assert box.dropped == 0
+
+
+def test_a_full_outbox_drops_the_oldest_and_counts_them_without_blocking_the_producer() -> None:
+    pub = _Publisher()
+    pub.gate.clear()  # the bus is stuck: nothing leaves
+    box = Outbox(pub, maxlen=4)  # type: ignore[arg-type]
+    box.start()
+    box.put("k", -1)
+    box.wake()
+    _wait(lambda: not box.items)  # the thread took it and is now stuck publishing it
+    t0 = time.monotonic()
+    for i in range(10):
+        box.put("k", i)
+    box.wake()
+    assert time.monotonic() - t0 < 5.0  # generous: the point is that put() returned at all
+    assert box.dropped == 6 and box.high_water == 4
+    pub.gate.set()
+    box.close()
+    assert [m for _, m in pub.published] == [-1, 6, 7, 8, 9]
+
+
+class _Port:
+    is_open = True
+
+    def __init__(self) -> None:
+        self.frames: list[bytes] = []
+
+    def write(self, frame: bytes) -> bool:
+        self.frames.append(frame)
+        return True
+
+
+def test_the_watchdog_stops_the_motor_once_when_the_loop_stops_beating_and_rearms_when_it_beats() -> None:
+    loop = SimpleNamespace(beat=0, watchdog_stops=0, port=_Port())
+    dog = LoopWatchdog(loop, deadline_s=0.03)  # type: ignore[arg-type]
+    dog.start()
+    try:
+        for _ in range(20):  # a live loop: no stop
+            loop.beat += 1
+            time.sleep(0.005)
+        assert loop.port.frames == []
+        _wait(lambda: loop.watchdog_stops == 1)  # the loop is stuck
+        time.sleep(0.1)
+        assert loop.watchdog_stops == 1  # once per missed deadline, not a stream
+        stop = proto.decode_packet(proto.cobs.decode(loop.port.frames[0][:-1]))
+        assert isinstance(stop, proto.Command) and not stop.enable and stop.velocity_mps == 0.0
+        loop.beat += 1  # it runs again ...
+        time.sleep(0.02)
+        _wait(lambda: loop.watchdog_stops == 2)  # ... and is stuck again
+    finally:
+        dog.stop()
+
+
+def _launcher(tmp_path: Path) -> SessionLauncher:
+    launcher = SessionLauncher(SessionOptions(session="t", protocol=Path("p.toml"), sim=True, run_dir=tmp_path),
+                               out=open("/dev/null", "w"))  # noqa: SIM115
+    launcher._protocol_started_s = 0.0
+    return launcher
+
+
+def _state(name: str, reason: str = "") -> SupervisorState:
+    return SupervisorState(seq=1, device_time_us=0, state=name, reason=reason)
+
+
+def test_a_session_whose_supervisor_never_ran_fails(tmp_path: Path) -> None:
+    launcher = _launcher(tmp_path)
+    launcher.status.supervisor = _state("idle", "waiting")
+    launcher._account(30.0)
+    assert "the protocol never ran" in (launcher._verdict() or "")
+
+
+def test_a_session_latched_in_a_fault_most_of_its_time_fails_and_one_that_ran_passes(tmp_path: Path) -> None:
+    launcher = _launcher(tmp_path)
+    launcher.status.supervisor = _state("running")
+    launcher._account(2.0)
+    launcher.status.supervisor = _state("fault", "estimates_stale: no estimate for 150 ms")
+    launcher._account(28.0)
+    verdict = launcher._verdict() or ""
+    assert "latched in a fault for 28.0 of 30.0 s" in verdict and "estimates_stale" in verdict
+    ok = _launcher(tmp_path)
+    ok.status.supervisor = _state("running")
+    ok._account(25.0)
+    ok.status.supervisor = _state("fault", "spasm")
+    ok._account(5.0)
+    assert ok._verdict() is None

@@ -201,9 +201,13 @@ def _link(rec: Recording) -> dict[str, Any] | None:
     if not rows:
         return None
     last = dict(rows[-1])
-    latency = last.pop("loop_latency_us", "[]")
+    last.pop("loop_latency_us", None)
     for k in ("log_sample", "log_device_time_ns"):
         last.pop(k, None)
-    lat = json.loads(latency) if isinstance(latency, str) else list(latency)
+    lat = [v for r in rows for v in (json.loads(r["loop_latency_us"]) if isinstance(r.get("loop_latency_us"), str)
+                                     else list(r.get("loop_latency_us") or []))]  # every status: the whole session
     last["loop_latency_us_median"] = float(np.median(lat)) if lat else None
+    last["loop_latency_us"] = None if not lat else {
+        "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+        "p999": float(np.percentile(lat, 99.9)), "max": float(max(lat)), "n": len(lat)}
     return last

@@ -37,6 +37,7 @@ from magrehab.app.node_process import NodeProcess
 from magrehab.app.session_status import SessionStatus
 from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports
 from magrehab.contracts.errors import UserInputError
+from magrehab.contracts.graph import STOP_ORDER_COMPOSED, STOP_ORDER_ISOLATED
 from magrehab.contracts.keys import SessionKeys
 from magrehab.contracts.messages import (
     Control,
@@ -135,14 +136,9 @@ class SessionOptions:
     def local_nodes(self) -> list[str]:
         """Nodes this host launches, stopped in the reverse of this order (``_stop_order``); launched in it but
         for the scheduler, which starts with the estimator and the supervisor, before the driver."""
-        nodes = ["viz"]  # first up, last down: it records every message of the session
-        nodes += ["sim"] if self.sim else []
-        if self.composed:
-            return [*nodes, "control"]
-        nodes += ["estimator", "supervisor"]
-        if self.sim or self.port is not None:
-            nodes.append("driver")
-        return [*nodes, "scheduler"]
+        order = STOP_ORDER_COMPOSED if self.composed else STOP_ORDER_ISOLATED  # contracts/graph.py
+        return [n for n in reversed(order) if (n != "sim" or self.sim)
+                and (n != "driver" or self.sim or self.port is not None)]
 
     @property
     def expected_nodes(self) -> tuple[str, ...]:

@@ -24,13 +24,11 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import msgspec
+from magrehab.contracts.graph import BUNDLERS as GRAPH_BUNDLERS
 
-BUNDLERS: Mapping[str, tuple[str, ...]] = {
-    "sample": ("replay",), "setpoint": ("replay",), "truth": ("replay",),
-    "estimate": ("estimator",), "command": ("supervisor",),
-}
-"""``SessionKeys`` topic → the nodes (by bus identity) whose bundles may carry it. A receiver subscribes to
-exactly those bundle keys (no wildcard: a node gets no bundle it has no use for, nor its own)."""
+BUNDLERS: Mapping[str, tuple[str, ...]] = GRAPH_BUNDLERS
+"""``SessionKeys`` topic → the nodes (by bus identity) whose bundles may carry it (contracts/graph.py). A
+receiver subscribes to exactly those bundle keys (no wildcard: a node gets no bundle it has no use for, nor its own)."""
 BUNDLED_TOPICS = frozenset(BUNDLERS)
 BUNDLE_MAX_SAMPLES = 16
 """Samples per replay bundle: puts and deliveries cut 16-fold (replay 8-13x -> ~20x real time); the replay's

@@ -30,16 +30,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from magrehab.contracts.graph import SENDERS as GRAPH_SENDERS
 from magrehab.contracts.keys import SessionKeys
 
-SENDERS: Mapping[str, tuple[str, ...]] = {
-    "command": ("control", "supervisor"),
-    # Operator Controls come from the CLI; the supervisor orders the scheduler; a replay republishes the
-    # recorded ones (the identity ``replay`` exists only in a replay session: credentials are per session).
-    "control": ("cli", "control", "replay", "supervisor"),
-    "inject": ("cli", "replay"),
-}
-"""Topic (``SessionKeys`` attribute) → the only identities whose puts on it a receiving node accepts."""
+SENDERS: Mapping[str, tuple[str, ...]] = GRAPH_SENDERS
+"""Topic (``SessionKeys`` attribute) → the only identities whose puts on it a receiving node accepts: the nodes
+that declare it among their outputs in contracts/graph.py. Commands come from the supervisor (or the control
+process hosting it); operator Controls from the CLI, the supervisor's orders to the scheduler, a replay's
+recorded ones (the identity ``replay`` exists only in a replay session: credentials are per session)."""
 
 OPEN_BUNDLES = ("estimator",)
 """Nodes whose bundles (contracts/bundle.py) anyone may put; a restricted sender's own bundle key (it may carry

@@ -66,8 +66,8 @@ from magrehab.nodes.supervisor import (
 )
 from magrehab.scheduler.protocol_file import load_protocol
 from magrehab.scheduler.trajectory import TrajectoryScheduler
-from magrehab.supervisor.safety_states import State
 from magrehab.supervisor.supervisor_core import SetpointInput, SupervisorCore
+from magrehab.supervisor.supervisor_policy import stops_at_once
 from magrehab.supervisor.watchdog import SafetyLimits
 
 log = logging.getLogger("magrehab.control")
@@ -425,7 +425,7 @@ class ControlLoop:
         tr = sup.operator(c.action)
         if tr is None:
             self._event("supervisor", "operator_refused", "warning", sup.refusal, {"action": c.action})
-        elif tr.state not in (State.RUNNING, State.WARNING, State.PAUSED, State.RECOVERING):
+        elif stops_at_once(tr.state):
             self._stop_now()
         self._publish_transitions()
         self._publish_state()

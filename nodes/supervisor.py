@@ -11,9 +11,10 @@ Why it looks like this (DESIGN §3.3-3.4, docs/architecture.md):
   (at most ``--pair-wait``: 10 ms live, as long as it takes in a replay, whose ``inputs_through`` Events
   end a wait for one the recording lacks), so the same samples give the same decisions live and in replay,
   whichever message happens to arrive first.
-* **Faults from outside the estimate stream** (wall clock, liveliness, link) go to ``core.set_fault`` and are
-  answered at once with a zero, disabled command — the next estimate may never come: estimates silent
-  → ``estimates_stale`` (a hung estimator keeps its token for the whole lease, so freshness is watched, and
+* **Faults from outside the estimate stream** (wall clock, liveliness, link) are the pure
+  ``SupervisorPolicy``'s (supervisor/supervisor_policy.py), which sets them on the core; they are answered
+  at once with a zero, disabled command — the next estimate may never come: estimates silent →
+  ``estimates_stale`` (a hung estimator keeps its token for the whole lease, so freshness is watched, and
   zero commands keep the driver's heartbeat while the motor stays stopped); set-points silent while running
   → ``setpoints_stale``; an expected node's token gone → ``node_<name>`` (active until it is back; reset
   still needed); the driver's ``link_fault`` / ``link_restored`` → ``link``.
@@ -54,10 +55,10 @@ from magrehab.contracts.messages import (
 )
 from magrehab.contracts.node_args import node_main, node_parser, open_node, parse_node_args
 from magrehab.contracts.node_status import final_status_line, report_status_every
-from magrehab.supervisor.input_freshness import InputFreshness
 from magrehab.supervisor.input_pairing import PENDING_MAX, InputPairing
 from magrehab.supervisor.safety_states import State, Transition
-from magrehab.supervisor.supervisor_core import SUPERVISOR_RESTARTED, SetpointInput, SupervisorCore, SupervisorInput
+from magrehab.supervisor.supervisor_core import SetpointInput, SupervisorCore, SupervisorInput
+from magrehab.supervisor.supervisor_policy import Reaction, SupervisorPolicy
 from magrehab.supervisor.watchdog import SafetyLimits
 
 NODE_NAME = "supervisor"
@@ -79,11 +80,6 @@ PAIR_WAIT_S = 0.010
 INPUTS_THROUGH_KIND = "inputs_through"
 """Event kind (``data={"seq": N}``): every sample and set-point up to seq N has been published."""
 OPERATOR_ACTIONS = ("pause", "resume", "stop", "reset")
-DRIVER_LINK_EVENTS = {"link_fault", "link_restored"}
-LINK_STATUS_HOLD = "link_status"
-"""``SupervisorCore.hold_start`` key: no autostart before the driver's first ``LinkStatus`` has said whether a
-supervisor was lost before this one (``LinkStatus.supervisor_losses``). The driver publishes one as its port
-opens, before its first sample, so a fresh session starts as before; a restarted supervisor waits ≤ 1 s."""
 _LEVEL_BY_STATE: dict[State, EventLevel] = {State.FAULT: "error", State.ESTOP: "warning",
                                             State.RECOVERING: "warning", State.WARNING: "warning"}
 
@@ -105,7 +101,7 @@ def transition_event(tr: Transition) -> Event:
 
 
 class SupervisorShell:
-    """Wires a SupervisorCore to a bus Node (every handler runs on the node's one handler thread)."""
+    """Wires a SupervisorCore and its SupervisorPolicy to a bus Node (all handlers on the node's one thread)."""
 
     def __init__(self, node: Node, core: SupervisorCore, expected: tuple[str, ...],
                  input_stale_s: float = INPUT_STALE_S, driver: str = "driver", pair_wait_s: float = PAIR_WAIT_S,
@@ -113,14 +109,10 @@ class SupervisorShell:
         """``restart_check``: latch ``supervisor_restarted`` when the driver lost a supervisor before this one
         (off in a replay: there is no driver, and the recording's decisions are the reference)."""
         self.node, self.core, self.keys = node, core, node.keys
-        self.restart_check = restart_check
-        self.expected = expected
-        self.driver = driver
-        self.fresh = InputFreshness(input_stale_s)
+        self.policy = SupervisorPolicy(core, expected, input_stale_s, driver, restart_check)
         self.clock = AwakeClock(AWAKE_MAX_GAP_S)
         self.pairing: InputPairing[Estimate, Setpoint] = InputPairing(pair_wait_s, pending_max)
         self.barriers_applied = 0
-        self.seen_nodes: set[str] = set()
         self._last_est: Estimate | None = None
         self._cmd_seq = 0
         self._published = 0  # transitions of core.history already published
@@ -141,10 +133,10 @@ class SupervisorShell:
         node.subscribe(k.setpoint, Setpoint, self.on_setpoint, bundled=True)
         node.subscribe(k.control, Control, self.on_control)
         node.subscribe(k.events, Event, self.on_event)
-        if self.restart_check:
-            self.core.hold_start(LINK_STATUS_HOLD, "waiting for the driver's link status")
-            node.subscribe(k.link_status, LinkStatus, self.on_link_status)
-        node.watch_liveliness(self.on_alive)
+        if self.policy.restart_check:
+            node.subscribe(k.link_status, LinkStatus, lambda st: self._react(self.policy.link_status(
+                st.supervisor_losses)))
+        node.watch_liveliness(lambda name, alive: self._react(self.policy.alive(name, alive)))
         node.every(WATCH_PERIOD_S, self.watch)
         node.every(STATE_PERIOD_S, self.publish_state)
         report_status_every(node)
@@ -152,19 +144,24 @@ class SupervisorShell:
 
     # -- inputs ----------------------------------------------------------------------------------------
     def on_sample(self, s: Sample) -> None:
-        self.fresh.arrived("samples", self._now())
+        self.policy.sample(self._now())
         self.pairing.sample(s.seq, s.flags)
 
     def on_estimate(self, e: Estimate) -> None:
         now = self._now()
-        if self.fresh.arrived("estimates", now):
-            self.core.clear_fault("estimates_stale")
+        self.policy.estimate(now)
         self.pairing.estimate(e, now)
+        self._decide_pending(now)
+
+    def on_setpoint(self, sp: Setpoint) -> None:
+        now = self._now()
+        self.pairing.setpoint(sp)
+        self.policy.setpoint(now)
         self._decide_pending(now)
 
     def _decide_pending(self, now: float) -> None:
         """Decide every estimate the pairing hands out (input_pairing.py: by seq, in seq order)."""
-        for p in self.pairing.ready(now, self.fresh.is_fresh("setpoints", now)):
+        for p in self.pairing.ready(now, self.policy.setpoints_fresh(now)):
             self._decide(p.estimate, p.setpoint, p.flags)
         self.node.counters["unpaired_estimates"] = self.pairing.unpaired
 
@@ -178,24 +175,13 @@ class SupervisorShell:
                                                          wall_ns=time.time_ns(), origin=ORIGIN))
         self._publish_transitions()
 
-    def on_setpoint(self, sp: Setpoint) -> None:
-        now = self._now()
-        self.pairing.setpoint(sp)
-        if self.fresh.arrived("setpoints", now):
-            self.core.clear_fault("setpoints_stale")
-        self._decide_pending(now)
-
     def on_control(self, c: Control) -> None:
         if c.origin == ORIGIN or c.action not in OPERATOR_ACTIONS:
             return  # our own orders to the scheduler, or one that is the scheduler's alone (replan)
-        self.barriers_applied += 1
-        tr = self.core.operator(c.action)
+        tr, reaction = self.policy.operator(c.action)
         if tr is None:
             self._event("operator_refused", "warning", self.core.refusal, {"action": c.action})
-        elif tr.state not in (State.RUNNING, State.WARNING, State.PAUSED, State.RECOVERING):
-            self._stop_now()
-        self._publish_transitions()
-        self.publish_state()  # carries barriers_applied: a replay waits for it
+        self._react(reaction)  # the state carries barriers_applied: a replay waits for it
 
     def on_event(self, ev: Event) -> None:
         if ev.kind == INPUTS_THROUGH_KIND:
@@ -204,49 +190,21 @@ class SupervisorShell:
                 self.pairing.inputs_through(seq)
                 self._decide_pending(self._now())
             return
-        if ev.source != self.driver or ev.kind not in DRIVER_LINK_EVENTS:
-            return
-        self.barriers_applied += 1
-        if ev.kind == "link_fault":
-            self._fault("link", ev.text)
-        else:
-            self.core.clear_fault("link")
-            self.publish_state()
+        self._react(self.policy.driver_event(ev.source, ev.kind, ev.text))
 
-    def on_link_status(self, st: LinkStatus) -> None:
-        """Only the first matters: is this supervisor the session's first? (DESIGN §3: a restart latches.)"""
-        if LINK_STATUS_HOLD not in self.core.start_holds:
-            return
-        self.core.release_start(LINK_STATUS_HOLD)
-        n = st.supervisor_losses
-        if n > 0:
-            self._fault(SUPERVISOR_RESTARTED, f"the driver lost {n} supervisor{'s' if n > 1 else ''} before this "
-                        "one: the motor stays stopped until an operator reset")
-
-    def on_alive(self, name: str, alive: bool) -> None:
-        if name not in self.expected:
-            return
-        key = f"node_{name}"
-        if alive:
-            self.seen_nodes.add(name)
-            if key in self.core.active_faults:
-                self.core.clear_fault(key)
-                self.publish_state()
-        elif name in self.seen_nodes:
-            self._fault(key, f"{name}'s liveliness token vanished")
-
-    # -- wall-clock watch ------------------------------------------------------------------------------
     def watch(self) -> None:
         now = self._now()
         self._decide_pending(now)
-        fresh = self.fresh
-        if fresh.went_stale("estimates", now):
-            upstream = "" if fresh.is_fresh("samples", now) else " (no samples either: driver, link or device)"
-            self._fault("estimates_stale", f"no estimate for {fresh.stale_after_s * 1000:.0f} ms{upstream}")
-        elif not fresh.is_fresh("estimates", now):
-            self._stop_now()  # the driver's heartbeat, motor stopped (also before the first estimate)
-        if self.core.state in (State.RUNNING, State.WARNING) and fresh.went_stale("setpoints", now):
-            self._fault("setpoints_stale", f"no set-point for {fresh.stale_after_s * 1000:.0f} ms while running")
+        self._react(self.policy.watch(now))
+
+    def _react(self, r: Reaction) -> None:
+        self.barriers_applied += r.barrier
+        if r.stop_now:
+            self._stop_now()
+        if r.stop_now or r.publish_state:
+            self._publish_transitions()
+        if r.publish_state:
+            self.publish_state()  # the active causes changed even when the state did not
 
     # -- outputs ---------------------------------------------------------------------------------------
     def publish_state(self) -> None:
@@ -255,12 +213,6 @@ class SupervisorShell:
             seq=e.seq if e else -1, device_time_us=e.device_time_us if e else NO_DEVICE_TIME_US,
             state=str(core.state), reason=core.machine.reason, faults=dict(core.active_faults),
             barriers_applied=self.barriers_applied))
-
-    def _fault(self, key: str, reason: str) -> None:
-        self.core.set_fault(key, reason)
-        self._stop_now()
-        self._publish_transitions()
-        self.publish_state()  # the active causes changed even when the state did not
 
     def _stop_now(self) -> None:
         """A zero, disabled command now, without waiting for an estimate that may never come."""

@@ -341,6 +341,7 @@ class ControlLoop:
     def _on_sample(self, s: bus.Sample, now_s: float) -> None:
         """The per-sample path: estimate → set-point → decision → command out."""
         self.samples += 1
+        self.beat += 1  # progress: a backlog of samples read at once is worked off, not stuck
         self._last_sample_s = now_s
         if self._samples_stale:
             self._samples_stale = False

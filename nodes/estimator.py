@@ -12,8 +12,8 @@ import math
 
 from magrehab.contracts.config import PlatformParams, load_platform
 from magrehab.contracts.messages import Estimate, FilterState, Sample
-from magrehab.contracts.node_args import node_main, node_parser, open_node, parse_node_args
-from magrehab.contracts.node_status import final_status_line, report_status_every
+from magrehab.contracts.node_args import node_main
+from magrehab.contracts.node_shape import Input, NodeShape, run_node
 from magrehab.contracts.units import laser_x2_m
 from magrehab.estimation.estimator import DualEstimator, EstimatorInput, EstimatorOutput, FilterOutput
 
@@ -56,24 +56,24 @@ def estimate_message(out: EstimatorOutput) -> Estimate:
                     coupling_force_n=out.coupling_force_n)
 
 
+class EstimatorNode(NodeShape):
+    """One ``Estimate`` per ``Sample`` (bundled samples in a replay answered with bundled estimates)."""
+
+    name = NODE_NAME
+
+    def __init__(self, params: PlatformParams) -> None:
+        super().__init__()
+        self.params, self.estimator = params, DualEstimator(params)
+        self.inputs["sample"] = Input(Sample, self.on_sample, bundled=True)
+        self.outputs["estimate"] = Estimate
+
+    def on_sample(self, s: Sample) -> None:
+        self.emit("estimate", estimate_message(self.estimator.step(estimator_input(self.params, s))))
+
+
 def main(argv: list[str]) -> int:
-    args = parse_node_args(node_parser("magrehab.nodes.estimator", "The estimator node (EKFs) of a session."), argv)
-    params = load_platform(args.platform)
-    estimator = DualEstimator(params)
-    node = open_node(args, NODE_NAME)
-    keys = node.keys
-
-    def on_sample(s: Sample) -> None:
-        node.publish(keys.estimate, estimate_message(estimator.step(estimator_input(params, s))))
-
-    try:
-        node.subscribe(keys.sample, Sample, on_sample, bundled=True)
-        report_status_every(node)
-        node.run()
-    finally:
-        final_status_line(node)
-        node.close()
-    return 0
+    return run_node("magrehab.nodes.estimator", "The estimator node (EKFs) of a session.",
+                    lambda args: EstimatorNode(load_platform(args.platform)), argv=argv)
 
 
 if __name__ == "__main__":

@@ -11,15 +11,16 @@ Run: ``python -m magrehab.nodes.scheduler --session S --protocol FILE [common no
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
-from magrehab.contracts.config import load_platform
+from magrehab.contracts.config import PlatformParams, load_platform
 from magrehab.contracts.messages import Control, Event, Sample, Setpoint
-from magrehab.contracts.node_args import node_main, node_parser, open_node, parse_node_args
-from magrehab.contracts.node_status import final_status_line, report_status_every
+from magrehab.contracts.node_args import NodeArgs, node_main
+from magrehab.contracts.node_shape import Input, NodeShape, run_node
 from magrehab.contracts.paths import DEFAULT_PROTOCOL
-from magrehab.scheduler.protocol_file import load_protocol
+from magrehab.scheduler.protocol_file import TrajectoryProtocol, load_protocol
 from magrehab.scheduler.trajectory import SetpointOut, TrajectoryScheduler
 
 NODE_NAME = "scheduler"
@@ -48,49 +49,53 @@ def apply_control(scheduler: TrajectoryScheduler, c: Control) -> None:
         scheduler.replan_from(c.from_m)
 
 
-def main(argv: list[str]) -> int:
-    parser = node_parser("magrehab.nodes.scheduler", "The trajectory scheduler node of a session.")
-    parser.add_argument("--protocol", type=Path, default=DEFAULT_PROTOCOL, metavar="FILE",
-                        help="Trajectory protocol (TOML, docs/protocols.md).")
-    args = parse_node_args(parser, argv)
-    params = load_platform(args.platform)
-    protocol = load_protocol(args.extra.protocol, params)
-    # The plan begins when the supervisor starts the protocol (its ``start`` order), not at the first sample:
-    # the node is up before the driver, so it answers every sample (idle set-points until then), and the
-    # protocol's first move begins when the motor may move, not some samples before.
-    scheduler = TrajectoryScheduler(protocol, params, autostart=False)
-    node = open_node(args, NODE_NAME)
-    keys = node.keys
-    done_reported = False
-    stopped = False  # an operator / launcher stop ended the run early
+class SchedulerNode(NodeShape):
+    """One ``Setpoint`` per ``Sample``; the supervisor's Controls obeyed; ``protocol_done`` once."""
 
-    def on_sample(s: Sample) -> None:
-        nonlocal done_reported
-        out = scheduler.step(s.device_time_s, s.x1_m)
-        node.publish(keys.setpoint, setpoint_message(s, out))
-        if out.done and not done_reported:
-            done_reported = True
-            node.publish(keys.events, Event(
+    name = NODE_NAME
+
+    def __init__(self, protocol: TrajectoryProtocol, params: PlatformParams) -> None:
+        super().__init__()
+        self.protocol = protocol
+        # The plan begins when the supervisor starts the protocol (its ``start`` order), not at the first sample:
+        # the node is up before the driver, so it answers every sample (idle set-points until then), and the
+        # protocol's first move begins when the motor may move, not some samples before.
+        self.scheduler = TrajectoryScheduler(protocol, params, autostart=False)
+        self.done_reported = False
+        self.stopped = False  # an operator / launcher stop ended the run early
+        self.inputs["sample"] = Input(Sample, self.on_sample)
+        self.inputs["control"] = Input(Control, self.on_control)
+        self.outputs.update(setpoint=Setpoint, events=Event)
+
+    def on_sample(self, s: Sample) -> None:
+        out = self.scheduler.step(s.device_time_s, s.x1_m)
+        self.emit("setpoint", setpoint_message(s, out))
+        if out.done and not self.done_reported:
+            self.done_reported = True
+            self.emit("events", Event(
                 device_time_us=s.device_time_us, wall_ns=time.time_ns(), source=NODE_NAME, kind=PROTOCOL_DONE,
-                level="info", text=f"protocol {protocol.name!r} {'stopped' if stopped else 'done'}",
-                data={"seq": s.seq, "stopped": stopped}))
+                level="info", text=f"protocol {self.protocol.name!r} {'stopped' if self.stopped else 'done'}",
+                data={"seq": s.seq, "stopped": self.stopped}))
 
-    def on_control(c: Control) -> None:
-        nonlocal stopped
+    def on_control(self, c: Control) -> None:
         if c.origin != SUPERVISOR_ORIGIN:  # operator actions reach the plan only through the supervisor
             return
-        stopped = stopped or c.action == "stop"
-        apply_control(scheduler, c)
+        self.stopped = self.stopped or c.action == "stop"
+        apply_control(self.scheduler, c)
 
-    try:
-        node.subscribe(keys.sample, Sample, on_sample)
-        node.subscribe(keys.control, Control, on_control)
-        report_status_every(node)
-        node.run()
-    finally:
-        final_status_line(node)
-        node.close()
-    return 0
+
+def _flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--protocol", type=Path, default=DEFAULT_PROTOCOL, metavar="FILE",
+                        help="Trajectory protocol (TOML, docs/protocols.md).")
+
+
+def _make(args: NodeArgs) -> SchedulerNode:
+    params = load_platform(args.platform)
+    return SchedulerNode(load_protocol(args.extra.protocol, params), params)
+
+
+def main(argv: list[str]) -> int:
+    return run_node("magrehab.nodes.scheduler", "The trajectory scheduler node of a session.", _make, _flags, argv)
 
 
 if __name__ == "__main__":

@@ -130,3 +130,31 @@ def test_a_session_latched_in_a_fault_most_of_its_time_fails_and_one_that_ran_pa
     ok.status.supervisor = _state("fault", "spasm")
     ok._account(5.0)
     assert ok._verdict() is None
+
+
+def test_a_node_shape_runs_without_a_bus(params) -> None:
+    """The scheduler node as a NodeShape: its handlers are plain methods, its outputs go to ``emit``."""
+    from magrehab.contracts.messages import Control, Sample
+    from magrehab.contracts.paths import DEFAULT_PROTOCOL
+    from magrehab.nodes.scheduler import SchedulerNode
+    from magrehab.scheduler.protocol_file import load_protocol
+
+    node = SchedulerNode(load_protocol(DEFAULT_PROTOCOL, params), params)
+    out: list[tuple[str, object]] = []
+    node.emit = lambda topic, msg: out.append((topic, msg))
+    assert set(node.inputs) == {"sample", "control"} and set(node.outputs) == {"setpoint", "events"}
+
+    def sample(seq: int) -> Sample:
+        return Sample(seq=seq, device_time_us=seq * 5000, host_rx_ns=0, x1_m=0.37, encoder_counts=0,
+                      laser_range_m=0.1, laser_status=0, laser_valid=True, laser_seq=seq, interrupters=0,
+                      motor_force_n=0.0, flags=0, command_seq=0)
+
+    node.inputs["sample"].handler(sample(1))
+    node.inputs["control"].handler(Control(action="start", wall_ns=0))  # an operator's: ignored
+    node.inputs["sample"].handler(sample(2))
+    node.inputs["control"].handler(Control(action="start", wall_ns=0, origin="supervisor"))
+    for q in range(3, 200):
+        node.inputs["sample"].handler(sample(q))
+    setpoints = [m for t, m in out if t == "setpoint"]
+    assert len(setpoints) == 199 and setpoints[0].phase == "idle" and setpoints[1].phase == "idle"
+    assert any(sp.velocity_mps != 0.0 for sp in setpoints[2:])

@@ -1,0 +1,80 @@
+"""One node shape: a small class that declares its inputs (topic → handler), outputs, timers and start/stop;
+``run_node`` is the runtime that drives it on the bus (contracts/bus.py ``Node``).
+
+A shell written this way has no Zenoh in it: it is handed an ``emit(topic, message)`` and its handlers are
+plain methods, so it can be driven by a test, by the bus runtime, or called directly by a composed process.
+Topics are ``SessionKeys`` attribute names (contracts/graph.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import msgspec
+
+Emit = Callable[[str, msgspec.Struct], None]
+
+
+@dataclass(frozen=True)
+class Input:
+    type_: type[msgspec.Struct]
+    handler: Callable[[Any], None]
+    bundled: bool = False
+    """Also take this topic's messages out of other nodes' bundles (contracts/bundle.py)."""
+
+
+class NodeShape:
+    """Subclass, set ``name``, fill ``inputs`` / ``outputs`` / ``timers`` in ``__init__``; ``emit`` is set by
+    the runtime before ``start``."""
+
+    name = "node"
+    inputs: dict[str, Input]
+    outputs: dict[str, type[msgspec.Struct]]
+    timers: list[tuple[float, Callable[[], None]]]
+
+    def __init__(self) -> None:
+        self.inputs, self.outputs, self.timers = {}, {}, []
+        self.emit: Emit = lambda _topic, _msg: None
+
+    def start(self) -> None:
+        """After the outputs are declared and the inputs subscribed."""
+
+    def stop(self) -> None:
+        """Before the node leaves the bus."""
+
+
+def run_node(prog: str, description: str, make: Callable[[Any], NodeShape],
+             add_flags: Callable[[argparse.ArgumentParser], None] | None = None,
+             argv: list[str] | None = None) -> int:
+    """The runtime every ``NodeShape`` node runs under: common flags, bus, declarations, status, run, stop.
+
+    ``make(args)`` builds the shape from the parsed ``NodeArgs``."""
+    from magrehab.contracts.node_args import node_parser, open_node, parse_node_args
+    from magrehab.contracts.node_status import final_status_line, report_status_every
+
+    parser = node_parser(prog, description)
+    if add_flags is not None:
+        add_flags(parser)
+    args = parse_node_args(parser, argv)
+    shape = make(args)
+    node = open_node(args, shape.name)
+    keys = node.keys
+    for topic, type_ in shape.outputs.items():
+        node.publisher(getattr(keys, topic), type_)
+    shape.emit = lambda topic, msg: node.publish(getattr(keys, topic), msg)
+    try:
+        for topic, inp in shape.inputs.items():
+            node.subscribe(getattr(keys, topic), inp.type_, inp.handler, bundled=inp.bundled)
+        for period_s, fn in shape.timers:
+            node.every(period_s, fn)
+        report_status_every(node)
+        shape.start()
+        node.run()
+        shape.stop()
+    finally:
+        final_status_line(node)
+        node.close()
+    return 0

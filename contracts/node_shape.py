@@ -38,6 +38,10 @@ class NodeShape:
     def __init__(self) -> None:
         self.inputs, self.outputs, self.timers = {}, {}, []
         self.emit: Emit = lambda _topic, _msg: None
+        self.on_liveliness: Callable[[str, bool], None] | None = None
+        """Called with (node, alive) for every token of the session, those present first."""
+        self.counters: dict[str, int] = {}
+        """The node's own counters for its ``node_status`` (contracts/node_status.py)."""
 
     def start(self) -> None:
         """After the outputs are declared and the inputs subscribed."""
@@ -61,6 +65,7 @@ def run_node(prog: str, description: str, make: Callable[[Any], NodeShape],
     args = parse_node_args(parser, argv)
     shape = make(args)
     node = open_node(args, shape.name)
+    node.counters = shape.counters
     keys = node.keys
     for topic, type_ in shape.outputs.items():
         node.publisher(getattr(keys, topic), type_)
@@ -68,6 +73,8 @@ def run_node(prog: str, description: str, make: Callable[[Any], NodeShape],
     try:
         for topic, inp in shape.inputs.items():
             node.subscribe(getattr(keys, topic), inp.type_, inp.handler, bundled=inp.bundled)
+        if shape.on_liveliness is not None:
+            node.watch_liveliness(shape.on_liveliness)
         for period_s, fn in shape.timers:
             node.every(period_s, fn)
         report_status_every(node)

@@ -37,7 +37,6 @@ import math
 import time
 
 from magrehab.contracts.awake_clock import AwakeClock
-from magrehab.contracts.bus import Node
 from magrehab.contracts.config import load_platform
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.keys import check_name
@@ -53,8 +52,8 @@ from magrehab.contracts.messages import (
     Setpoint,
     SupervisorState,
 )
-from magrehab.contracts.node_args import node_main, node_parser, open_node, parse_node_args
-from magrehab.contracts.node_status import final_status_line, report_status_every
+from magrehab.contracts.node_args import NodeArgs, node_main
+from magrehab.contracts.node_shape import Input, NodeShape, run_node
 from magrehab.supervisor.input_pairing import PENDING_MAX, InputPairing
 from magrehab.supervisor.safety_states import State, Transition
 from magrehab.supervisor.supervisor_core import SetpointInput, SupervisorCore, SupervisorInput
@@ -100,15 +99,18 @@ def transition_event(tr: Transition) -> Event:
                  data={"from": str(tr.previous), "trigger": str(tr.trigger), "to": str(tr.state)})
 
 
-class SupervisorShell:
-    """Wires a SupervisorCore and its SupervisorPolicy to a bus Node (all handlers on the node's one thread)."""
+class SupervisorShell(NodeShape):
+    """A SupervisorCore and its SupervisorPolicy as a node (contracts/node_shape.py: all handlers on one thread)."""
 
-    def __init__(self, node: Node, core: SupervisorCore, expected: tuple[str, ...],
-                 input_stale_s: float = INPUT_STALE_S, driver: str = "driver", pair_wait_s: float = PAIR_WAIT_S,
-                 restart_check: bool = True, pending_max: int = PENDING_MAX) -> None:
+    name = NODE_NAME
+
+    def __init__(self, core: SupervisorCore, expected: tuple[str, ...], input_stale_s: float = INPUT_STALE_S,
+                 driver: str = "driver", pair_wait_s: float = PAIR_WAIT_S, restart_check: bool = True,
+                 pending_max: int = PENDING_MAX) -> None:
         """``restart_check``: latch ``supervisor_restarted`` when the driver lost a supervisor before this one
         (off in a replay: there is no driver, and the recording's decisions are the reference)."""
-        self.node, self.core, self.keys = node, core, node.keys
+        super().__init__()
+        self.core = core
         self.policy = SupervisorPolicy(core, expected, input_stale_s, driver, restart_check)
         self.clock = AwakeClock(AWAKE_MAX_GAP_S)
         self.pairing: InputPairing[Estimate, Setpoint] = InputPairing(pair_wait_s, pending_max)
@@ -116,31 +118,28 @@ class SupervisorShell:
         self._last_est: Estimate | None = None
         self._cmd_seq = 0
         self._published = 0  # transitions of core.history already published
+        self.outputs.update(command=Command, supervisor_state=SupervisorState, events=Event, control=Control)
+        self.inputs.update(sample=Input(Sample, self.on_sample, bundled=True),
+                           estimate=Input(Estimate, self.on_estimate, bundled=True),
+                           setpoint=Input(Setpoint, self.on_setpoint, bundled=True),
+                           control=Input(Control, self.on_control), events=Input(Event, self.on_event))
+        if restart_check:
+            self.inputs["link_status"] = Input(LinkStatus, lambda st: self._react(
+                self.policy.link_status(st.supervisor_losses)))
+        self.on_liveliness = lambda name, alive: self._react(self.policy.alive(name, alive))
+        self.timers += [(WATCH_PERIOD_S, self.watch), (STATE_PERIOD_S, self.publish_state)]
 
     def _now(self) -> float:
         """Awake time (awake_clock.py): a host stall that froze us too does not make our inputs stale."""
         t = self.clock.now(time.monotonic())
-        self.node.counters["host_stalls"] = self.clock.stalls
+        self.counters["host_stalls"] = self.clock.stalls
         return t
 
     def start(self) -> None:
-        node, k = self.node, self.keys
-        for key, type_ in ((k.command, Command), (k.supervisor_state, SupervisorState), (k.events, Event),
-                           (k.control, Control)):
-            node.publisher(key, type_)
-        node.subscribe(k.sample, Sample, self.on_sample, bundled=True)
-        node.subscribe(k.estimate, Estimate, self.on_estimate, bundled=True)
-        node.subscribe(k.setpoint, Setpoint, self.on_setpoint, bundled=True)
-        node.subscribe(k.control, Control, self.on_control)
-        node.subscribe(k.events, Event, self.on_event)
-        if self.policy.restart_check:
-            node.subscribe(k.link_status, LinkStatus, lambda st: self._react(self.policy.link_status(
-                st.supervisor_losses)))
-        node.watch_liveliness(lambda name, alive: self._react(self.policy.alive(name, alive)))
-        node.every(WATCH_PERIOD_S, self.watch)
-        node.every(STATE_PERIOD_S, self.publish_state)
-        report_status_every(node)
         self.publish_state()
+
+    def stop(self) -> None:
+        self._stop_now()  # leaving: the last command says stop (the driver stops on our token going anyway)
 
     # -- inputs ----------------------------------------------------------------------------------------
     def on_sample(self, s: Sample) -> None:
@@ -163,7 +162,7 @@ class SupervisorShell:
         """Decide every estimate the pairing hands out (input_pairing.py: by seq, in seq order)."""
         for p in self.pairing.ready(now, self.policy.setpoints_fresh(now)):
             self._decide(p.estimate, p.setpoint, p.flags)
-        self.node.counters["unpaired_estimates"] = self.pairing.unpaired
+        self.counters["unpaired_estimates"] = self.pairing.unpaired
 
     def _decide(self, e: Estimate, sp: Setpoint | None, flags: int) -> None:
         self._last_est = e
@@ -171,8 +170,8 @@ class SupervisorShell:
                               None if sp is None else SetpointInput(sp.velocity_mps, sp.done))
         self._command(e.seq, e.device_time_us, step.command.velocity_mps, step.command.enable)
         for action, from_m in step.scheduler_actions:
-            self.node.publish(self.keys.control, Control(action=action, from_m=from_m,  # type: ignore[arg-type]
-                                                         wall_ns=time.time_ns(), origin=ORIGIN))
+            self.emit("control", Control(action=action, from_m=from_m,  # type: ignore[arg-type]
+                                         wall_ns=time.time_ns(), origin=ORIGIN))
         self._publish_transitions()
 
     def on_control(self, c: Control) -> None:
@@ -209,7 +208,7 @@ class SupervisorShell:
     # -- outputs ---------------------------------------------------------------------------------------
     def publish_state(self) -> None:
         e, core = self._last_est, self.core
-        self.node.publish(self.keys.supervisor_state, SupervisorState(
+        self.emit("supervisor_state", SupervisorState(
             seq=e.seq if e else -1, device_time_us=e.device_time_us if e else NO_DEVICE_TIME_US,
             state=str(core.state), reason=core.machine.reason, faults=dict(core.active_faults),
             barriers_applied=self.barriers_applied))
@@ -223,22 +222,21 @@ class SupervisorShell:
 
     def _command(self, source_seq: int, device_time_us: int, velocity_mps: float, enable: bool) -> None:
         self._cmd_seq += 1
-        self.node.publish(self.keys.command, Command(seq=self._cmd_seq, source_seq=source_seq,
-                                                     device_time_us=device_time_us, velocity_mps=velocity_mps,
-                                                     enable=enable))
+        self.emit("command", Command(seq=self._cmd_seq, source_seq=source_seq, device_time_us=device_time_us,
+                                     velocity_mps=velocity_mps, enable=enable))
 
     def _publish_transitions(self) -> None:
         history = self.core.history
         if self._published == len(history):
             return
         for tr in history[self._published:]:
-            self.node.publish(self.keys.events, transition_event(tr))
+            self.emit("events", transition_event(tr))
         self._published = len(history)
         self.publish_state()
 
     def _event(self, kind: str, level: EventLevel, text: str, data: dict | None = None) -> None:
         e = self._last_est
-        self.node.publish(self.keys.events, Event(
+        self.emit("events", Event(
             device_time_us=e.device_time_us if e else NO_DEVICE_TIME_US, wall_ns=time.time_ns(),
             source=NODE_NAME, kind=kind, level=level, text=text, data=data or {}))
 
@@ -270,8 +268,7 @@ def _node_list(text: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def main(argv: list[str]) -> int:
-    parser = node_parser("magrehab.nodes.supervisor", "The safety supervisor node (the only command authority).")
+def _flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--peak-force-n", type=_positive, required=True, metavar="N",
                         help="The coupling's peak force (the model's; the launcher derives it).")
     parser.add_argument("--critical-offset-m", type=_positive, required=True, metavar="M",
@@ -288,20 +285,18 @@ def main(argv: list[str]) -> int:
                              "than its window).")
     parser.add_argument("--no-restart-check", dest="restart_check", action="store_false",
                         help="Start without the driver's word on earlier supervisors (a replay: there is no driver).")
-    args = parse_node_args(parser, argv)
+
+
+def _make(args: NodeArgs) -> SupervisorShell:
     ns = args.extra
     core = SupervisorCore(load_platform(args.platform), SafetyLimits(ns.peak_force_n, ns.critical_offset_m))
-    node = open_node(args, NODE_NAME)
-    shell = SupervisorShell(node, core, ns.expect, ns.input_stale, pair_wait_s=ns.pair_wait,
-                            restart_check=ns.restart_check, pending_max=ns.pending_max)
-    try:
-        shell.start()
-        node.run()
-        shell._stop_now()  # leaving: the last command says stop (the driver stops on our token going anyway)
-    finally:
-        final_status_line(node)
-        node.close()
-    return 0
+    return SupervisorShell(core, ns.expect, ns.input_stale, pair_wait_s=ns.pair_wait,
+                           restart_check=ns.restart_check, pending_max=ns.pending_max)
+
+
+def main(argv: list[str]) -> int:
+    return run_node("magrehab.nodes.supervisor", "The safety supervisor node (the only command authority).",
+                    _make, _flags, argv)
 
 
 if __name__ == "__main__":

@@ -42,9 +42,10 @@ DECLARATIONS_GRACE_S = 0.1
 ANSWER_TIMEOUT_S = 2.0
 FLUSH_S = 0.2
 """Time for a last put to leave before the session closes."""
-STATUS_WINDOW_S = 0.5
-"""``status`` listens at most this long (it answers ≤ 1 s, start-up included): until a SupervisorState (every
-0.5 s) and one closed rate window of ``STATUS_RATE_WINDOW_S``, or this."""
+STATUS_WINDOW_S = 2.0
+"""``status`` listens until it has a SupervisorState (published every 0.5 s) and one closed rate window of
+``STATUS_RATE_WINDOW_S`` — typically 0.2-0.5 s, so it answers in about 1 s, start-up included — or at most this
+long (a session whose supervisor says nothing)."""
 STATUS_RATE_WINDOW_S = 0.2
 KILL_ANNOUNCE_S = 0.2
 """The injection Event goes out this long before the SIGKILL, so the launcher knows the death is expected."""

@@ -57,7 +57,7 @@ def run_node(prog: str, description: str, make: Callable[[Any], NodeShape],
 
     ``make(args)`` builds the shape from the parsed ``NodeArgs``."""
     from magrehab.contracts.node_args import node_parser, open_node, parse_node_args
-    from magrehab.contracts.node_status import final_status_line, report_status_every
+    from magrehab.contracts.node_status import final_status_line
 
     parser = node_parser(prog, description)
     if add_flags is not None:
@@ -65,23 +65,35 @@ def run_node(prog: str, description: str, make: Callable[[Any], NodeShape],
     args = parse_node_args(parser, argv)
     shape = make(args)
     node = open_node(args, shape.name)
+    try:
+        drive_node(node, shape)
+    finally:
+        final_status_line(node)
+        node.close()
+    return 0
+
+
+def drive_node(node: Any, shape: NodeShape, ready: Callable[[], None] | None = None) -> None:
+    """Declare ``shape``'s outputs on ``node`` (a contracts.bus ``Node``, open), subscribe its inputs, start its
+    timers and status, ``start()``, handle messages until the node is stopped, ``stop()``."""
+    from magrehab.contracts.node_status import report_status_every
+
     node.counters = shape.counters
     keys = node.keys
     for topic, type_ in shape.outputs.items():
         node.publisher(getattr(keys, topic), type_)
     shape.emit = lambda topic, msg: node.publish(getattr(keys, topic), msg)
+    for topic, inp in shape.inputs.items():
+        node.subscribe(getattr(keys, topic), inp.type_, inp.handler, bundled=inp.bundled)
+    if shape.on_liveliness is not None:
+        node.watch_liveliness(shape.on_liveliness)
+    for period_s, fn in shape.timers:
+        node.every(period_s, fn)
+    report_status_every(node)
+    shape.start()
     try:
-        for topic, inp in shape.inputs.items():
-            node.subscribe(getattr(keys, topic), inp.type_, inp.handler, bundled=inp.bundled)
-        if shape.on_liveliness is not None:
-            node.watch_liveliness(shape.on_liveliness)
-        for period_s, fn in shape.timers:
-            node.every(period_s, fn)
-        report_status_every(node)
-        shape.start()
+        if ready is not None:
+            ready()
         node.run()
-        shape.stop()
     finally:
-        final_status_line(node)
-        node.close()
-    return 0
+        shape.stop()

@@ -25,7 +25,9 @@ import select
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import serial
 import zenoh
@@ -36,6 +38,7 @@ from magrehab.contracts.config import PlatformParams, load_platform
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.keys import SessionKeys, check_name
 from magrehab.contracts.node_args import add_security_flags, security_options
+from magrehab.contracts.node_shape import Input, NodeShape, drive_node
 from magrehab.drivers import protocol as proto
 from magrehab.drivers.driver_core import DEFAULT_COMMAND_STALE_S, DriverCore, DriverLimits, ReconnectBackoff
 
@@ -133,13 +136,16 @@ def write_all(port: serial.SerialBase, frame: bytes, timeout_s: float) -> None:
                 raise serial.SerialTimeoutException("Write timeout")
 
 
-class SerialDriverNode:
-    """Wires a PortLink and a DriverCore to a bus Node."""
+class SerialDriverNode(NodeShape):
+    """A PortLink and a DriverCore as a node (contracts/node_shape.py); ``emit`` is thread-safe (a Zenoh put)."""
 
-    def __init__(self, node: Node, core: DriverCore, link: PortLink, supervisor: str,
-                 allow_inject: bool = False) -> None:
-        self.node, self.core, self.link = node, core, link
-        self.keys = node.keys
+    def __init__(self, core: DriverCore, link: PortLink, supervisor: str, allow_inject: bool = False,
+                 name: str = SOURCE, rejected_on_bus: Callable[[], int] = lambda: 0) -> None:
+        super().__init__()
+        self.name = name
+        self.core, self.link = core, link
+        self.rejected_on_bus = rejected_on_bus
+        """Command payloads the bus runtime could not decode (they count as rejected commands)."""
         self.supervisor = supervisor
         self.allow_inject = allow_inject
         self._lock = threading.Lock()
@@ -148,39 +154,39 @@ class SerialDriverNode:
         # Samples go out through a queue and a thread of their own: a Zenoh put with BLOCK congestion
         # control waits for slow subscribers, and if the reader waited with it the pty would not be drained,
         # the device's output buffer would overflow and whole frames would be lost (seen at 1 kHz under load).
-        self._outbox: queue.SimpleQueue[tuple[str, object] | None] = queue.SimpleQueue()
+        self._outbox: queue.SimpleQueue[tuple[str, Any] | None] = queue.SimpleQueue()
         self._publisher = threading.Thread(target=self._publish_loop, name="sample-publisher", daemon=True)
         self._pending_rejects = 0
         self._last_reject_event_s = -1e9
         self.clock = AwakeClock(AWAKE_MAX_GAP_S)
+        # Declared up front by the runtime, so the reader thread never races a declaration.
+        self.outputs.update(sample=bus.Sample, device_event=bus.DeviceEvent, link_status=bus.LinkStatus,
+                            events=bus.Event)
+        self.inputs.update(command=Input(bus.Command, self._on_command), control=Input(bus.Control, self._on_control),
+                           inject=Input(bus.Inject, self._on_inject))
+        self.on_liveliness = self._on_liveliness
+        self.timers += [(TICK_PERIOD_S, self._tick), (STATUS_PERIOD_S, self._publish_status)]
 
     def _awake(self) -> float:
         """Awake time for the core's staleness (awake_clock.py; call with ``_lock`` held: one caller at a time)."""
         t = self.clock.now(time.monotonic())
-        self.node.counters["host_stalls"] = self.clock.stalls
+        self.counters["host_stalls"] = self.clock.stalls
         return t
 
     # ---- lifecycle -----------------------------------------------------------------------------------
 
     def start(self) -> None:
-        node, keys = self.node, self.keys
-        for key, type_ in ((keys.sample, bus.Sample), (keys.device_event, bus.DeviceEvent),
-                           (keys.link_status, bus.LinkStatus), (keys.events, bus.Event)):
-            node.publisher(key, type_)  # declared here so the reader thread never races a declaration
-        node.subscribe(keys.command, bus.Command, self._on_command)
-        node.subscribe(keys.control, bus.Control, self._on_control)
-        node.subscribe(keys.inject, bus.Inject, self._on_inject)
-        node.watch_liveliness(self._on_liveliness, prefix=keys.alive(self.supervisor))
-        node.every(TICK_PERIOD_S, self._tick)
-        node.every(STATUS_PERIOD_S, self._publish_status)
         self._publisher.start()
         self._reader.start()
 
     def _publish_loop(self) -> None:
-        publish = self.node.publish
+        publish = self.emit
         while (item := self._outbox.get()) is not None:
             with contextlib.suppress(Exception):  # the bus going away at shutdown must not kill the thread
                 publish(*item)
+
+    def stop(self) -> None:
+        self.shutdown()
 
     def shutdown(self) -> None:
         """STOP to the device first, then stop reading, close the port, say goodbye on the bus."""
@@ -196,7 +202,7 @@ class SerialDriverNode:
             self.core.on_disconnected()
             status = self._status()
         with contextlib.suppress(Exception):
-            self.node.publish(self.keys.link_status, status)
+            self.emit("link_status", status)
 
     # ---- the reader thread ---------------------------------------------------------------------------
 
@@ -223,7 +229,7 @@ class SerialDriverNode:
                             f"port {self.link.url} open", {"outage_s": 0.0 if down_since is None else
                                                            round(time.monotonic() - down_since, 3),
                                                            "attempts": attempts})
-                self.node.publish(self.keys.link_status, status)
+                self.emit("link_status", status)
                 down_since, attempts = None, 0
             try:
                 if self.link.broken:
@@ -248,7 +254,7 @@ class SerialDriverNode:
             self._write(frame)
             self._event("travel_stop", "warning", "x1 reached a soft travel limit: driver stopped the motor",
                         {"x1_m": self.core.last_x1_m or 0.0})
-        sample_key, event_key, put = self.keys.sample, self.keys.device_event, self._outbox.put
+        sample_key, event_key, put = "sample", "device_event", self._outbox.put
         for m in msgs:
             put((sample_key if isinstance(m, bus.Sample) else event_key, m))
         if mismatch:
@@ -261,7 +267,7 @@ class SerialDriverNode:
             status = self._status()
         log.warning("%s", text)
         self._event("link_fault", "error", text)
-        self.node.publish(self.keys.link_status, status)
+        self.emit("link_status", status)
 
     # ---- the handler thread --------------------------------------------------------------------------
 
@@ -307,7 +313,9 @@ class SerialDriverNode:
         self._event("inject_applied" if applied else "inject_ignored", "info" if applied else "warning",
                     f"inject {inj.kind} {'applied' if applied else 'not supported by the driver'}")
 
-    def _on_liveliness(self, _node: str, alive: bool) -> None:
+    def _on_liveliness(self, node: str, alive: bool) -> None:
+        if node != self.supervisor:
+            return
         with self._lock:
             frame = self.core.on_supervisor_liveliness(alive, self._awake())
         if frame is not None:
@@ -329,19 +337,19 @@ class SerialDriverNode:
     def _publish_status(self) -> None:
         with self._lock:
             status = self._status()
-        self.node.publish(self.keys.link_status, status)
+        self.emit("link_status", status)
 
     # ---- helpers -------------------------------------------------------------------------------------
 
     def _status(self) -> bus.LinkStatus:
-        return self.core.link_status(extra_rejected=self.node.dropped_malformed.get(self.keys.command, 0))
+        return self.core.link_status(extra_rejected=self.rejected_on_bus())
 
     def _write(self, frame: proto.Message) -> bool:
         return self.link.write(proto.encode(frame))
 
     def _event(self, kind: str, level: bus.EventLevel, text: str, data: dict | None = None,
                device_time_us: int = bus.NO_DEVICE_TIME_US) -> None:
-        self.node.publish(self.keys.events, bus.Event(
+        self.emit("events", bus.Event(
             device_time_us=device_time_us, wall_ns=time.time_ns(), source=SOURCE, kind=kind, level=level,
             text=text, data=data or {}))
 
@@ -404,14 +412,16 @@ def run(argv: list[str]) -> int:
         raise UserInputError(f"--listen/--connect: Zenoh refused the endpoints: {detail}") from None
     node.install_signal_handlers()
     core = DriverCore(params, args.port, DriverLimits.from_params(params, command_stale_s=args.command_stale))
-    shell = SerialDriverNode(node, core, PortLink(args.port, baud), supervisor, allow_inject=args.allow_inject)
-    try:
-        shell.start()
+    shell = SerialDriverNode(core, PortLink(args.port, baud), supervisor, allow_inject=args.allow_inject, name=name,
+                             rejected_on_bus=lambda: node.dropped_malformed.get(keys.command, 0))
+
+    def ready() -> None:
         sys.stdout.write(f"magrehab-driver: ready session {args.session} port {args.port}\n")
         sys.stdout.flush()
-        node.run()
+
+    try:
+        drive_node(node, shell, ready)
     finally:
-        shell.shutdown()
         node.close()
     st = core.link_status()
     sys.stderr.write(f"magrehab-driver: stopped: {st.frames} frames, {st.seq_gaps} samples lost, "

@@ -141,7 +141,8 @@ def evaluate_cmd(
         render_evaluation(result)
 
 
-session_app = typer.Typer(help="Run a session: every node as its own process on the bus, with a live status.",
+session_app = typer.Typer(help="Run a session: the control loop (or, --isolate, every component as its own "
+                          "process) on the bus, with a live status.",
                           no_args_is_help=True)
 app.add_typer(session_app, name="session")
 
@@ -387,7 +388,7 @@ def report_cmd(
                                        "help_option_names": []})
 def node_cmd(
     ctx: typer.Context,
-    name: Annotated[str, typer.Argument(help="driver, estimator, scheduler, supervisor or sim.")],
+    name: Annotated[str, typer.Argument(help="control, driver, estimator, scheduler, supervisor or sim.")],
 ) -> None:
     """Run one node in the foreground (multi-host sessions): NAME, then that node's flags (--session ...)."""
     import os

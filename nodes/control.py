@@ -242,6 +242,8 @@ class ControlLoop:
         self.commands = 0
         self.barriers_applied = 0
         self.longest_cycle_us = 0
+        self.busy_us = 0
+        """Time spent on received bytes (decode → command out, all samples of each read), µs in all."""
         self._cmd_seq = 0
         self._published = 0
         self._last_est: bus.Estimate | None = None
@@ -284,6 +286,7 @@ class ControlLoop:
                     t0 = time.perf_counter_ns()
                     self._on_bytes(data)
                     cycle_us = (time.perf_counter_ns() - t0) // 1000
+                    self.busy_us += cycle_us
                     if cycle_us > self.longest_cycle_us:
                         self.longest_cycle_us = cycle_us
             while True:
@@ -536,6 +539,7 @@ class ControlLoop:
                 "publish_queue_high_water": self.outbox.high_water, "publish_errors": self.outbox.errors,
                 "publish_queue_max": self.outbox.maxlen, "watchdog_stops": self.watchdog_stops,
                 "longest_cycle_us": self.longest_cycle_us, "host_stalls": self.clock.stalls,
+                "busy_us_per_sample": self.busy_us // max(1, self.samples),
                 "gc_collections": self.gc_collections}
 
 

@@ -141,7 +141,8 @@ def evaluate_cmd(
         render_evaluation(result)
 
 
-session_app = typer.Typer(help="Run a session: every node as its own process on the bus, with a live status.",
+session_app = typer.Typer(help="Run a session: the control loop (or, --isolate, every component as its own "
+                          "process) on the bus, with a live status.",
                           no_args_is_help=True)
 app.add_typer(session_app, name="session")
 
@@ -182,6 +183,9 @@ def session_start(
     allow_fault_injection: Annotated[bool, typer.Option(
         "--allow-fault-injection", help="Real hardware: accept software-side fault injection (laser mask in the "
         "driver, kill NODE). Always allowed with --sim.")] = False,
+    isolate: Annotated[bool, typer.Option(
+        "--isolate", help="One process per component (driver, estimator, scheduler, supervisor) instead of the one "
+        "control loop (docs/control-loop.md).")] = False,
 ) -> None:
     """Start a session: launch the nodes, show their status, stop the motor and the nodes at the end."""
     from magrehab.app.session import SessionOptions, default_session_name, run_session
@@ -192,7 +196,7 @@ def session_start(
         scenario=scenario, rate_hz=rate, duration_s=duration, platform=platform, connect=tuple(connect or ()),
         status_panel=not no_status and sys.stdout.isatty(), run_dir=run_dir, viewer=viewer, bind=bind,
         record=record, participant=participant, recover=recover,
-        allow_fault_injection=allow_fault_injection)
+        allow_fault_injection=allow_fault_injection, isolate=isolate)
     raise SystemExit(run_session(opts))
 
 
@@ -243,10 +247,17 @@ def session_reset(session: SessionNameOpt = None, endpoints: EndpointsOpt = None
 def session_status_cmd(session: SessionNameOpt = None, endpoints: EndpointsOpt = None,
                        watch: Annotated[bool, typer.Option("--watch", help="Print again every second.")] = False,
                        ) -> None:
-    """State and reason, active faults, node liveliness, rates, link."""
+    """State and reason, active faults, node liveliness, rates, link; exit 1 if the session is not running."""
+    from magrehab.app.run_dir import is_running
+
+    info = _running(session, endpoints)
+    if not is_running(info.run_dir):  # before joining (and importing) the bus: a stale run dir answers at once
+        sys.stderr.write(f"magrehab: session {info.session} is not running (its launcher has exited; run dir "
+                         f"{info.run_dir})\n")
+        raise SystemExit(1)
     from magrehab.app.operator_cli import status
 
-    raise SystemExit(status(_running(session, endpoints), watch=watch))
+    raise SystemExit(status(info, watch=watch))
 
 
 inject_app = typer.Typer(help="Fault injection into a running session (refused on real hardware unless the "
@@ -377,7 +388,7 @@ def report_cmd(
                                        "help_option_names": []})
 def node_cmd(
     ctx: typer.Context,
-    name: Annotated[str, typer.Argument(help="driver, estimator, scheduler, supervisor or sim.")],
+    name: Annotated[str, typer.Argument(help="control, driver, estimator, scheduler, supervisor or sim.")],
 ) -> None:
     """Run one node in the foreground (multi-host sessions): NAME, then that node's flags (--session ...)."""
     import os
@@ -388,7 +399,7 @@ def node_cmd(
         raise UserInputError(f"node {name!r}: expected one of {', '.join(NODE_MODULES)}")
     module, lead = NODE_MODULES[name]
     extra = list(ctx.args)
-    if name == "supervisor":
+    if name in ("supervisor", "control"):
         extra = _supervisor_limit_args(extra) + extra
     argv = [sys.executable, "-m", module, *lead, *extra]
     sys.stdout.flush()

@@ -37,6 +37,7 @@ from magrehab.app.node_process import NodeProcess
 from magrehab.app.session_status import SessionStatus
 from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports
 from magrehab.contracts.errors import UserInputError
+from magrehab.contracts.graph import STOP_ORDER_COMPOSED, STOP_ORDER_ISOLATED
 from magrehab.contracts.keys import SessionKeys
 from magrehab.contracts.messages import (
     Control,
@@ -48,7 +49,7 @@ from magrehab.contracts.messages import (
     Setpoint,
     SupervisorState,
 )
-from magrehab.contracts.node_names import CLI_NODE, NODE_MODULES
+from magrehab.contracts.node_names import CLI_NODE, COMPOSED, NODE_MODULES
 from magrehab.drivers.protocol import FLAG_MOTOR_ENABLED
 
 SIM_DEVICE_PREFIX = "magrehab-sim: device "  # drivers/sim/simulated.py DEVICE_LINE_PREFIX (not imported: a node)
@@ -74,6 +75,10 @@ its panel, its end line and its motor-stopped check need no more, and at 1 kHz e
 ~20 % of a core that the 2-core pipeline needs."""
 DOWNSAMPLED_TOPICS = ("sample", "estimate", "setpoint")
 LAUNCHER_LINE_PREFIX = "magrehab-session: "
+RAN_STATES = ("running", "warning", "paused", "recovering")
+FAULT_SHARE_FAILS = 0.5
+"""A session that spent at least this share of its watched time latched in a fault did not run its protocol: it
+ends with exit code 1 and says so (so does one whose supervisor was never running)."""
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 """Each ends the session cleanly (motor stop, nodes stopped, recording closed). SIGHUP too: an operator's SSH
 session that drops would otherwise kill the launcher and leave the nodes running the protocol unwatched."""
@@ -110,6 +115,9 @@ class SessionOptions:
     """Repair footer-less recordings found in the recordings folder at start (else: one line suggesting it)."""
     allow_fault_injection: bool = False
     """Real hardware only: accept software-side fault injection (always possible on the simulated platform)."""
+    isolate: bool = False
+    """One process per component (driver, estimator, scheduler, supervisor: the multi-host shape); default: the
+    four in one ``control`` process, one loop thread (nodes/control.py, docs/control-loop.md)."""
     credentials: Path | None = None
     """Bus credentials directory as ``session_credentials.generate`` writes it (multi-host: shared with the
     remote nodes); default: fresh random ones in ``<run dir>/credentials/``."""
@@ -120,20 +128,24 @@ class SessionOptions:
         return "sim" if self.sim else "hardware"
 
     @property
+    def composed(self) -> bool:
+        """The four components in one control process: needs the port here (a remote driver means isolated)."""
+        return not self.isolate and (self.sim or self.port is not None)
+
+    @property
     def local_nodes(self) -> list[str]:
         """Nodes this host launches, stopped in the reverse of this order (``_stop_order``); launched in it but
         for the scheduler, which starts with the estimator and the supervisor, before the driver."""
-        nodes = ["viz"]  # first up, last down: it records every message of the session
-        nodes += ["sim"] if self.sim else []
-        nodes += ["estimator", "supervisor"]
-        if self.sim or self.port is not None:
-            nodes.append("driver")
-        return [*nodes, "scheduler"]
+        order = STOP_ORDER_COMPOSED if self.composed else STOP_ORDER_ISOLATED  # contracts/graph.py
+        return [n for n in reversed(order) if (n != "sim" or self.sim)
+                and (n != "driver" or self.sim or self.port is not None)]
 
     @property
     def expected_nodes(self) -> tuple[str, ...]:
         """Nodes whose liveliness the session needs (a remote driver included)."""
         nodes = self.local_nodes
+        if self.composed:  # its components' tokens, as the isolated nodes hold them: observers see no difference
+            nodes[-1:] = ["estimator", "supervisor", "driver", "scheduler"]
         if "driver" not in nodes:
             nodes.insert(-1, "driver")
         return tuple(nodes)
@@ -150,6 +162,8 @@ def prepare(opts: SessionOptions) -> SessionOptions:
 
     if opts.sim and opts.port is not None:
         raise UserInputError("--sim and --port: choose one (the simulated platform, or the real one's port)")
+    if opts.port is not None and "://" not in opts.port and not Path(opts.port).exists():
+        raise UserInputError(f"--port {opts.port}: no such device (is the platform plugged in?)")
     if not opts.sim and opts.port is None and not opts.connect:
         raise UserInputError("expected --sim, --port PATH, or --connect EP of a driver running elsewhere")
     if not opts.sim and (opts.scenario is not None or opts.rate_hz is not None):
@@ -204,6 +218,11 @@ class SessionLauncher:
         self._device_ended = False
         """The simulator exited at its scenario's end: nothing left to stop."""
         self._bus_open = False
+        self._ran = False
+        """The supervisor was seen running the protocol (running, warning, paused or recovering) at least once."""
+        self._fault_s = 0.0
+        self._watched_s = 0.0
+        self._last_fault_reason = ""
         from magrehab.app.viz_launch import default_recording_path
 
         self.record_path = opts.record or default_recording_path(RECORDINGS_DIR, opts.participant)
@@ -311,11 +330,19 @@ class SessionLauncher:
         return [f"--peak-force-n={model.peak_force_n!r}", f"--critical-offset-m={model.critical_offset_m!r}",
                 f"--expect={','.join(watched)}"]
 
+    def _control_args(self, port: str) -> list[str]:
+        """The control process: port, protocol and the model's derived limits (as the isolated nodes get them)."""
+        limits = [a for a in self._supervisor_args() if not a.startswith("--expect=")]
+        inject = ["--allow-inject"] if self.opts.allow_fault_injection and not self.opts.sim else []
+        return [f"--port={port}", f"--protocol={self.opts.protocol}", *limits, *inject]
+
     def _start_nodes(self) -> bool:
         opts = self.opts
         port = opts.port
         if not self._start_viz():
             return False
+        if opts.composed:
+            return self._start_composed()
         if opts.sim:
             link = self.run_dir / "device"
             extra = [f"--link={link}"]
@@ -346,6 +373,35 @@ class SessionLauncher:
         self._protocol_started_s = time.monotonic()
         self.status.started_s = self._protocol_started_s
         self._say(f"all nodes up; protocol {opts.protocol.name} started")
+        return True
+
+    def _start_composed(self) -> bool:
+        """Simulator (its pty), then the control process on its port; up when its components' tokens are."""
+        opts = self.opts
+        port = opts.port
+        if opts.sim:
+            link = self.run_dir / "device"
+            extra = [f"--link={link}"]
+            if opts.scenario is not None:
+                extra.append(f"--scenario={opts.scenario}")
+            if opts.rate_hz is not None:
+                extra.append(f"--rate={opts.rate_hz:g}")
+            sim = self._launch("sim", extra)
+            line = sim.wait_stdout_line(SIM_DEVICE_PREFIX, SIM_START_TIMEOUT_S)
+            if line is None:
+                self.outcome.reason = "the simulator did not announce its device"
+                return False
+            port = str(link)
+            self._say(f"simulated platform on {line[len(SIM_DEVICE_PREFIX):]} (link {link})")
+            if not self._wait_alive(["sim"]):
+                return False
+        assert port is not None
+        self._launch("control", self._control_args(port))
+        if not self._wait_alive(["control", *COMPOSED]):
+            return False
+        self._protocol_started_s = time.monotonic()
+        self.status.started_s = self._protocol_started_s
+        self._say(f"all nodes up (composed: one control loop); protocol {opts.protocol.name} started")
         return True
 
     def _start_viz(self) -> bool:
@@ -453,11 +509,14 @@ class SessionLauncher:
                 self._say(self.status.line(now_s))
             period = LINE_PERIOD_S
         next_show = time.monotonic() + period
+        last = time.monotonic()
         try:
             while True:
                 self.node.poll(POLL_S)
                 now = time.monotonic()
                 self.status.tick(now)
+                self._account(now - last)
+                last = now
                 if now >= next_show:
                     show(now)
                     next_show = now + period
@@ -477,6 +536,31 @@ class SessionLauncher:
             if live is not None:
                 live.update(self.status.render(time.monotonic()))
                 live.stop()
+
+    def _account(self, dt_s: float) -> None:
+        """Time watched, and time the supervisor said it was latched in a fault (the end's verdict)."""
+        self._watched_s += dt_s
+        sup = self.status.supervisor
+        if sup is None:
+            return
+        if sup.state in RAN_STATES:
+            self._ran = True
+        elif sup.state == "fault":
+            self._fault_s += dt_s
+            self._last_fault_reason = sup.reason
+
+    def _verdict(self) -> str | None:
+        """Why a session that ended normally still did not do its job (exit 1), or None."""
+        if self._protocol_started_s is None or self.outcome.failures:
+            return None  # it never came up, or already failed for a reason of its own
+        if not self._ran and not self._device_ended:
+            sup = self.status.supervisor
+            why = f"{sup.state}: {sup.reason}" if sup else "no supervisor state heard"
+            return f"the protocol never ran (the supervisor was never running; last {why})"
+        if self._watched_s > 0 and self._fault_s >= FAULT_SHARE_FAILS * self._watched_s:
+            return (f"latched in a fault for {self._fault_s:.1f} of {self._watched_s:.1f} s "
+                    f"({self._last_fault_reason or 'fault'})")
+        return None
 
     def _check_processes(self) -> bool:
         """True if a node died without being asked to (recorded as a failure), or the simulated device
@@ -519,8 +603,8 @@ class SessionLauncher:
             if self._motor_stopped(stop_seq):
                 self._say("motor stopped")
                 return
-            if not any(p.returncode is None for p in self.procs if p.name == "driver") and "driver" in \
-                    self.opts.local_nodes:
+            host = "control" if self.opts.composed else "driver"
+            if not any(p.returncode is None for p in self.procs if p.name == host) and host in self.opts.local_nodes:
                 break
         if self._recent_samples:
             self._say("warning: samples did not show the motor stopped in time; terminating the nodes anyway")
@@ -576,6 +660,9 @@ class SessionLauncher:
             self._say(f"warning: recording {self.record_path}: {line}; `magrehab recover` makes a verified copy")
 
     def _report(self) -> int:
+        verdict = self._verdict()
+        if verdict is not None:
+            self.outcome.failures.append(verdict)
         c = self._node_counters
         samples = c.get("estimator", {}).get("received.sample", 0)
         estimates = c.get("supervisor", {}).get("received.estimate", 0)

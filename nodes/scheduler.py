@@ -20,6 +20,7 @@ from magrehab.contracts.messages import Control, Event, Sample, Setpoint
 from magrehab.contracts.node_args import NodeArgs, node_main
 from magrehab.contracts.node_shape import Input, NodeShape, run_node
 from magrehab.contracts.paths import DEFAULT_PROTOCOL
+from magrehab.scheduler.actions import apply_action
 from magrehab.scheduler.protocol_file import TrajectoryProtocol, load_protocol
 from magrehab.scheduler.trajectory import SetpointOut, TrajectoryScheduler
 
@@ -36,17 +37,9 @@ def setpoint_message(s: Sample, out: SetpointOut) -> Setpoint:
 
 
 def apply_control(scheduler: TrajectoryScheduler, c: Control) -> None:
-    """Map the supervisor's order onto the core (operator actions reach the plan only through the supervisor)."""
-    if c.action == "start":
-        scheduler.start()
-    elif c.action == "pause":
-        scheduler.pause()
-    elif c.action == "resume":
-        scheduler.resume()
-    elif c.action == "stop":
-        scheduler.stop()
-    elif c.action == "replan" and c.from_m is not None:
-        scheduler.replan_from(c.from_m)
+    """The supervisor's order onto the core, exactly as ``evaluate`` applies it (operator actions reach the plan
+    only through the supervisor)."""
+    apply_action(scheduler, c.action, c.from_m)
 
 
 class SchedulerNode(NodeShape):

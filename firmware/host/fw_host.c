@@ -1,0 +1,63 @@
+/* The host build's extras (libmagrehab_fw.so, loaded by drivers/firmware_core.py through ctypes).
+ *
+ * Only thin helpers around the core: sizes so the Python side can check its struct mirrors, bulk RX/TX,
+ * and one flat status record, so Python never needs fw_state_t's layout.
+ */
+#include <stddef.h>
+#include <stdint.h>
+
+#include "../core/fw_core.h"
+
+typedef struct {
+  uint64_t now_us;
+  uint64_t last_command_us;
+  uint32_t ticks;
+  uint32_t sample_seq;
+  uint32_t command_seq;
+  float target_mps;
+  float setpoint_mps;
+  float max_speed_mps;
+  uint16_t flags;
+  uint16_t command_timeout_ms;
+  uint8_t enabled, end_stop_latched, timeout_stop, laser_seq;
+  fw_counters_t counters;
+} fwh_status_t;
+
+size_t fwh_sizeof(int which) {
+  switch (which) {
+    case 0: return sizeof(fw_state_t);
+    case 1: return sizeof(fw_config_t);
+    case 2: return sizeof(fw_inputs_t);
+    case 3: return sizeof(fw_outputs_t);
+    case 4: return sizeof(fwh_status_t);
+    default: return 0;
+  }
+}
+
+void fwh_rx(fw_state_t *st, const uint8_t *data, size_t n) {
+  for (size_t i = 0; i < n; i++) fw_rx_byte(st, data[i]);
+}
+
+size_t fwh_tx_read(fw_state_t *st, uint8_t *buf, size_t cap) {
+  size_t n = 0;
+  while (n < cap && fw_tx_pop(st, &buf[n])) n++;
+  return n;
+}
+
+void fwh_status(const fw_state_t *st, fwh_status_t *out) {
+  out->now_us = st->now_us;
+  out->last_command_us = st->last_command_us;
+  out->ticks = st->ticks;
+  out->sample_seq = st->sample_seq;
+  out->command_seq = st->command_seq;
+  out->target_mps = st->target_mps;
+  out->setpoint_mps = st->setpoint_mps;
+  out->max_speed_mps = st->cfg.max_speed_mps;
+  out->flags = fw_flags(st);
+  out->command_timeout_ms = st->cfg.command_timeout_ms;
+  out->enabled = st->enabled;
+  out->end_stop_latched = st->end_stop_latched;
+  out->timeout_stop = st->timeout_stop;
+  out->laser_seq = st->laser_seq;
+  out->counters = st->counters;
+}

@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test soak lint bench clean sample-recording screenshot
+.PHONY: run test soak lint bench clean sample-recording screenshot firmware firmware-toolchain
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -32,8 +32,17 @@ soak: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-bench: $(STAMP)
+bench: $(STAMP) firmware
 	$(BIN)/python benchmarks/run_all.py
+
+# The Arduino Mega firmware (docs/firmware.md): installs Debian's AVR toolchain and simavr when missing
+# (apt-get, as root), then builds firmware/build/magrehab.hex and the simavr harness.
+firmware-toolchain:
+	@command -v avr-gcc >/dev/null && test -f /usr/include/simavr/sim_avr.h || \
+		(apt-get update && apt-get install -y gcc-avr avr-libc binutils-avr simavr libsimavr-dev libsimavrparts1)
+
+firmware: firmware-toolchain
+	$(MAKE) -C firmware all sim
 
 # Regenerate the committed sample recording (recordings/sample-spasm-laser.rrd; docs/replay.md).
 sample-recording: $(STAMP)

@@ -54,7 +54,7 @@ sim: $(BUILD)/fw_sim
 
 $(BUILD)/fw_sim: sim/fw_sim.c
 	@mkdir -p $(BUILD)
-	$(CC) -std=gnu99 -O2 -Wall -Wextra -I/usr/include/simavr -o $@ sim/fw_sim.c -lsimavr -lelf -lm
+	$(CC) -std=gnu99 -O2 -Wall -Wextra -I/usr/include/simavr -o $@ sim/fw_sim.c -lsimavr -lutil -lm
 
 clean:
 	rm -rf $(BUILD)

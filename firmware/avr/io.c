@@ -95,9 +95,9 @@ void motor_init(void) {
 }
 
 #if FW_MOTOR_MODE == FW_MOTOR_STEP_DIR
-/* Step frequency by Timer4 CTC toggling OC4A: f = F_CPU / (2 N (OCR4A + 1)); the smallest prescaler N
- * that fits 16 bits. Below F_CPU / (2 * 1024 * 65536) ≈ 0.12 steps/s the motor stands still. */
-static const uint16_t PRESCALE[] = {1, 8, 64, 256, 1024};
+/* Step frequency by Timer4 CTC toggling OC4A: f = F_CPU / (2 N (OCR4A + 1)), with the smallest prescaler N
+ * that fits 16 bits (one float division per tick). Below 0.5 steps/s the motor stands still. */
+static const uint8_t PRESCALE_SHIFT[] = {0, 3, 6, 8, 10};
 static const uint8_t PRESCALE_BITS[] = {1, 2, 3, 4, 5};
 
 void motor_set(float velocity_mps, uint8_t enable) {
@@ -110,10 +110,11 @@ void motor_set(float velocity_mps, uint8_t enable) {
     return;
   }
   if (velocity_mps < 0.0f) PORTH &= (uint8_t)~_BV(PH4); else PORTH |= _BV(PH4);
+  uint32_t half_period_clk = (uint32_t)((float)(F_CPU / 2UL) / steps_per_s); /* timer clocks at N = 1 */
   for (uint8_t i = 0; i < 5; i++) {
-    float top = (float)F_CPU / (2.0f * (float)PRESCALE[i] * steps_per_s) - 1.0f;
-    if (top <= 65535.0f) {
-      uint16_t ocr = top < 1.0f ? 1u : (uint16_t)top;
+    uint32_t top = half_period_clk >> PRESCALE_SHIFT[i];
+    if (top <= 65536UL) {
+      uint16_t ocr = top < 2UL ? 1u : (uint16_t)(top - 1UL);
       OCR4A = ocr;
       if (TCNT4 > ocr) TCNT4 = 0; /* else the counter would run to 0xFFFF first */
       TCCR4A = _BV(COM4A0);      /* toggle OC4A on compare */

@@ -126,6 +126,7 @@ void fw_init(fw_state_t *st, const fw_config_t *cfg) {
   st->us_rem_acc = c->tick_rate_hz / 2u; /* device time = round(ticks * 1e6 / tick_rate) */
   st->timeout_us = (uint32_t)c->command_timeout_ms * 1000ul;
   st->max_dv_per_tick_mps = c->max_accel_mps2 / (float)c->tick_rate_hz;
+  st->brake_hold_ticks = (uint16_t)((uint32_t)FW_BRAKE_HOLD_MS * c->tick_rate_hz / 1000u);
   st->in.laser_range_mm = 8190u; /* what the VL53L0X reports before its first valid range */
   st->in.laser_status = 2u;
   send_hello(st);
@@ -225,7 +226,8 @@ void fw_rx_byte(fw_state_t *st, uint8_t b) {
 
 static void reflexes(fw_state_t *st) {
   if (st->enabled && !st->timeout_stop && st->now_us - st->last_command_us > st->timeout_us) {
-    uint32_t ms = (uint32_t)((st->now_us - st->last_command_us) / 1000u);
+    uint64_t since_us = st->now_us - st->last_command_us; /* u32 division: a u64 one costs ~4k AVR cycles */
+    uint32_t ms = (since_us > 0xFFFFFFFFu ? 0xFFFFFFFFu : (uint32_t)since_us) / 1000u;
     st->timeout_stop = 1;
     stop_now(st);
     send_event(st, FW_EVENT_TIMEOUT_STOP, (int32_t)ms, (int32_t)st->command_seq);
@@ -277,9 +279,8 @@ void fw_tick(fw_state_t *st, const fw_inputs_t *in, fw_outputs_t *out) {
   if (in->laser_new) st->laser_seq++;
   reflexes(st);
   st->limited = slew(st);
-  uint16_t hold_ticks = (uint16_t)((uint32_t)FW_BRAKE_HOLD_MS * st->cfg.tick_rate_hz / 1000u);
   if (st->enabled || st->setpoint_mps != 0.0f)
-    st->brake_ticks_left = hold_ticks;
+    st->brake_ticks_left = st->brake_hold_ticks;
   else if (st->brake_ticks_left > 0)
     st->brake_ticks_left--;
   out->velocity_mps = st->setpoint_mps;

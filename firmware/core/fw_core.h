@@ -60,7 +60,7 @@ typedef struct {
   uint8_t end_stop_latched, timeout_stop;
   uint8_t clamped;             /* the last COMMAND's velocity was beyond the speed limit */
   uint8_t limited;             /* this tick's set-point was slew-limited or refused towards a blocked end stop */
-  uint16_t brake_ticks_left;
+  uint16_t brake_ticks_left, brake_hold_ticks;
   uint32_t command_seq;
   uint64_t last_command_us;
   uint32_t timeout_us;

@@ -3,12 +3,15 @@
 
 #include <string.h>
 
+/* CRC-16/CCITT-FALSE a nibble at a time: 32 bytes of table, ~4x faster than bit by bit on the AVR. */
+static const uint16_t CRC_NIBBLE[16] = {0x0000, 0x1021, 0x2042, 0x3063, 0x4084, 0x50A5, 0x60C6, 0x70E7,
+                                        0x8108, 0x9129, 0xA14A, 0xB16B, 0xC18C, 0xD1AD, 0xE1CE, 0xF1EF};
+
 uint16_t fw_crc16(const uint8_t *data, size_t len) {
   uint16_t crc = 0xFFFFu;
   for (size_t i = 0; i < len; i++) {
-    crc ^= (uint16_t)((uint16_t)data[i] << 8);
-    for (uint8_t bit = 0; bit < 8; bit++)
-      crc = (crc & 0x8000u) ? (uint16_t)((crc << 1) ^ 0x1021u) : (uint16_t)(crc << 1);
+    crc = (uint16_t)((crc << 4) ^ CRC_NIBBLE[(uint8_t)((crc >> 12) ^ (data[i] >> 4))]);
+    crc = (uint16_t)((crc << 4) ^ CRC_NIBBLE[(uint8_t)((crc >> 12) ^ (data[i] & 0x0Fu))]);
   }
   return crc;
 }
@@ -52,8 +55,11 @@ void fw_put_u16(uint8_t *p, uint16_t v) {
   p[1] = (uint8_t)(v >> 8);
 }
 
-void fw_put_u32(uint8_t *p, uint32_t v) {
-  for (uint8_t i = 0; i < 4; i++) p[i] = (uint8_t)(v >> (8 * i));
+void fw_put_u32(uint8_t *p, uint32_t v) { /* unrolled: a variable shift is a loop on the AVR */
+  p[0] = (uint8_t)v;
+  p[1] = (uint8_t)(v >> 8);
+  p[2] = (uint8_t)(v >> 16);
+  p[3] = (uint8_t)(v >> 24);
 }
 
 void fw_put_u64(uint8_t *p, uint64_t v) {

@@ -1,19 +1,16 @@
-"""The Arduino firmware's logic as a pure core: physics, sensors and reflexes ticking in device time.
+"""The simulated platform's device: the shipped firmware's C core driving the Python physics, in device time.
 
-``SimulatedFirmware`` owns the simulated world (SimulatedPlant, SensorSuite, PatientModel) and does what the
-real firmware does each control tick (``firmware.physics_rate_hz``): apply the host's velocity command
-(clamped to ``motor.max_speed_mps``, slewed at ``motor.max_accel_mps2``), step the drive, read the sensors,
-run the reflexes, and every 1/sample_rate emit a SAMPLE. No I/O, no wall clock: the shell
+``SimulatedFirmware`` owns the simulated world (SimulatedPlant, SensorSuite, PatientModel) and, once per
+control tick (``firmware.physics_rate_hz``), steps the drive with the set-point the firmware gave last tick,
+reads the sensors from the new state and hands them to the firmware's C core (firmware/core, loaded by
+magrehab.drivers.sim.firmware_core), which runs the reflexes, clamps and slews the host's command into the
+next set-point and, every 1/sample_rate, sends a SAMPLE. Host bytes go to the core as they arrive
+(``receive``); everything it sends comes out of ``tick()``. No I/O, no wall clock: the shell
 (drivers/sim/simulated.py) paces ``tick()`` to real time and moves the bytes, so the same scenario and the
-same incoming messages give the same outgoing bytes, bit for bit.
+same incoming bytes give the same outgoing bytes, bit for bit.
 
-Reflexes (the lowest safety layer, DESIGN.md §3.3):
-- End stop: interrupter 0 (or 4) blocked while the set-point moves towards it → set-point 0 at once,
-  EVENT_END_STOP_HIT, FLAG_END_STOP_LATCHED. Latched until RESET: meanwhile any COMMAND that asks for motion
-  is refused (EVENT_COMMAND_REJECTED, REJECT_STOP_LATCHED); stop commands are accepted.
-- Command timeout: the COMMAND stream is the host's heartbeat. No accepted COMMAND for longer than
-  ``firmware.command_timeout_s`` while the motor is enabled → set-point 0 at once, EVENT_TIMEOUT_STOP,
-  FLAG_TIMEOUT_STOP. It clears with the next accepted COMMAND (the heartbeat is back) or a RESET.
+The reflexes (the lowest safety layer, DESIGN.md §3.3) are therefore exactly the Arduino's, as specified in
+docs/protocol.md §7: end stop and command timeout both stop the set-point at once and latch until RESET.
 Reflex stops bypass the slew limiter: the set-point drops to 0 and the drive's velocity loop brakes. With
 the platform file's servo (kp 80 N·s/m against ~1.7 kg of coupled mass, τ ≈ 20 ms) the slider stops within
 ~50 ms and ~1.5 mm from the top speed — inside the end-stop interrupter, and the coupling holds (the top
@@ -23,46 +20,33 @@ critical offset; measured: 0.64 mm).
 
 from __future__ import annotations
 
+import binascii
 import math
+import struct
 
 import msgspec
+from cobs import cobs
 from magrehab.contracts.config import PlatformParams
 from magrehab.drivers.protocol import (
-    EVENT_COMMAND_REJECTED,
-    EVENT_END_STOP_HIT,
-    EVENT_RESET_DONE,
-    EVENT_TIMEOUT_STOP,
-    FLAG_COMMAND_CLAMPED,
-    FLAG_END_STOP_LATCHED,
-    FLAG_MOTOR_ENABLED,
+    CRC_INIT,
+    DELIMITER,
     FLAG_SIMULATED,
-    FLAG_TIMEOUT_STOP,
-    INTERRUPTER_HIGH_END,
-    INTERRUPTER_LOW_END,
     PROTOCOL_VERSION,
-    REJECT_STOP_LATCHED,
-    REJECT_VELOCITY_NOT_FINITE,
+    TYPE_COMMAND,
     Command,
-    Event,
-    Hello,
     Message,
-    Reset,
     Sample,
+    decode_packet,
+    encode,
 )
+from magrehab.drivers.sim.firmware_core import FirmwareLibrary, FwStatus, load_library
 from magrehab.drivers.sim.patient import PatientModel
 from magrehab.drivers.sim.plant import SimulatedPlant
 from magrehab.drivers.sim.scenario import Scenario
 from magrehab.drivers.sim.sensors import SensorSuite
 
-FIRMWARE_VERSION = (0, 1, 0)
-"""major, minor, patch reported in HELLO by the simulated firmware."""
-
 US_PER_S = 1_000_000
 MS_PER_S = 1000
-U32_MODULO = 1 << 32  # Sample.seq and command_seq are u32 on the wire
-
-CLAMP_TOLERANCE = 1e-6
-"""Relative: a set-point that is the speed limit rounded to float32 on the wire is not "clamped"."""
 
 PRUNE_PERIOD_TICKS = 1000
 """Forget finished spasms and laser blocks once per simulated second: keeps each tick's loops short."""
@@ -84,14 +68,25 @@ class Truth(msgspec.Struct, frozen=True):
     detached: bool  # |offset| beyond the coupling's critical offset
 
 
-class SimulatedFirmware:
-    """The firmware core: ``handle()`` incoming messages, ``tick()`` once per physics step for outgoing ones.
+def host_frame(msg: Message) -> bytes:
+    """``msg`` as the host would send it; a COMMAND the codec refuses (non-finite velocity) is built by hand."""
+    if isinstance(msg, Command) and not math.isfinite(msg.velocity_mps):
+        body = struct.pack("<BBIfB", TYPE_COMMAND, PROTOCOL_VERSION, msg.seq % (1 << 32), msg.velocity_mps,
+                           1 if msg.enable else 0)
+        return cobs.encode(body + struct.pack("<H", binascii.crc_hqx(body, CRC_INIT))) + DELIMITER
+    return encode(msg)
 
-    ``params`` are the platform file's (the firmware's configuration: rates, timeout, limits); the world's
-    true physics and sensor noise are ``scenario.world_params(params)``.
+
+class SimulatedFirmware:
+    """The device: ``receive()``/``handle()`` host input, ``tick()`` once per physics step for what it sends.
+
+    ``params`` are the platform file's (the firmware's configuration: rates, timeout, limits; the compiled
+    limits in firmware/config.h are ceilings over them); the world's true physics and sensor noise are
+    ``scenario.world_params(params)``. ``library`` is the C core to run (default: the shipped sources).
     """
 
-    def __init__(self, params: PlatformParams, scenario: Scenario | None = None) -> None:
+    def __init__(self, params: PlatformParams, scenario: Scenario | None = None,
+                 library: FirmwareLibrary | None = None) -> None:
         scenario = scenario or Scenario()
         self.params, self.scenario = params, scenario
         world = scenario.world_params(params)
@@ -104,12 +99,18 @@ class SimulatedFirmware:
         self.patient = PatientModel(scenario.participant, scenario.seed, scenario.perturbations)
         self._critical_offset_m = self.plant.model.critical_offset_m
         self._sample_rate_hz = fw.sample_rate_hz
-        self._timeout_us = round(fw.command_timeout_s * US_PER_S)
-        self._max_speed_mps = params.motor.max_speed_mps
-        self._max_dv_per_tick_mps = params.motor.max_accel_mps2 / fw.physics_rate_hz
-        self._end_low_m, self._end_high_m = params.rail.end_stops_m
         self._laser_blocks: list[tuple[float, float]] = sorted(
             (b.at_s, b.at_s + b.duration_s) for b in scenario.laser_blocks)
+        self.library = library or load_library()
+        cfg = self.library.default_config()
+        cfg.tick_rate_hz = round(fw.physics_rate_hz)
+        cfg.sample_rate_hz = round(fw.sample_rate_hz)
+        cfg.command_timeout_ms = round(fw.command_timeout_s * MS_PER_S)
+        cfg.extra_flags = FLAG_SIMULATED
+        cfg.max_speed_mps = params.motor.max_speed_mps
+        cfg.max_accel_mps2 = params.motor.max_accel_mps2
+        cfg.counts_per_rev = params.encoder.counts_per_rev
+        self.core = self.library.new_core(cfg)
         self.ticks = 0
         self.now_us = 0
         self._samples = 0
@@ -117,59 +118,52 @@ class SimulatedFirmware:
         self._next_force_s = 0.0
         self._force_reading_n = 0.0
         self._hand_force_n = 0.0
-        self._pending: list[Message] = [self._hello()]  # HELLO at boot
-        # Host-facing state.
-        self.target_mps = 0.0  # commanded (clamped) velocity
-        self.setpoint_mps = 0.0  # slewed set-point given to the drive
-        self.enabled = False
-        self.clamped = False
-        self.end_stop_latched = False
-        self.timeout_stop = False
-        self.command_seq = 0
-        self._last_command_us = 0
-        self.rejected = 0
+        self.setpoint_mps = 0.0  # what the firmware gives the drive for the next physics step
+        self._tx = bytearray(self.core.take_tx())  # HELLO at boot
         self._truth: Truth | None = None
 
     # ---- incoming -------------------------------------------------------------------------------------
 
+    def receive(self, data: bytes) -> None:
+        """Host bytes at the current device time (the C core frames them); replies go out with ``tick()``."""
+        self.core.receive(data)
+        self._tx += self.core.take_tx()  # drained per call: a burst of replies never overflows the core's ring
+
     def handle(self, msg: Message) -> None:
-        """Apply a host message at the current device time; replies go out with the next ``tick()``."""
-        if isinstance(msg, Command):
-            self._command(msg)
-        elif isinstance(msg, Reset):
-            self._reset(msg)
-        else:
-            self.rejected += 1  # a device → host type sent to the device: ignored, counted
+        """A host message, framed as the host would (tests and the in-process evaluation use this)."""
+        self.receive(host_frame(msg))
 
-    def _command(self, cmd: Command) -> None:
-        v = cmd.velocity_mps
-        if not math.isfinite(v):
-            self._reject(REJECT_VELOCITY_NOT_FINITE, cmd.seq)
-            return
-        moving = cmd.enable and v != 0.0
-        if self.end_stop_latched and moving:
-            self._reject(REJECT_STOP_LATCHED, cmd.seq)
-            return
-        self.clamped = abs(v) > self._max_speed_mps * (1.0 + CLAMP_TOLERANCE)
-        v = max(-self._max_speed_mps, min(self._max_speed_mps, v))
-        self.enabled = cmd.enable
-        self.target_mps = v if cmd.enable else 0.0
-        self.timeout_stop = False
-        self.command_seq = cmd.seq % U32_MODULO
-        self._last_command_us = self.now_us
+    # ---- the core's state (from C) -----------------------------------------------------------------------
 
-    def _reject(self, reason: int, seq: int) -> None:
-        self.rejected += 1
-        self._pending.append(Event(self.now_us, EVENT_COMMAND_REJECTED, reason, seq % U32_MODULO))
+    def status(self) -> FwStatus:
+        return self.core.status()
 
-    def _reset(self, msg: Reset) -> None:
-        self.end_stop_latched = False
-        self.timeout_stop = False
-        self.enabled = False
-        self.target_mps = 0.0
-        self.clamped = False
-        self._pending.append(Event(self.now_us, EVENT_RESET_DONE, msg.seq % U32_MODULO, 0))
-        self._pending.append(self._hello())
+    @property
+    def target_mps(self) -> float:
+        """The host's velocity after the speed clamp (what the set-point slews towards)."""
+        return self.status().target_mps
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.status().enabled)
+
+    @property
+    def end_stop_latched(self) -> bool:
+        return bool(self.status().end_stop_latched)
+
+    @property
+    def timeout_stop(self) -> bool:
+        return bool(self.status().timeout_stop)
+
+    @property
+    def command_seq(self) -> int:
+        return self.status().command_seq
+
+    @property
+    def rejected(self) -> int:
+        """COMMANDs the firmware refused plus frames it could not accept (CRC, bad frame, overflow)."""
+        c = self.status().counters
+        return c.commands_rejected + c.crc_errors + c.bad_frames + c.overflows
 
     # ---- world faults (fault injection; SIMULATION ONLY) ------------------------------------------------
 
@@ -196,79 +190,50 @@ class SimulatedFirmware:
 
     def tick(self) -> list[Message]:
         """One physics step; returns what the firmware sends during it (events, HELLO, maybe a SAMPLE)."""
-        out, self._pending = self._pending, []
-        # Slew the set-point towards the target (reflex stops set it directly).
-        dv = self.target_mps - self.setpoint_mps
-        lim = self._max_dv_per_tick_mps
-        self.setpoint_mps += lim if dv > lim else (-lim if dv < -lim else dv)
+        return [msg for _, msg in self.tick_frames()]
+
+    def tick_frames(self) -> list[tuple[bytes, Message]]:
+        """One physics step; (frame bytes as sent, decoded message) for everything the firmware sends."""
         plant = self.plant
         t_s = self.ticks / self._physics_rate_hz
         self._hand_force_n = self.patient.hand_force_n(t_s, plant.state.x2_m, plant.state.v2_mps)
         state = plant.step(self.setpoint_mps, self._hand_force_n)
         self.ticks += 1
-        self.now_us = round(self.ticks * US_PER_S / self._physics_rate_hz)
         now_s = self.ticks / self._physics_rate_hz
         if self.ticks % PRUNE_PERIOD_TICKS == 0:
             self.patient.prune(now_s)
             self._laser_blocks = [(a, b) for a, b in self._laser_blocks if b > now_s]
-        self._reflexes(state.x1_m, out)
         sensors = self.sensors
-        if now_s >= self._next_laser_s:
+        laser_new = now_s >= self._next_laser_s
+        if laser_new:
             sensors.laser_reading(state.x2_m, self.laser_blocked(now_s))
             self._next_laser_s += sensors.laser_period_s
         if now_s >= self._next_force_s:
             self._force_reading_n = sensors.motor_force_reading(plant.motor_force_n)
             self._next_force_s += sensors.force_period_s
-        if self.ticks * self._sample_rate_hz >= (self._samples + 1) * self._physics_rate_hz:
-            out.append(self._sample(state))
+        x1 = state.x1_m
+        laser = sensors.laser
+        self.now_us, self.setpoint_mps = self.core.tick(
+            sensors.encoder_counts(x1), sensors.interrupters(x1), laser.range_mm, laser.status, laser_new,
+            self._force_reading_n)
+        self._tx += self.core.take_tx()
+        if not self._tx:
+            return []
+        data, self._tx = bytes(self._tx), bytearray()
+        out: list[tuple[bytes, Message]] = []
+        for part in data.split(DELIMITER)[:-1]:  # the core sends whole frames only
+            msg = decode_packet(cobs.decode(part))
+            if isinstance(msg, Sample):
+                self._samples += 1
+                self._record_truth(msg, state)
+            out.append((part + DELIMITER, msg))
         return out
 
-    def _reflexes(self, x1_m: float, out: list[Message]) -> None:
-        if self.enabled and not self.timeout_stop and self.now_us - self._last_command_us > self._timeout_us:
-            self.timeout_stop = True
-            self._stop()
-            ms = (self.now_us - self._last_command_us) // (US_PER_S // MS_PER_S)
-            out.append(Event(self.now_us, EVENT_TIMEOUT_STOP, ms, self.command_seq))
-        if self.end_stop_latched:
-            return
-        mask = self.sensors.interrupters(x1_m)
-        for index, towards in ((INTERRUPTER_LOW_END, self.setpoint_mps < 0.0),
-                               (INTERRUPTER_HIGH_END, self.setpoint_mps > 0.0)):
-            if towards and mask & (1 << index):
-                self.end_stop_latched = True
-                self._stop()
-                out.append(Event(self.now_us, EVENT_END_STOP_HIT, index, self.sensors.encoder_counts(x1_m)))
-                return
-
-    def _stop(self) -> None:
-        self.target_mps = 0.0
-        self.setpoint_mps = 0.0
-
-    def _flags(self) -> int:
-        flags = FLAG_SIMULATED
-        if self.enabled and not self.end_stop_latched and not self.timeout_stop:
-            flags |= FLAG_MOTOR_ENABLED
-        if self.end_stop_latched:
-            flags |= FLAG_END_STOP_LATCHED
-        if self.timeout_stop:
-            flags |= FLAG_TIMEOUT_STOP
-        if self.clamped:
-            flags |= FLAG_COMMAND_CLAMPED
-        return flags
-
-    def _sample(self, state) -> Sample:
-        seq = self._samples % U32_MODULO
-        self._samples += 1
-        laser = self.sensors.laser
-        x1 = state.x1_m
-        sample = Sample(self.now_us, seq, self.sensors.encoder_counts(x1), laser.range_mm, laser.status,
-                        laser.seq, self.sensors.interrupters(x1), self._force_reading_n, self._flags(),
-                        self.command_seq)
-        offset = x1 - state.x2_m
-        self._truth = Truth(self.now_us, seq, x1, state.v1_mps, state.x2_m, state.v2_mps, offset,
-                            self._hand_force_n, self.plant.motor_force_n, self.laser_blocked(),
+    def _record_truth(self, sample: Sample, state) -> None:
+        offset = state.x1_m - state.x2_m
+        self._truth = Truth(sample.device_time_us, sample.seq, state.x1_m, state.v1_mps, state.x2_m, state.v2_mps,
+                            offset, self._hand_force_n, self.plant.motor_force_n, self.laser_blocked(),
                             abs(offset) > self._critical_offset_m)
-        return sample
 
     def truth(self) -> Truth | None:
         """The true world at the last SAMPLE (None before the first). SIMULATION ONLY."""
@@ -280,11 +245,6 @@ class SimulatedFirmware:
 
     @property
     def next_sample_us(self) -> int:
-        """Device time of the next SAMPLE: the shell sleeps until then."""
+        """Device time of the next SAMPLE (the core's schedule: floor(ticks · rate / tick rate) samples)."""
         tick = math.ceil((self._samples + 1) * self._physics_rate_hz / self._sample_rate_hz)
         return round(tick * US_PER_S / self._physics_rate_hz)
-
-    def _hello(self) -> Hello:
-        fw, (major, minor, patch) = self.params.firmware, FIRMWARE_VERSION
-        return Hello(self.now_us, PROTOCOL_VERSION, major, minor, patch, round(fw.sample_rate_hz),
-                     round(fw.command_timeout_s * MS_PER_S), self.params.encoder.counts_per_rev)

@@ -36,7 +36,7 @@ from typing import IO, TYPE_CHECKING
 import msgspec
 from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.errors import UserInputError
-from magrehab.drivers.protocol import FrameDecoder, Sample, encode
+from magrehab.drivers.protocol import Sample
 from magrehab.drivers.sim.firmware import US_PER_S, SimulatedFirmware
 from magrehab.drivers.sim.scenario import Scenario
 
@@ -132,7 +132,6 @@ class SimulatedPlatform:
         self.link_path = link_path
         self._replug_at_s: float | None = None  # set while "unplugged" (monotonic time to plug back in)
         self._point_link()
-        self.decoder = FrameDecoder()
         self._truth = truth
         self._truth_encoder = msgspec.json.Encoder()
         self._duration_us = None if duration_s is None else round(duration_s * US_PER_S)
@@ -174,8 +173,7 @@ class SimulatedPlatform:
                 if data:
                     # Apply the bytes at the device time they arrived: catch the physics up first.
                     self._run_due_ticks((time.monotonic() - start_s) * US_PER_S, tick_us, truth_lines)
-                    for msg in self.decoder.feed(data):
-                        fw.handle(msg)
+                    fw.receive(data)  # the firmware's C core frames and handles them
         if self._replug_at_s is None:
             self.port.flush()
         if truth_lines and self._truth is not None:
@@ -201,7 +199,6 @@ class SimulatedPlatform:
             self.bus.applied(inj, fw.now_us)
         if self._replug_at_s is not None and time.monotonic() >= self._replug_at_s:
             self.port = PtyPort()
-            self.decoder = FrameDecoder()
             self._replug_at_s = None
             self._point_link()
 
@@ -220,9 +217,9 @@ class SimulatedPlatform:
         while fw.now_us + tick_us <= now_us:
             if self._duration_us is not None and fw.now_us >= self._duration_us:
                 return
-            for msg in fw.tick():
+            for frame, msg in fw.tick_frames():
                 if self._replug_at_s is None:
-                    port.queue(encode(msg))
+                    port.queue(frame)
                 if isinstance(msg, Sample):
                     self.samples_sent += 1
                     if self._truth is not None:
@@ -272,7 +269,8 @@ def run_sim(params: PlatformParams, scenario: Scenario, truth_path: Path | None 
             with contextlib.suppress(OSError):
                 link_path.unlink()
     fw = sim.firmware
+    rx = fw.status().counters
     sys.stderr.write(f"magrehab-sim: stopped at device time {fw.device_time_s:.3f} s after {sim.samples_sent} "
                      f"samples ({sim.port.frames_dropped} frames dropped unread, "
-                     f"{sim.decoder.stats.frames_ok} frames received, {sim.decoder.stats.crc_errors} CRC errors)\n")
+                     f"{rx.frames_ok} frames received, {rx.crc_errors} CRC errors)\n")
     return 0

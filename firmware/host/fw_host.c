@@ -61,3 +61,19 @@ void fwh_status(const fw_state_t *st, fwh_status_t *out) {
   out->laser_seq = st->laser_seq;
   out->counters = st->counters;
 }
+
+/* One tick with scalar inputs (no struct to fill from Python): returns the device time, writes the set-point. */
+uint64_t fwh_tick(fw_state_t *st, int32_t encoder_counts, uint8_t interrupters, uint16_t laser_range_mm,
+                  uint8_t laser_status, uint8_t laser_new, float motor_force_n, float *velocity_mps) {
+  fw_inputs_t in = {0};
+  fw_outputs_t out;
+  in.encoder_counts = encoder_counts;
+  in.interrupters = interrupters;
+  in.laser_range_mm = laser_range_mm;
+  in.laser_status = laser_status;
+  in.laser_new = laser_new;
+  in.motor_force_n = motor_force_n;
+  fw_tick(st, &in, &out);
+  *velocity_mps = out.velocity_mps;
+  return st->now_us;
+}

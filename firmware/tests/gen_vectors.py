@@ -9,16 +9,12 @@ the C core is checked against the document, and both codecs against the same byt
 
 from __future__ import annotations
 
+import binascii
 import math
 import struct
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-from cobs import cobs  # noqa: E402
-
-from drivers import protocol as p  # noqa: E402
+from cobs import cobs
+from magrehab.drivers import protocol as p
 
 # config.h defaults the exchange vectors boot with.
 HELLO_BOOT = p.Hello(0, 1, 0, 2, 0, 200, 250, 2400)
@@ -37,10 +33,14 @@ def fields(msg: p.Message) -> str:
     return " ".join(out)
 
 
+def crc(data: bytes) -> bytes:
+    return struct.pack("<H", binascii.crc_hqx(data, p.CRC_INIT))
+
+
 def raw_command(seq: int, velocity_bits: int, enable: int) -> bytes:
     """A COMMAND the codec refuses to build (non-finite velocity, enable not 0/1)."""
     body = struct.pack("<BBIIB", p.TYPE_COMMAND, 1, seq, velocity_bits, enable)
-    return cobs.encode(body + struct.pack("<H", p.binascii.crc_hqx(body, 0xFFFF))) + b"\x00"
+    return cobs.encode(body + crc(body)) + b"\x00"
 
 
 def frame(name: str, expect: str, data: bytes, msg: p.Message | None = None) -> str:
@@ -75,9 +75,11 @@ def main() -> None:
         "crc 123456789 29b1",
     ]
     msgs = [
-        ("sample_doc", p.Sample(1234567, 42, -1200, 385, 0, 7, 0b00100, 1.5, p.FLAG_MOTOR_ENABLED | p.FLAG_SIMULATED, 41)),
+        ("sample_doc", p.Sample(1234567, 42, -1200, 385, 0, 7, 0b00100, 1.5,
+                                p.FLAG_MOTOR_ENABLED | p.FLAG_SIMULATED, 41)),
         ("sample_extremes", p.Sample(2**64 - 1, 2**32 - 1, -(2**31), 65535, 255, 255, 0x1F, -0.1,
-                                     p.FLAG_END_STOP_LATCHED | p.FLAG_TIMEOUT_STOP | p.FLAG_COMMAND_CLAMPED, 2**32 - 1)),
+                                     p.FLAG_END_STOP_LATCHED | p.FLAG_TIMEOUT_STOP | p.FLAG_COMMAND_CLAMPED,
+                                     2**32 - 1)),
         ("event_end_stop", p.Event(5000, p.EVENT_END_STOP_HIT, p.INTERRUPTER_LOW_END, 545)),
         ("event_timeout", p.Event(251000, p.EVENT_TIMEOUT_STOP, 251, 9)),
         ("event_rejected", p.Event(0, p.EVENT_COMMAND_REJECTED, p.REJECT_STOP_LATCHED, -1)),
@@ -94,12 +96,12 @@ def main() -> None:
     corrupt[8] ^= 0x40  # a data byte of velocity_mps: still valid COBS
     version2 = bytearray(p.encode_packet(p.Reset(1)))
     version2[1] = 2
-    version2[-2:] = struct.pack("<H", p.binascii.crc_hqx(bytes(version2[:-2]), 0xFFFF))
+    version2[-2:] = struct.pack("<H", binascii.crc_hqx(bytes(version2[:-2]), p.CRC_INIT))
     lines += [
         frame("command_corrupt", "crc", bytes(corrupt)),
         frame("command_enable_2", "bad", raw_command(3, 0, 2)),
         frame("reset_version_2", "bad", cobs.encode(bytes(version2)) + b"\x00"),
-        frame("unknown_type", "bad", cobs.encode(b"\x85\x01" + struct.pack("<H", p.binascii.crc_hqx(b"\x85\x01", 0xFFFF))) + b"\x00"),
+        frame("unknown_type", "bad", cobs.encode(b"\x85\x01" + crc(b"\x85\x01")) + b"\x00"),
         frame("not_cobs", "bad", bytes([0x05, 0x81, 0x01, 0x00])),
         frame("too_short", "bad", bytes([0x02, 0x81, 0x00])),
     ]

@@ -92,7 +92,13 @@ def test_timeout_stop_within_timeout_plus_one_tick(params) -> None:
     assert fw.setpoint_mps == 0.0 and abs(fw.plant.state.v1_mps) < 1e-3
     after = [s for s in samples(out) if s.device_time_us >= ev[0].device_time_us]
     assert all(s.flags & FLAG_TIMEOUT_STOP and not s.flags & FLAG_MOTOR_ENABLED for s in after)
-    # The heartbeat resumes: the timeout clears with the next command.
+    # Latched (docs/protocol.md §7): a resumed heartbeat is refused until RESET; after it, commands move again.
+    r.command(0.01)
+    out = r.ticks(10)
+    assert events(out, EVENT_COMMAND_REJECTED)[0].arg0 == REJECT_STOP_LATCHED
+    assert samples(out)[-1].flags & FLAG_TIMEOUT_STOP and fw.setpoint_mps == 0.0
+    fw.handle(Reset(r.seq + 1))
+    r.seq += 1
     r.command(0.01)
     s = samples(r.ticks(10))[-1]
     assert not s.flags & FLAG_TIMEOUT_STOP and s.flags & FLAG_MOTOR_ENABLED and s.command_seq == r.seq
@@ -135,11 +141,15 @@ def test_clamp_and_slew(params) -> None:
     r = Run(fw)
     r.command(1.0)
     out = r.ticks(20)
-    assert fw.target_mps == params.motor.max_speed_mps
+    assert fw.target_mps == pytest.approx(params.motor.max_speed_mps, rel=1e-7)  # the C core's float32
     assert samples(out)[-1].flags & FLAG_COMMAND_CLAMPED
     assert fw.setpoint_mps == pytest.approx(20 * params.motor.max_accel_mps2 / params.firmware.physics_rate_hz)
+    # Within the speed limit: flagged while the slew limiter holds the set-point back, not once it is there.
     r.command(-0.01)
-    assert not samples(r.ticks(5))[-1].flags & FLAG_COMMAND_CLAMPED
+    assert samples(r.ticks(5))[-1].flags & FLAG_COMMAND_CLAMPED
+    r.command(-0.01)
+    out = r.ticks(40)
+    assert fw.setpoint_mps == pytest.approx(-0.01) and not samples(out)[-1].flags & FLAG_COMMAND_CLAMPED
     r.command(0.05, enable=False)
     r.ticks(300)
     assert fw.setpoint_mps == 0.0 and not fw.enabled

@@ -12,6 +12,8 @@ fails; set MAGREHAB_ALLOW_NO_AVR=1 to skip it on a machine without them.
 
 from __future__ import annotations
 
+import itertools
+import json
 import os
 import shutil
 import subprocess
@@ -20,8 +22,7 @@ from pathlib import Path
 
 import pytest
 import serial
-
-from drivers.protocol import (
+from magrehab.drivers.protocol import (
     EVENT_COMMAND_REJECTED,
     EVENT_END_STOP_HIT,
     EVENT_RESET_DONE,
@@ -41,9 +42,9 @@ from drivers.protocol import (
     Sample,
     encode,
 )
-from test_protocol_independent import doc_decode
+from unit.test_protocol_independent import doc_decode
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 FIRMWARE = ROOT / "firmware"
 ELF = FIRMWARE / "build" / "magrehab.elf"
 FW_SIM = FIRMWARE / "build" / "fw_sim"
@@ -125,8 +126,6 @@ class AvrUnderTest:
         return new
 
     def close(self) -> dict:
-        import json
-
         self.port.close()
         self.proc.terminate()
         out, _ = self.proc.communicate(timeout=10)
@@ -157,7 +156,7 @@ def test_protocol_round_trip_against_the_avr_build(fw_sim_built: Path) -> None:
         ss = samples(out)
         assert len(ss) >= 60, len(ss)
         assert [s.seq for s in ss] == list(range(ss[0].seq, ss[0].seq + len(ss)))
-        assert {b.device_time_us - a.device_time_us for a, b in zip(ss, ss[1:], strict=False)} == {5000}
+        assert {b.device_time_us - a.device_time_us for a, b in itertools.pairwise(ss)} == {5000}
         assert not any(s.flags & (FLAG_MOTOR_ENABLED | FLAG_SIMULATED) for s in ss)
         assert ss[-1].laser_status == LASER_VALID and ss[-1].laser_seq != ss[0].laser_seq
         assert abs(ss[-1].laser_range_mm - (START_M - LASER_POSITION_M) * 1000) <= 1

@@ -30,6 +30,12 @@ SUPERVISOR_RESTARTED = "supervisor_restarted"
 """Fault key: this supervisor is not the session's first (the driver lost one before): the plan it finds is
 not one an operator started under it, so it waits for an operator reset (DESIGN §3: faults latch)."""
 RESET_CLEARS = DEVICE_LATCH_FAULTS | {"recovery", SUPERVISOR_RESTARTED}
+DEVICE_RESET_GRACE_US = 300_000
+"""After an operator reset that cleared a device latch: samples sent before the firmware took the RESET (which
+reaches it over the serial port a few ms after the reset) still carry the latch flag; they are not a new fault
+for this long of device time, unless a sample without the flags came first (the device took the RESET). Both
+firmware stops latch until RESET (docs/protocol.md §7)."""
+DEVICE_LATCH_FLAGS = FLAG_END_STOP_LATCHED | FLAG_TIMEOUT_STOP
 
 
 @dataclass(frozen=True)
@@ -93,6 +99,7 @@ class SupervisorCore:
         self._actions: list[tuple[str, float | None]] = []
         self._last_x1_m = math.nan
         self._last_us = 0
+        self._device_reset_at_us: int | None = None  # an operator reset cleared a device latch (grace above)
         self._uncertain_since_us: int | None = None
         self.history: list[Transition] = []
 
@@ -142,6 +149,8 @@ class SupervisorCore:
                 key, why = next(iter(blocking.items()))
                 self.refusal = f"reset refused: {key} still active ({why})"
                 return None
+            if DEVICE_LATCH_FAULTS & self.active_faults.keys():
+                self._device_reset_at_us = t_us
             for k in RESET_CLEARS:
                 self.active_faults.pop(k, None)
             self.watchdog.reset()
@@ -201,6 +210,11 @@ class SupervisorCore:
 
     # -- internals -------------------------------------------------------------------------------------------
     def _device_faults(self, inp: SupervisorInput) -> None:
+        if self._device_reset_at_us is not None:
+            if inp.device_flags & DEVICE_LATCH_FLAGS and \
+                    inp.device_time_us - self._device_reset_at_us <= DEVICE_RESET_GRACE_US:
+                return  # sent before the device took the operator's RESET
+            self._device_reset_at_us = None
         for flag, key, why in ((FLAG_END_STOP_LATCHED, "device_end_stop", "device end stop latched"),
                                (FLAG_TIMEOUT_STOP, "device_timeout_stop", "device stopped: host commands timed out")):
             if inp.device_flags & flag:

@@ -4,12 +4,18 @@ import math
 
 import pytest
 from magrehab.contracts.config import load_platform
-from magrehab.drivers.protocol import FLAG_END_STOP_LATCHED
+from magrehab.drivers.protocol import FLAG_END_STOP_LATCHED, FLAG_TIMEOUT_STOP
 from magrehab.estimation.model import PlatformModel
 from magrehab.supervisor.arbiter import CommandArbiter
 from magrehab.supervisor.recovery import RecoveryController, RecoveryInput
 from magrehab.supervisor.safety_states import State
-from magrehab.supervisor.supervisor_core import SUPERVISOR_RESTARTED, SetpointInput, SupervisorCore, SupervisorInput
+from magrehab.supervisor.supervisor_core import (
+    DEVICE_RESET_GRACE_US,
+    SUPERVISOR_RESTARTED,
+    SetpointInput,
+    SupervisorCore,
+    SupervisorInput,
+)
 from magrehab.supervisor.watchdog import DetachmentWatchdog, SafetyLimits, WatchdogInput
 
 PARAMS = load_platform()
@@ -212,6 +218,26 @@ def test_core_device_end_stop_faults_and_reset_clears_it():
     assert step.state == State.FAULT and "end stop" in step.transitions[-1].reason
     assert core.operator("reset").state == State.RUNNING  # the same reset clears the device latch
     assert core.step(_inp(2), sp).state == State.RUNNING
+
+
+def test_core_device_latch_in_flight_after_a_reset_is_not_a_new_fault():
+    """Samples sent before the firmware took the RESET still carry the latch; one without it ends the grace."""
+    core = SupervisorCore(PARAMS, LIMITS)
+    sp = SetpointInput(0.02, False)
+    core.step(_inp(0), sp)
+    assert core.step(_inp(1, device_flags=FLAG_TIMEOUT_STOP), sp).state == State.FAULT
+    assert core.operator("reset").state == State.RUNNING
+    assert core.step(_inp(2, device_flags=FLAG_TIMEOUT_STOP), sp).state == State.RUNNING  # still in flight
+    assert core.step(_inp(3), sp).state == State.RUNNING  # the device took the RESET
+    assert core.step(_inp(4, device_flags=FLAG_END_STOP_LATCHED), sp).state == State.FAULT  # a new latch
+    # A device that never takes the RESET: the fault is back once the grace is over.
+    core = SupervisorCore(PARAMS, LIMITS)
+    core.step(_inp(0), sp)
+    core.step(_inp(1, device_flags=FLAG_END_STOP_LATCHED), sp)
+    core.operator("reset")
+    grace_steps = DEVICE_RESET_GRACE_US // DT_US
+    assert core.step(_inp(1 + grace_steps, device_flags=FLAG_END_STOP_LATCHED), sp).state == State.RUNNING
+    assert core.step(_inp(2 + grace_steps, device_flags=FLAG_END_STOP_LATCHED), sp).state == State.FAULT
 
 
 def test_core_estop_and_pause():

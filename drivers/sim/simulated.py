@@ -131,7 +131,11 @@ class SimulatedPlatform:
         self.bus = bus
         self.link_path = link_path
         self._replug_at_s: float | None = None  # set while "unplugged" (monotonic time to plug back in)
-        self._point_link()
+        try:
+            self._point_link()
+        except OSError as e:
+            self.port.close()
+            raise UserInputError(f"--link {link_path}: cannot make the pty symlink there: {e.strerror}") from None
         self._truth = truth
         self._truth_encoder = msgspec.json.Encoder()
         self._duration_us = None if duration_s is None else round(duration_s * US_PER_S)
@@ -250,8 +254,15 @@ def run_sim(params: PlatformParams, scenario: Scenario, truth_path: Path | None 
         from magrehab.drivers.sim.sim_bus import SimBus
 
         bus = SimBus(bus_args)
-    sim = SimulatedPlatform(params, scenario, truth, duration_s if duration_s is not None else scenario.duration_s,
-                            bus=bus, link_path=link_path)
+    try:
+        sim = SimulatedPlatform(params, scenario, truth, duration_s if duration_s is not None else scenario.duration_s,
+                                bus=bus, link_path=link_path)
+    except BaseException:  # e.g. an unwritable --link: nothing ran, close what was opened
+        if truth is not None:
+            truth.close()
+        if bus is not None:
+            bus.close()
+        raise
     previous = {s: signal.signal(s, sim.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         out.write(f"{DEVICE_LINE_PREFIX}{sim.port.device_path}\n")

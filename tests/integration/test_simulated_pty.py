@@ -218,6 +218,8 @@ def _cli(*args: str, timeout: float = 20) -> subprocess.CompletedProcess:
     (("sim", "--command-timeout", "-1"), "--command-timeout: expected"),
     (("sim", "--duration", "0"), "--duration: expected"),
     (("sim", "--scenario", "/nonexistent/s.toml"), "scenario file not found"),
+    (("sim", "--link", "/nonexistent/dir/port"), "--link /nonexistent/dir/port: cannot make the pty symlink"),
+    (("sim", "--link", "/proc/magrehab-port"), "--link /proc/magrehab-port: cannot make the pty symlink"),
 ])
 def test_bad_flags_one_line_exit_2(args, expected) -> None:
     r = _cli(*args)

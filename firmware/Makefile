@@ -13,13 +13,14 @@ AVR_CC ?= avr-gcc
 AVR_OBJCOPY ?= avr-objcopy
 AVR_SIZE ?= avr-size
 CC ?= cc
+AVR_OPT ?= -O2
 DEFS ?=
 
 CORE_SRC := core/fw_core.c core/fw_proto.c
 AVR_SRC := $(CORE_SRC) avr/main.c avr/uart.c avr/io.c avr/laser.c
 HDRS := config.h core/fw_core.h core/fw_proto.h avr/board.h
 WARN := -Wall -Wextra -Werror
-AVR_CFLAGS := -std=gnu99 -mmcu=$(MCU) -DF_CPU=$(F_CPU) -Os $(WARN) -ffunction-sections -fdata-sections $(DEFS)
+AVR_CFLAGS := -std=gnu99 -mmcu=$(MCU) -DF_CPU=$(F_CPU) $(AVR_OPT) $(WARN) -ffunction-sections -fdata-sections $(DEFS)
 HOST_CFLAGS := -std=c99 -O2 $(WARN) -Wpedantic $(DEFS)
 
 .PHONY: all host test sim size clean

@@ -34,12 +34,14 @@ int16_t uart_getc(void) {
   return b;
 }
 
-ISR(USART0_UDRE_vect) {
-  uint8_t b;
-  if (fw_tx_pop(core, &b))
-    UDR0 = b;
-  else
+ISR(USART0_UDRE_vect) { /* fw_tx_pop inlined: a call would make the ISR save every call-clobbered register */
+  uint8_t tail = core->tx_tail;
+  if (tail != core->tx_head) {
+    UDR0 = core->tx[tail];
+    core->tx_tail = (uint8_t)(tail + 1u);
+  } else {
     UCSR0B &= (uint8_t)~_BV(UDRIE0);
+  }
 }
 
 void uart_kick(void) {

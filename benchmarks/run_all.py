@@ -56,6 +56,10 @@ def summary(results: dict[str, dict]) -> dict[str, object]:
         "cpu_fraction_per_process": cpu,
         "ekf_step_us": {k: results.get("bench_estimator", {}).get(k)
                         for k in ("ekf_step_us", "minimal_numpy_step_us", "ratio_ours_to_minimal")},
+        # The Arduino Mega build (bench_firmware: avr-size, and its control tick under simavr vs 16000 cycles).
+        "firmware": {k: results.get("bench_firmware", {}).get(k)
+                     for k in ("flash_bytes", "ram_bytes", "tick_cycles_max", "budget_cycles_per_tick",
+                               "tick_budget_fraction", "uart_fraction_1000hz")},
         # The floor under every latency above: how late this host alone makes 1 kHz deadlines (its freezes).
         "host_freeze": {k: results.get("bench_host_freeze", {}).get(k)
                         for k in ("implied_p99_ms", "deadlines_late_over_5ms", "frozen_share_over_5ms",

@@ -9,6 +9,12 @@
 
 #include <string.h>
 
+#if defined(__GNUC__)
+#define FW_COMPILER_BARRIER() __asm__ __volatile__("" ::: "memory")
+#else
+#define FW_COMPILER_BARRIER() ((void)0) /* other compilers: check they keep stores before a volatile store */
+#endif
+
 static uint8_t is_finite_f32(float v) {
   uint32_t bits;
   memcpy(&bits, &v, sizeof bits);
@@ -52,7 +58,8 @@ static void send_packet(fw_state_t *st, uint8_t *pkt, uint8_t len_without_crc) {
   }
   uint8_t head = st->tx_head;
   for (size_t i = 0; i < n; i++) st->tx[(uint8_t)(head + i)] = frame[i];
-  st->tx_head = (uint8_t)(head + n); /* publish after the bytes: the ISR never sees half a frame */
+  FW_COMPILER_BARRIER(); /* the bytes are in memory before the index that publishes them */
+  st->tx_head = (uint8_t)(head + n); /* the ISR never sees half a frame */
 }
 
 static void header(uint8_t *pkt, uint8_t type, uint64_t time_us) {

@@ -15,12 +15,17 @@ _INTRO = """\
 *Generated from `supervisor/safety_states.py`, `watchdog.py`, `recovery.py`, `arbiter.py` by
 `magrehab docs safety` — do not edit by hand; `tests/unit/test_safety_states.py` checks it is current.*
 
-Safety is layered (DESIGN.md §3): the **firmware** stops the motor at an end stop (latched until RESET) and
-when COMMANDs stop for 250 ms; the **driver** validates every command (speed, travel, sequence, sender's
-liveliness) and stops the motor when the supervisor's commands are stale for 100 ms or its liveliness token
-vanishes; the **supervisor** (this document) handles detachment, recovery, the liveness and freshness of
-every node and input, and latches faults until an operator resets. Any fault ends in the same safe state:
-motor stopped, fault recorded (an event with its reason), recording intact.
+Safety is layered (DESIGN.md §3): the **firmware** stops the motor at an end stop and when COMMANDs stop
+for 250 ms (both latched until RESET, docs/protocol.md §7); the **driver** validates every command (speed,
+travel, sequence, sender's liveliness) and stops the motor when the supervisor's commands are stale for 100 ms
+or its liveliness token vanishes; the **supervisor** (this document) handles detachment, recovery, the
+liveness and freshness of every node and input, and latches faults until an operator resets. Any fault ends in
+the same safe state: motor stopped, fault recorded (an event with its reason), recording intact.
+
+A device latch (`device_end_stop`, `device_timeout_stop`) is one of the causes an operator reset clears: the
+same reset makes the driver send RESET to the firmware. SAMPLEs already on their way still carry the latch
+flag, so for 300 ms of device time after such a reset (`DEVICE_RESET_GRACE_US`) the flag is not a new fault,
+until the first SAMPLE without it; a device that never takes the RESET faults again after that.
 
 ## States
 

@@ -213,10 +213,13 @@ class SimulatedFirmware:
             self._next_force_s += sensors.force_period_s
         x1 = state.x1_m
         laser = sensors.laser
-        self.now_us, self.setpoint_mps = self.core.tick(
-            sensors.encoder_counts(x1), sensors.interrupters(x1), laser.range_mm, laser.status, laser_new,
-            self._force_reading_n)
-        self._tx += self.core.take_tx()
+        core = self.core
+        waiting = core.tick(sensors.encoder_counts(x1), sensors.interrupters(x1), laser.range_mm, laser.status,
+                            laser_new, self._force_reading_n)
+        last = core.last
+        self.now_us, self.setpoint_mps = last.now_us, last.velocity_mps
+        if waiting:
+            self._tx += core.take_tx()
         if not self._tx:
             return []
         data, self._tx = bytes(self._tx), bytearray()

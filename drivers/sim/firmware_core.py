@@ -63,7 +63,14 @@ class FwStatus(ctypes.Structure):
                 ("counters", FwCounters))
 
 
-_SIZEOF = {1: FwConfig, 4: FwStatus}  # fwh_sizeof() ids of the structs mirrored here
+class FwTickOut(ctypes.Structure):
+    """fwh_tick_out_t: what a tick gives the plant."""
+
+    _fields_ = (("now_us", ctypes.c_uint64), ("velocity_mps", ctypes.c_float), ("drive_enable", ctypes.c_uint8),
+                ("_pad", ctypes.c_uint8 * 3))
+
+
+_SIZEOF = {1: FwConfig, 4: FwStatus, 5: FwTickOut}  # fwh_sizeof() ids of the structs mirrored here
 
 
 def _compiler() -> list[str]:
@@ -143,8 +150,8 @@ class FirmwareLibrary:
         lib.fwh_tx_read.argtypes, lib.fwh_tx_read.restype = [p, ctypes.c_char_p, ctypes.c_size_t], ctypes.c_size_t
         lib.fwh_status.argtypes, lib.fwh_status.restype = [p, ctypes.POINTER(FwStatus)], None
         lib.fwh_tick.argtypes = [p, ctypes.c_int32, ctypes.c_uint8, ctypes.c_uint16, ctypes.c_uint8, ctypes.c_uint8,
-                                 ctypes.c_float, ctypes.POINTER(ctypes.c_float)]
-        lib.fwh_tick.restype = ctypes.c_uint64
+                                 ctypes.c_float, ctypes.POINTER(FwTickOut)]
+        lib.fwh_tick.restype = ctypes.c_int
 
     def default_config(self) -> FwConfig:
         cfg = FwConfig()
@@ -163,8 +170,8 @@ class FirmwareCore:
         self._state = ctypes.create_string_buffer(state_bytes)
         self._tick = lib.fwh_tick
         self._tx_read = lib.fwh_tx_read
-        self._velocity = ctypes.c_float(0.0)
-        self._velocity_ref = ctypes.byref(self._velocity)
+        self.last = FwTickOut()  # the last tick's device time and set-point
+        self._last_ref = ctypes.byref(self.last)
         self._tx = ctypes.create_string_buffer(TX_READ_BYTES)
         lib.fw_init(self._state, ctypes.byref(cfg))
 
@@ -173,11 +180,10 @@ class FirmwareCore:
         self._lib.fwh_rx(self._state, bytes(data), len(data))
 
     def tick(self, encoder_counts: int, interrupters: int, laser_range_mm: int, laser_status: int, laser_new: bool,
-             motor_force_n: float) -> tuple[int, float]:
-        """One control tick → (device time µs, the drive's velocity set-point m/s for the next tick)."""
-        now_us = self._tick(self._state, encoder_counts, interrupters, laser_range_mm, laser_status, laser_new,
-                            motor_force_n, self._velocity_ref)
-        return now_us, self._velocity.value
+             motor_force_n: float) -> int:
+        """One control tick; ``last`` holds its device time and the set-point. Returns the TX bytes waiting."""
+        return self._tick(self._state, encoder_counts, interrupters, laser_range_mm, laser_status, laser_new,
+                          motor_force_n, self._last_ref)
 
     def take_tx(self) -> bytes:
         """Every byte the core queued for the host since the last call (whole frames)."""

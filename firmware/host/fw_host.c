@@ -23,6 +23,14 @@ typedef struct {
   fw_counters_t counters;
 } fwh_status_t;
 
+/* What one fwh_tick() returns besides the count of bytes waiting: written into the caller's record. */
+typedef struct {
+  uint64_t now_us;
+  float velocity_mps;
+  uint8_t drive_enable;
+  uint8_t _pad[3];
+} fwh_tick_out_t;
+
 size_t fwh_sizeof(int which) {
   switch (which) {
     case 0: return sizeof(fw_state_t);
@@ -30,6 +38,7 @@ size_t fwh_sizeof(int which) {
     case 2: return sizeof(fw_inputs_t);
     case 3: return sizeof(fw_outputs_t);
     case 4: return sizeof(fwh_status_t);
+    case 5: return sizeof(fwh_tick_out_t);
     default: return 0;
   }
 }
@@ -62,9 +71,9 @@ void fwh_status(const fw_state_t *st, fwh_status_t *out) {
   out->counters = st->counters;
 }
 
-/* One tick with scalar inputs (no struct to fill from Python): returns the device time, writes the set-point. */
-uint64_t fwh_tick(fw_state_t *st, int32_t encoder_counts, uint8_t interrupters, uint16_t laser_range_mm,
-                  uint8_t laser_status, uint8_t laser_new, float motor_force_n, float *velocity_mps) {
+/* One tick with scalar inputs (no struct to fill from Python); returns the TX bytes waiting (0: skip a read). */
+int fwh_tick(fw_state_t *st, int32_t encoder_counts, uint8_t interrupters, uint16_t laser_range_mm,
+             uint8_t laser_status, uint8_t laser_new, float motor_force_n, fwh_tick_out_t *res) {
   fw_inputs_t in = {0};
   fw_outputs_t out;
   in.encoder_counts = encoder_counts;
@@ -74,6 +83,8 @@ uint64_t fwh_tick(fw_state_t *st, int32_t encoder_counts, uint8_t interrupters, 
   in.laser_new = laser_new;
   in.motor_force_n = motor_force_n;
   fw_tick(st, &in, &out);
-  *velocity_mps = out.velocity_mps;
-  return st->now_us;
+  res->now_us = st->now_us;
+  res->velocity_mps = out.velocity_mps;
+  res->drive_enable = out.drive_enable;
+  return (int)fw_tx_pending(st);
 }

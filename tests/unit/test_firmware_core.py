@@ -84,8 +84,8 @@ def test_exchange_vectors_with_the_c_core(vec: list[str]) -> None:
         core.receive(bytes.fromhex(rx))
     got += core.take_tx()
     for _ in range(int(ticks)):
-        core.tick(0, 0, 0, 0, False, 0.0)
-        got += core.take_tx()
+        if core.tick(0, 0, 0, 0, False, 0.0):
+            got += core.take_tx()
     assert got.hex() == ("" if tx == "-" else tx)
 
 

@@ -15,10 +15,15 @@ _INTRO = """\
 *Generated from `supervisor/` by `magrehab docs safety > docs/safety.md`; do not edit by hand
 (`tests/unit/test_safety_states.py` checks it is current).*
 
-Each layer stops the motor on its own: the **firmware** at an end stop and without COMMANDs for 250 ms; the
-**driver** on an invalid command, without valid commands for 100 ms or without the supervisor's token
-(docs/architecture.md); the **supervisor**, here, on detachment and on any silent node or input. Every fault
-ends the same way: motor stopped, an event with its reason, the recording intact.
+Each layer stops the motor on its own: the **firmware** at an end stop and without COMMANDs for 250 ms (both
+latched until RESET, docs/protocol.md §7); the **driver** on an invalid command, without valid commands for
+100 ms or without the supervisor's token (docs/architecture.md); the **supervisor**, here, on detachment and
+on any silent node or input. Every fault ends the same way: motor stopped, an event with its reason, the
+recording intact.
+
+An operator reset that clears a device latch (`device_end_stop`, `device_timeout_stop`) also makes the driver
+send RESET; samples already on their way still carry the flag, so for 300 ms of device time
+(`DEVICE_RESET_GRACE_US`), ended by the first sample without it, the flag is not a new fault.
 
 ## States
 

@@ -14,12 +14,13 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# A simulated session: every node as its own process, live status; Ctrl-C stops the motor, then the nodes.
+# A simulated session: the composed control loop, viz and the simulator; live status; Ctrl-C stops the motor first.
 # (`magrehab demo` is still there: the simulator driven directly over its serial port, no bus.)
 run: $(STAMP)
 	$(BIN)/magrehab session start --sim --protocol protocols/paper-15rpm.toml
 
-test: $(STAMP)
+# The suite runs the firmware's simavr round trip too, so it builds the firmware first (toolchain via apt-get).
+test: $(STAMP) firmware
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 

@@ -1,8 +1,13 @@
 """Cost of the viz node. Prints ONE JSON line.
 
-1. The real viz node process (``python -m magrehab.nodes.viz --viewer none``) fed by this process over the bus with one
+1. The real viz node process (``python -m magrehab.nodes.viz``), its recording and a live viewer stream (to a Rerun
+   gRPC server, ``rerun --serve-grpc``, as a viewer would get it), fed by this process over the bus with one
    sample + estimate + set-point + command + truth per tick at 200 Hz and 1 kHz for ``RUN_S`` seconds: its CPU
-   share (utime+stime from /proc over wall time) and the recording's size per second.
+   share (utime+stime from /proc over wall time), the recording's size per second, and every published sample
+   read back from the recording and counted. The same run measures the logging path of ``LEGACY_COMMIT``
+   (every field a column, the viewer sent everything: the node before the live decimation) exactly so,
+   extracted with ``git archive``: ``legacy_*`` keys and ``ratio_cpu_new_to_legacy_*`` (skipped with a note
+   when git or the commit is absent).
 2. In-process, the logging cost per sample: our path (``VizMapper`` + ``RerunLogger`` into a FileSink, batches of
    100 samples) against Rerun's own batched path (``send_columns`` of prebuilt numpy columns for the same
    entities and values) and against ``rr.log`` per value, all in the same run (ratios are what to compare).
@@ -12,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -27,6 +33,8 @@ from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
 from magrehab.contracts.keys import SessionKeys  # noqa: E402
 from magrehab.contracts.messages import Command, Estimate, FilterState, Sample, Setpoint, Truth  # noqa: E402
 
+LEGACY_COMMIT = "d3da600"
+"""The viz node before the two streams (full-rate recording + decimated live view)."""
 RUN_S = 6.0
 WARMUP_S = 1.5
 N_INPROC = 20_000
@@ -60,15 +68,47 @@ def _cpu_s(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / CLK_TCK
 
 
-def node_cpu(rate_hz: int, tmp: Path) -> dict[str, float]:
-    session = f"bench-viz-{rate_hz}"
+def legacy_tree(tmp: Path) -> Path | None:
+    """``LEGACY_COMMIT``'s contracts/viz/nodes as an importable ``magrehab`` (PYTHONPATH), or None."""
+    root = tmp / "legacy"
+    (root / "magrehab").mkdir(parents=True)
+    try:
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", LEGACY_COMMIT, "contracts", "viz", "nodes"],
+                                 capture_output=True, check=True, timeout=60).stdout
+        subprocess.run(["tar", "-x", "-C", str(root / "magrehab")], input=archive, check=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return root
+
+
+def grpc_server(tmp: Path) -> tuple[subprocess.Popen, str]:
+    """A Rerun gRPC server without a viewer: what the live stream is sent to."""
+    from magrehab.viz.viewer import grpc_url, reachable, viewer_binary
+
+    (port,) = free_tcp_ports(1)
+    proc = subprocess.Popen([str(viewer_binary()), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),
+                             "--server-memory-limit", "256MiB"], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    url = grpc_url("127.0.0.1", port)
+    deadline = time.monotonic() + 20
+    while not reachable(url) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return proc, url
+
+
+def node_cpu(rate_hz: int, tmp: Path, viewer_url: str, legacy: Path | None = None) -> dict[str, float]:
+    name = "legacy" if legacy else "new"
+    session = f"bench-viz-{name}-{rate_hz}"
     keys = SessionKeys(session)
     p_viz, p_me = free_tcp_ports(2)
-    record = tmp / f"bench-{rate_hz}.rrd"
+    record = tmp / f"bench-{name}-{rate_hz}-{time.monotonic_ns()}.rrd"
+    env = dict(os.environ)
+    if legacy is not None:
+        env["PYTHONPATH"] = str(legacy)
     viz = subprocess.Popen([sys.executable, "-m", "magrehab.nodes.viz", "--session", session,
                             f"--listen=tcp/127.0.0.1:{p_viz}", f"--connect=tcp/127.0.0.1:{p_me}",
-                            f"--record={record}", "--viewer=none"],
-                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            f"--record={record}", f"--viewer=connect={viewer_url}"],
+                           cwd=tmp, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     me = Node(BusConfig(listen=(f"tcp/127.0.0.1:{p_me}",), connect=(f"tcp/127.0.0.1:{p_viz}",)), keys, "bench")
     alive: set[str] = set()
     period_us = round(1e6 / rate_hz)
@@ -97,23 +137,35 @@ def node_cpu(rate_hz: int, tmp: Path) -> dict[str, float]:
         cpu = _cpu_s(viz.pid) - cpu0
         wall = time.monotonic() - wall0
         size = record.stat().st_size - size0
+        time.sleep(0.5)  # the last messages reach the node before it stops
     finally:
         me.close()
-        viz.terminate()
-        viz.wait(10)
-    return {f"viz_node_cpu_fraction_{rate_hz}hz": round(cpu / wall, 4),
-            f"recording_bytes_per_s_{rate_hz}hz": round(size / wall)}
+        viz.send_signal(signal.SIGINT)
+        try:
+            viz.wait(20)
+        except subprocess.TimeoutExpired:
+            viz.kill()
+            viz.wait()
+    prefix = "legacy_" if legacy else ""
+    out = {f"{prefix}viz_node_cpu_fraction_{rate_hz}hz": round(cpu / wall, 4),
+           f"{prefix}recording_bytes_per_s_{rate_hz}hz": round(size / wall)}
+    if legacy is None:
+        from magrehab.viz.recordings import read_recording
+
+        recorded = len(read_recording(record, kinds=("sample",)).samples.get("seq", ()))
+        out[f"samples_published_{rate_hz}hz"] = i
+        out[f"samples_recorded_{rate_hz}hz"] = recorded
+    return out
 
 
 def logging_cost(tmp: Path) -> dict[str, float]:
     import rerun as rr
     from magrehab.contracts.config import load_platform
-    from magrehab.viz.logger import RerunLogger, file_sink, open_stream
-    from magrehab.viz.mapping import DisplayLimits, RailGeometry, VizMapper
+    from magrehab.viz.logger import RerunLogger, _arrow, file_sink, open_stream
+    from magrehab.viz.mapping import DisplayLimits, VizMapper, rail_geometry
 
     params = load_platform()
-    rail = RailGeometry(params.rail.length_m, tuple(params.rail.photo_interrupters_m), params.rail.end_stops_m,
-                        params.laser.position_m)
+    rail = rail_geometry(params)
     mapper = VizMapper(DisplayLimits(0.0035, 0.002, 13.8, 9.7), rail)
     logger = RerunLogger(rail)
     logger.attach("file", open_stream("bench-ours", file_sink(tmp / "ours.rrd")), "{}", "bench")
@@ -146,7 +198,7 @@ def logging_cost(tmp: Path) -> dict[str, float]:
     seq = np.arange(BATCH, dtype=np.int64)
     prebuilt = []
     for entity, col in list(template.raw.items()) + list(template.scalars.items()):
-        cols = (rr.AnyValues.columns(**col.values) if entity.startswith("/raw/")
+        cols = (rr.AnyValues.columns(**{k: _arrow(v) for k, v in col.values.items()}) if entity.startswith("/raw/")
                 else rr.Scalars.columns(scalars=col.values["value"]))
         prebuilt.append((entity, cols, len(col.seq)))
     t0 = time.perf_counter()
@@ -184,8 +236,22 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         result.update(logging_cost(tmp))
-        for rate in (200, 1000):
-            result.update(node_cpu(rate, tmp))
+        legacy = legacy_tree(tmp)
+        server, url = grpc_server(tmp)
+        try:
+            for rate in (200, 1000):
+                result.update(node_cpu(rate, tmp, url))
+                if legacy is not None:
+                    result.update(node_cpu(rate, tmp, url, legacy))
+                    result[f"ratio_cpu_new_to_legacy_{rate}hz"] = round(
+                        result[f"viz_node_cpu_fraction_{rate}hz"] / result[f"legacy_viz_node_cpu_fraction_{rate}hz"], 3)
+        finally:
+            server.terminate()
+            server.wait(10)
+        if legacy is None:
+            result["note"] = f"legacy path not measured: git archive {LEGACY_COMMIT} failed"
+        result["every_sample_recorded"] = all(result[f"samples_recorded_{r}hz"] == result[f"samples_published_{r}hz"]
+                                              for r in (200, 1000))
     print(json.dumps(result))
 
 

@@ -52,18 +52,23 @@ from magrehab.contracts.messages import (
 from magrehab.contracts.node_args import node_main, node_parser, open_node, parse_node_args
 from magrehab.contracts.node_status import final_status_line, report_status_every
 from magrehab.viz.blueprint import session_blueprint
+from magrehab.viz.decimate import LiveDecimator
 from magrehab.viz.logger import RerunLogger, file_sink, grpc_sink, open_stream
-from magrehab.viz.mapping import DisplayLimits, RailGeometry, VizMapper, concat_batches
+from magrehab.viz.mapping import DisplayLimits, VizMapper, concat_batches, rail_geometry
 from magrehab.viz.recordings import CLOSED_ENTITY
 from magrehab.viz.viewer import DEFAULT_MEMORY_LIMIT, ViewerProcess, ViewerSpec, has_display, reachable
 
 NODE_NAME = "viz"
 LINE_PREFIX = "magrehab-viz: "
-FLUSH_PERIOD_S = 0.1
-"""Send to the live viewer every 100 ms: the plots stay fluid."""
-FILE_FLUSH_PERIOD_S = 0.25
-"""Write and flush the file every 250 ms: a killed node loses ≤ ~0.3 s; fewer, larger chunks than the viewer's
-(each chunk costs ~1-2 kB of schema: at 100 ms the file was ~5x larger)."""
+FLUSH_PERIOD_S = 0.05
+"""Gather messages into batches of 50 ms; each goes to the live viewer decimated (``magrehab.viz.decimate``)."""
+FILE_FLUSH_PERIOD_S = 0.5
+"""Write and flush the file every 500 ms (the batches since the last write, full rate, as one chunk per entity):
+a killed node loses ≤ ~0.5 s; fewer, larger chunks cost less CPU, load faster and take less room (each chunk
+costs ~1-2 kB of schema: at 250 ms they were most of the file)."""
+LAG_PROBE_PERIOD_S = 1.0
+"""How often the viewer's lag is measured (a blocking flush of the viewer stream, off the handler thread)."""
+LAG_PROBE_TIMEOUT_S = 5.0
 FILE_FLUSH_TIMEOUT_S = 2.0
 VIEWER_CHECK_PERIOD_S = 1.0
 FINAL_FLUSH_TIMEOUT_S = 10.0
@@ -209,6 +214,39 @@ def _close_quietly(rec: Any) -> None:
     threading.Thread(target=run, daemon=True, name="viewer-close").start()
 
 
+class _LagProbe:
+    """The live viewer's lag, in the node's status (``viewer_lag_ms``, shown by the session's panel).
+
+    About once a second, off the handler thread: the time a blocking flush of the viewer stream takes (until
+    everything sent so far is in the viewer's hands), plus the age of the oldest row of a batch when it was
+    sent (one batch period). A viewer that does not keep up makes the flush, and so the lag, grow.
+    """
+
+    def __init__(self, node: Any, batch_period_s: float) -> None:
+        self.node = node
+        self.batch_period_s = batch_period_s
+        self.busy = False
+        self.next_s = 0.0
+
+    def probe(self, rec: Any) -> None:
+        now = time.monotonic()
+        if rec is None or self.busy or now < self.next_s:
+            return
+        self.busy, self.next_s = True, now + LAG_PROBE_PERIOD_S
+
+        def run() -> None:
+            t0 = time.monotonic()
+            try:
+                rec.flush(timeout_sec=LAG_PROBE_TIMEOUT_S)
+                lag_s = time.monotonic() - t0 + self.batch_period_s
+                self.node.counters["viewer_lag_ms"] = round(lag_s * 1000)
+            except Exception:  # a viewer going away: check_viewer reports it
+                self.node.counters["viewer_lag_ms"] = round(LAG_PROBE_TIMEOUT_S * 1000)
+            finally:
+                self.busy = False
+        threading.Thread(target=run, daemon=True, name="viewer-lag").start()
+
+
 def main(argv: list[str]) -> int:
     args = parse_node_args(_parser(), argv)
     ns = args.extra
@@ -225,8 +263,7 @@ def main(argv: list[str]) -> int:
         raise UserInputError(f"--record {record}: cannot create its folder: {e.strerror}") from None
     spec = ViewerSpec.parse(ns.viewer, has_display=has_display())
     params = load_platform(args.platform)
-    rail = RailGeometry(length_m=params.rail.length_m, interrupters_m=tuple(params.rail.photo_interrupters_m),
-                        end_stops_m=params.rail.end_stops_m, laser_position_m=params.laser.position_m)
+    rail = rail_geometry(params)
     limits = DisplayLimits(critical_offset_m=ns.critical_offset_m, warning_offset_m=ns.warning_offset_m,
                            peak_force_n=ns.peak_force_n, prealarm_force_n=ns.prealarm_force_n)
     recording_id = str(uuid.uuid4())
@@ -235,7 +272,7 @@ def main(argv: list[str]) -> int:
     blueprint = session_blueprint()
 
     mapper = VizMapper(limits, rail)
-    logger = RerunLogger(rail)
+    logger = RerunLogger(rail, limits)
     sink = file_sink(record) if ns.file_footer else _footerless_file_sink(record)
     logger.attach("file", open_stream(recording_id, sink, blueprint), meta, name)
     logger.flush("file", FILE_FLUSH_TIMEOUT_S)
@@ -247,7 +284,8 @@ def main(argv: list[str]) -> int:
         mapper.note(f"viewer did not start ({viewer.describe()}); the recording has everything")
         viewer.lost_reported = True
     elif spec.mode != "none":
-        logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint), meta, name)
+        logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint, live=True), meta, name,
+                      live=True)
     _say(f"viewer {viewer.describe()}")
 
     node = open_node(args, NODE_NAME)
@@ -261,12 +299,23 @@ def main(argv: list[str]) -> int:
                                             kind=kind, level="warning", text=text))
 
     pending: list[Any] = []
+    lag = _LagProbe(node, ns.flush_period)
+    live = LiveDecimator()
 
     def flush() -> None:
         batch = mapper.take()
-        logger.write(batch, ("viewer",))
-        logger.flush("viewer", 0.0)
+        if "viewer" in logger.streams:
+            logger.write(live.take(batch), ("viewer",))  # columns go out as sent: no flush needed
+            lag.probe(logger.streams.get("viewer"))
         pending.append(batch)
+
+    def at_once(handler: Any) -> Any:
+        """Events, state changes, operator actions: to the viewer now, not at the next tick."""
+        def run(msg: Any) -> None:
+            handler(msg)
+            if mapper.urgent:
+                flush()
+        return run
 
     def flush_file() -> None:
         flush()
@@ -285,17 +334,20 @@ def main(argv: list[str]) -> int:
             warn("viewer_lost", f"{reason}: live view stopped; the recording continues in {record} "
                                 f"(open it with `rerun {record}`)")
         elif reason is None and not attached and spec.mode == "connect":
-            logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint), meta, name)
+            logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint, live=True), meta, name,
+                      live=True)
             warn("viewer_back", f"viewer at {viewer.url} reachable again: live from now on, earlier data "
                                 f"only in {record}")
 
     handlers: list[tuple[str, type, Any]] = [
         (keys.sample, Sample, mapper.on_sample), (keys.estimate, Estimate, mapper.on_estimate),
         (keys.setpoint, Setpoint, mapper.on_setpoint), (keys.command, Command, mapper.on_command),
-        (keys.supervisor_state, SupervisorState, mapper.on_supervisor_state), (keys.truth, Truth, mapper.on_truth),
-        (keys.events, Event, mapper.on_event), (keys.device_event, DeviceEvent, mapper.on_device_event),
-        (keys.link_status, LinkStatus, mapper.on_link_status), (keys.control, Control, mapper.on_control),
-        (keys.inject, Inject, mapper.on_inject),
+        (keys.supervisor_state, SupervisorState, at_once(mapper.on_supervisor_state)),
+        (keys.truth, Truth, mapper.on_truth),
+        (keys.events, Event, at_once(mapper.on_event)),
+        (keys.device_event, DeviceEvent, at_once(mapper.on_device_event)),
+        (keys.link_status, LinkStatus, mapper.on_link_status), (keys.control, Control, at_once(mapper.on_control)),
+        (keys.inject, Inject, at_once(mapper.on_inject)),
     ]
     try:
         for key, type_, handler in handlers:

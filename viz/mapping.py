@@ -53,6 +53,9 @@ STATE_CODES = {"idle": 0, "running": 1, "warning": 2, "paused": 3, "recovering":
                "done": 7, "stopped": 8}
 """Safety state → number for the state plot (the text goes to the event log); unknown states plot as -1."""
 UNKNOWN_STATE_CODE = -1
+MARKER_ENTITIES = {"detached": "/offset/detached", "reattached": "/offset/reattached"}
+"""Supervisor transition trigger → the marker series on the offset plot (docs/viewer.md)."""
+DETACHED_STATES = ("recovering", "fault", "estop")
 QUIET_EVENT_KINDS = frozenset({"node_status"})
 """Periodic housekeeping events: kept in ``/raw/event`` and ``/events/status``, not in the operator's log."""
 
@@ -67,6 +70,17 @@ class DisplayLimits:
     prealarm_force_n: float
 
 
+def coupling_status(state: str, offset_m: float, limits: DisplayLimits) -> str:
+    """``detached`` (the supervisor says so, or the offset is past the critical one), ``warning`` (its warning
+    state, or the offset past the warning one), else ``coupled``."""
+    off = abs(offset_m) if math.isfinite(offset_m) else 0.0
+    if state in DETACHED_STATES or (math.isfinite(limits.critical_offset_m) and off >= limits.critical_offset_m):
+        return "detached"
+    if state == "warning" or (math.isfinite(limits.warning_offset_m) and off >= limits.warning_offset_m):
+        return "warning"
+    return "coupled"
+
+
 @dataclass(frozen=True)
 class RailGeometry:
     """What the 2-D rail view draws that never changes (platform parameters)."""
@@ -75,6 +89,21 @@ class RailGeometry:
     interrupters_m: tuple[float, ...]
     end_stops_m: tuple[float, float]
     laser_position_m: float
+    soft_limits_m: tuple[float, float] = (math.nan, math.nan)
+    magnet_radius_m: float = 0.0762
+    magnet_thickness_m: float = 0.0127
+    magnet_separation_m: float = 0.007
+    interrupter_half_width_m: float = 0.003
+
+
+def rail_geometry(params: Any) -> RailGeometry:
+    """The rail view's geometry from the platform parameters (``contracts.config.PlatformParams``)."""
+    r = params.rail
+    return RailGeometry(length_m=r.length_m, interrupters_m=tuple(r.photo_interrupters_m), end_stops_m=r.end_stops_m,
+                        laser_position_m=params.laser.position_m, soft_limits_m=tuple(r.soft_limits_m),
+                        magnet_radius_m=params.magnet.radius_m, magnet_thickness_m=params.magnet.thickness_m,
+                        magnet_separation_m=params.magnet.separation_m,
+                        interrupter_half_width_m=r.interrupter_half_width_m)
 
 
 @dataclass
@@ -109,6 +138,10 @@ class RailFrame:
     target_m: float
     x2_truth_m: float
     state: str
+    offset_m: float = math.nan
+    """The fused offset x1 − x2."""
+    status: str = "coupled"
+    """``coupled`` | ``warning`` | ``detached`` (``coupling_status``): the colour of the magnets."""
 
 
 @dataclass
@@ -173,25 +206,22 @@ class _Table:
 
 
 class _Group:
-    """Rows of one message kind under construction: index lists, raw fields, derived scalars."""
+    """Rows of one message kind under construction: index lists, the messages as bytes, derived scalars."""
 
-    __slots__ = ("_fields", "_scalars", "seq", "t_us")
+    __slots__ = ("_scalars", "payloads", "seq", "t_us")
 
     def __init__(self) -> None:
         self.seq: list[int] = []
         self.t_us: list[int] = []
-        self._fields = _Table()
+        self.payloads: list[bytes] = []
         self._scalars = _Table()
 
-    def add(self, seq: int, t_us: int, fields: dict[str, Any], scalars: dict[str, Any]) -> None:
+    def add(self, seq: int, t_us: int, payload: bytes | None, scalars: dict[str, Any]) -> None:
         self.seq.append(seq)
         self.t_us.append(t_us)
-        self._fields.add(fields)
+        if payload is not None:
+            self.payloads.append(payload)
         self._scalars.add(scalars)
-
-    @property
-    def fields(self) -> dict[str, list[Any]]:
-        return self._fields.columns()
 
     @property
     def scalars(self) -> dict[str, list[Any]]:
@@ -240,7 +270,10 @@ class VizMapper:
         self._x2_laser_m = math.nan
         self._target_m = math.nan
         self._x2_truth_m = math.nan
+        self._offset_m = math.nan
         self._state = ""
+        self.urgent = False
+        """A line for the event log (an event, a state change, an operator action) waits: send it now."""
         self.counts: dict[str, int] = {}
 
     # -- per message -----------------------------------------------------------------------------------
@@ -248,7 +281,7 @@ class VizMapper:
         self.last_seq, self.last_device_time_us = s.seq, s.device_time_us
         x2_laser = self.rail.laser_position_m + s.laser_range_m if s.laser_valid else math.nan
         self._x2_laser_m = x2_laser
-        self._add("sample", s.seq, s.device_time_us, _fields(s), {
+        self._add("sample", s.seq, s.device_time_us, _encode(s), {
             "/position/x1/encoder": s.x1_m,
             "/position/x2/laser": x2_laser,
             "/sensors/laser_valid": 1.0 if s.laser_valid else 0.0,
@@ -258,22 +291,20 @@ class VizMapper:
             self._next_rail_us = s.device_time_us + RAIL_PERIOD_US
             self._rail.append(RailFrame(seq=s.seq, device_time_us=s.device_time_us, x1_m=s.x1_m,
                                         x2_m=self._x2[0], x2_sigma_m=self._x2[1], x2_laser_m=x2_laser,
-                                        target_m=self._target_m, x2_truth_m=self._x2_truth_m, state=self._state))
+                                        target_m=self._target_m, x2_truth_m=self._x2_truth_m, state=self._state,
+                                        offset_m=self._offset_m,
+                                        status=coupling_status(self._state, self._offset_m, self.limits)))
 
     def on_estimate(self, e: Estimate) -> None:
-        fields: dict[str, Any] = {"seq": e.seq, "device_time_us": e.device_time_us, "mode": e.mode,
-                                  "laser_health": e.laser_health, "offset_m": e.offset_m,
-                                  "offset_sigma_m": e.offset_sigma_m, "coupling_force_n": e.coupling_force_n}
         filters: list[FilterState] = [e.sensor, e.sensorless, e.fused]
-        for name, f in zip(FILTERS, filters, strict=True):
-            _filter_fields(fields, name, f)
         band: list[float] = []
         for f in (e.fused, e.sensor, e.sensorless):
             s2 = _x2_sigma(f)
             band += [f.x2_m + s2, f.x2_m - s2]
         ratios = tuple(_at(f.test_ratio, i) for f in filters[:2] for i in range(len(MEASUREMENTS)))
         self._x2 = (e.fused.x2_m, _x2_sigma(e.fused))
-        self._add("estimate", e.seq, e.device_time_us, fields, {
+        self._offset_m = e.offset_m
+        self._add("estimate", e.seq, e.device_time_us, _encode(e), {
             "/position/x1/estimate": tuple(f.x1_m for f in filters),
             "/position/x2/estimate": tuple(f.x2_m for f in filters),
             "/position/x2/sigma_band": tuple(band),
@@ -285,16 +316,16 @@ class VizMapper:
 
     def on_setpoint(self, sp: Setpoint) -> None:
         self._target_m = sp.target_m
-        self._add("setpoint", sp.seq, sp.device_time_us, _fields(sp), {
+        self._add("setpoint", sp.seq, sp.device_time_us, _encode(sp), {
             "/command/setpoint": sp.velocity_mps, "/position/x1/target": sp.target_m})
 
     def on_command(self, c: Command) -> None:
-        self._add("command", c.source_seq, c.device_time_us, _fields(c), {
+        self._add("command", c.source_seq, c.device_time_us, _encode(c), {
             "/command/command": (c.velocity_mps, 1.0 if c.enable else 0.0)})
 
     def on_supervisor_state(self, st: SupervisorState) -> None:
         seq, t_us = self._stamp(st.seq, st.device_time_us)
-        self._add("supervisor_state", seq, t_us, _fields(st), {
+        self._add("supervisor_state", seq, t_us, _encode(st), {
             "/safety/state": float(STATE_CODES.get(st.state, UNKNOWN_STATE_CODE))})
         if st.state != self._state:
             level = "ERROR" if st.state in ("fault", "estop") else "WARN" if st.state in ("warning", "recovering") \
@@ -305,40 +336,46 @@ class VizMapper:
 
     def on_truth(self, t: Truth) -> None:
         self._x2_truth_m = t.x2_m
-        self._add("truth", t.seq, t.device_time_us, _fields(t), {
+        self._add("truth", t.seq, t.device_time_us, _encode(t), {
             "/position/x1/truth": t.x1_m, "/position/x2/truth": t.x2_m, "/offset/truth": t.x1_m - t.x2_m,
             "/force/hand_truth": t.hand_force_n})
 
     def on_event(self, ev: Event) -> None:
         seq, t_us = self._stamp(None, ev.device_time_us)
-        fields = _fields(ev)
-        fields["data"] = json.dumps(ev.data, sort_keys=True)
-        self._add("event", seq, t_us, fields, {})
+        self._add("event", seq, t_us, _encode(ev), self._marker(ev))
         entity = "/events/status" if ev.kind in QUIET_EVENT_KINDS else "/events"
         self._text(entity, seq, t_us, f"[{ev.source}] {ev.kind}: {ev.text}", TEXT_LEVELS.get(ev.level, "INFO"))
 
+    def _marker(self, ev: Event) -> dict[str, float]:
+        """A supervisor transition on a detachment or a re-attachment: a point on the offset plot (at the
+        critical offset, where the eye looks), beside the event-log line and the state plot's step."""
+        if ev.kind != "transition" or ev.source != "supervisor":
+            return {}
+        entity = MARKER_ENTITIES.get(str(ev.data.get("trigger", "")))
+        if entity is None:
+            return {}
+        c = self.limits.critical_offset_m
+        return {entity: c if math.isfinite(c) else 0.0}
+
     def on_device_event(self, de: DeviceEvent) -> None:
         seq, t_us = self._stamp(None, de.device_time_us)
-        fields = _fields(de)
-        fields["values"] = json.dumps(de.values, sort_keys=True)
-        self._add("device_event", seq, t_us, fields, {})
+        self._add("device_event", seq, t_us, _encode(de), {})
         level = "INFO" if de.kind in ("hello", "reset_done") else "WARN"
         self._text("/events", seq, t_us, f"[device] {de.kind}: {de.detail}", level)
 
     def on_link_status(self, ls: LinkStatus) -> None:
         seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
-        self._add("link_status", seq, t_us, _fields(ls), {"/link/rate_hz": ls.rate_hz})
+        self._add("link_status", seq, t_us, _encode(ls), {"/link/rate_hz": ls.rate_hz})
 
     def on_control(self, c: Control) -> None:
         seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
-        self._add("control", seq, t_us, {**_fields(c), "from_m": _opt(c.from_m)}, {})
+        self._add("control", seq, t_us, _encode(c), {})
         where = f" from {c.from_m:.3f} m" if c.from_m is not None else ""
         self._text("/events", seq, t_us, f"[{c.origin}] {c.action}{where}", "WARN" if c.action == "stop" else "INFO")
 
     def on_inject(self, i: Inject) -> None:
         seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
-        self._add("inject", seq, t_us, {**_fields(i), "duration_s": _opt(i.duration_s), "force_n": _opt(i.force_n),
-                                        "target": i.target or ""}, {})
+        self._add("inject", seq, t_us, _encode(i), {})
         detail = ", ".join(f"{k}={v:g}" for k, v in (("duration_s", i.duration_s), ("force_n", i.force_n))
                            if v is not None)
         self._text("/events", seq, t_us, f"[inject] {i.kind} {detail}".rstrip(), "WARN")
@@ -360,9 +397,8 @@ class VizMapper:
                 continue
             seq = np.asarray(g.seq, dtype=np.int64)
             t_us = np.asarray(g.t_us, dtype=np.int64)
-            fields = g.fields
-            if fields:
-                b.raw[f"/raw/{kind}"] = Columns(seq, t_us, {k: _array(v) for k, v in fields.items()})
+            if g.payloads:
+                b.raw[f"/raw/{kind}"] = Columns(seq, t_us, {RAW_COLUMN: _payloads(g.payloads)})
             for entity, vals in g.scalars.items():
                 v = np.asarray(vals, dtype=np.float64)
                 ok = np.isfinite(v) if v.ndim == 1 else np.isfinite(v).any(axis=1)
@@ -380,16 +416,18 @@ class VizMapper:
         self._groups = {}
         self._texts = {}
         self._rail = []
+        self.urgent = False
         return b
 
     # -- helpers ---------------------------------------------------------------------------------------
-    def _add(self, kind: str, seq: int, t_us: int, fields: dict[str, Any], scalars: dict[str, Any]) -> None:
+    def _add(self, kind: str, seq: int, t_us: int, payload: bytes | None, scalars: dict[str, Any]) -> None:
         g = self._groups.get(kind)
         if g is None:
             g = self._groups[kind] = _Group()
-        g.add(seq, t_us, fields, scalars)
+        g.add(seq, t_us, payload, scalars)
 
     def _text(self, entity: str, seq: int, t_us: int, text: str, level: str) -> None:
+        self.urgent = self.urgent or entity != "/events/status"
         rows = self._texts.get(entity)
         if rows is None:
             rows = self._texts[entity] = ([], [], [], [])
@@ -414,7 +452,51 @@ class VizMapper:
             "/innovation/limits": TEST_RATIO_LIMITS}
         g = self._groups["limits"] = _Group()
         for i in sorted({0, len(sample) - 1}):
-            g.add(sample.seq[i], sample.t_us[i], {}, lines)
+            g.add(sample.seq[i], sample.t_us[i], None, lines)
+
+
+RAW_COLUMN = "msgpack"
+"""The one column of a ``/raw/<kind>`` entity: each row is the whole message, msgpack-encoded (bit-exact)."""
+KIND_TYPES: dict[str, type[msgspec.Struct]] = {
+    "sample": Sample, "estimate": Estimate, "setpoint": Setpoint, "command": Command,
+    "supervisor_state": SupervisorState, "truth": Truth, "event": Event, "device_event": DeviceEvent,
+    "link_status": LinkStatus, "control": Control, "inject": Inject}
+"""``/raw/<kind>`` → the message type its rows decode to."""
+_encode = msgspec.msgpack.Encoder().encode
+
+
+def _payloads(values: list[bytes]) -> np.ndarray:
+    out = np.empty(len(values), dtype=object)
+    out[:] = values
+    return out
+
+
+def raw_fields(kind: str, msg: Any) -> dict[str, Any]:
+    """A message as one flat row (what ``Recording.raw[kind]`` columns hold): scalars as they are, lists and
+    dicts as JSON text, the filters of an Estimate flattened (``fused.x2_m``, ``sensor.sigma.2``…), ``None``
+    as NaN (an optional float) or ``""`` (``Inject.target``)."""
+    if kind == "estimate":
+        fields: dict[str, Any] = {"seq": msg.seq, "device_time_us": msg.device_time_us, "mode": msg.mode,
+                                  "laser_health": msg.laser_health, "offset_m": msg.offset_m,
+                                  "offset_sigma_m": msg.offset_sigma_m, "coupling_force_n": msg.coupling_force_n}
+        for name, f in zip(FILTERS, (msg.sensor, msg.sensorless, msg.fused), strict=True):
+            _filter_fields(fields, name, f)
+        return fields
+    out = _fields(msg)
+    if kind == "control":
+        out["from_m"] = _opt(msg.from_m)
+    elif kind == "inject":
+        out.update(duration_s=_opt(msg.duration_s), force_n=_opt(msg.force_n), target=msg.target or "")
+    return out
+
+
+def unpack_raw(kind: str, payloads: list[bytes]) -> dict[str, np.ndarray]:
+    """``/raw/<kind>`` rows (msgpack) → field name → numpy column (``raw_fields`` of each message)."""
+    decoder = msgspec.msgpack.Decoder(KIND_TYPES[kind])
+    table = _Table()
+    for p in payloads:
+        table.add(raw_fields(kind, decoder.decode(p)))
+    return {k: _array(v) for k, v in table.columns().items()}
 
 
 def _fields(msg: Any) -> dict[str, Any]:

@@ -197,14 +197,16 @@ def read_recording(path: str | Path, kinds: tuple[str, ...] | None = None) -> Re
             texts.append((entity, c.to_record_batch()))
     rec = Recording(path=p, meta=json.loads(meta_text) if meta_text else {}, finished=closed or has_footer(p))
     for kind, batches in per_entity.items():
-        rec.raw[kind] = _columns(batches)
+        rec.raw[kind] = _columns(batches, kind)
     rec.text_log = _text_rows(texts)
     return rec
 
 
-def _columns(batches: list[Any]) -> dict[str, np.ndarray]:
-    """Concatenate an entity's chunks, in logging order (RowId), each one-value list cell → its value."""
+def _columns(batches: list[Any], kind: str = "") -> dict[str, np.ndarray]:
+    """Concatenate an entity's chunks, in logging order (RowId), each one-value list cell → its value; a
+    ``RAW_COLUMN`` of whole messages (msgpack) is unpacked into one column per field."""
     import pyarrow as pa
+    from magrehab.viz.mapping import KIND_TYPES, RAW_COLUMN, unpack_raw
 
     table = pa.concat_tables([pa.Table.from_batches([b]) for b in batches], promote_options="default")
     order = np.argsort(np.asarray(table.column(_ROW_ID).to_pylist(), dtype=object), kind="stable")
@@ -214,6 +216,14 @@ def _columns(batches: list[Any]) -> dict[str, np.ndarray]:
         if name == _ROW_ID:
             continue
         col = table.column(name).combine_chunks()
+        if name == RAW_COLUMN and kind in KIND_TYPES:
+            if pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+                col = col.flatten()
+            try:
+                out.update(unpack_raw(kind, col.to_pylist()))
+            except (ValueError, TypeError) as e:  # msgspec's DecodeError/ValidationError are ValueErrors
+                raise UserInputError(f"/raw/{kind}: a recorded message does not decode: {e}") from None
+            continue
         if name == "device_time":
             out["log_device_time_ns"] = col.cast(pa.int64()).to_numpy()
             continue

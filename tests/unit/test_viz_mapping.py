@@ -17,7 +17,16 @@ from magrehab.contracts.messages import (
     Sample,
     SupervisorState,
 )
-from magrehab.viz.mapping import RAIL_PERIOD_US, DisplayLimits, RailGeometry, VizMapper, concat_batches
+from magrehab.viz.mapping import (
+    RAIL_PERIOD_US,
+    RAW_COLUMN,
+    Columns,
+    DisplayLimits,
+    RailGeometry,
+    VizMapper,
+    concat_batches,
+    unpack_raw,
+)
 
 LIMITS = DisplayLimits(critical_offset_m=0.0035, warning_offset_m=0.002, peak_force_n=13.8, prealarm_force_n=9.7)
 RAIL = RailGeometry(length_m=0.7, interrupters_m=(0.02, 0.185, 0.35, 0.515, 0.68), end_stops_m=(0.02, 0.68),
@@ -42,6 +51,10 @@ def _estimate(seq: int) -> Estimate:
                     offset_m=2e-4, offset_sigma_m=3e-4, coupling_force_n=1.5)
 
 
+def _unpacked(kind: str, c: Columns) -> dict[str, np.ndarray]:
+    return unpack_raw(kind, list(c.values[RAW_COLUMN]))
+
+
 def test_samples_keep_every_field_bit_exact_on_both_timelines() -> None:
     m = VizMapper(LIMITS, RAIL)
     samples = [_sample(i, valid=i % 3 != 0) for i in range(1, 11)]
@@ -50,9 +63,11 @@ def test_samples_keep_every_field_bit_exact_on_both_timelines() -> None:
     raw = m.take().raw["/raw/sample"]
     assert raw.seq.tolist() == [s.seq for s in samples]
     assert raw.device_time_us.tolist() == [s.device_time_us for s in samples]
+    assert list(raw.values) == [RAW_COLUMN]  # one column: the whole message
+    fields = _unpacked("sample", raw)
     for name in Sample.__struct_fields__:
-        assert [v.item() for v in raw.values[name]] == [getattr(s, name) for s in samples], name
-    assert raw.values["host_rx_ns"].dtype == np.int64 and raw.values["laser_valid"].dtype == np.bool_
+        assert [v.item() for v in fields[name]] == [getattr(s, name) for s in samples], name
+    assert fields["host_rx_ns"].dtype == np.int64 and fields["laser_valid"].dtype == np.bool_
 
 
 def test_laser_x2_is_logged_only_while_valid() -> None:
@@ -78,7 +93,7 @@ def test_estimates_fill_fixed_width_series_and_flat_raw_fields() -> None:
     off = b.scalars["/offset/estimate"].values["value"][0]
     assert off[2] == 2e-4 and off[3] == 2e-4 + 3e-4
     assert b.scalars["/innovation/test_ratio"].values["value"][0].tolist() == [0.1, 0.7, 0.1, 0.7]
-    raw = b.raw["/raw/estimate"].values
+    raw = _unpacked("estimate", b.raw["/raw/estimate"])
     assert raw["fused.sigma.2"][0] == 3e-4 and raw["sensorless.x2_m"][0] == 0.0999 and raw["mode"][0] == "sensor"
     lim = b.scalars["/offset/limits"]
     assert lim.values["value"][0].tolist() == [0.0035, -0.0035, 0.002, -0.002]
@@ -95,11 +110,12 @@ def test_untimed_messages_are_stamped_at_the_latest_sample_and_keep_their_own_fi
     b = m.take()
     ev = b.raw["/raw/event"]
     assert ev.seq.tolist() == [5] and ev.device_time_us.tolist() == [_sample(5).device_time_us]
-    assert ev.values["device_time_us"].tolist() == [NO_DEVICE_TIME_US]
-    assert ev.values["data"][0] == '{"force_n": 14.2}'
+    ev_fields = _unpacked("event", ev)
+    assert ev_fields["device_time_us"].tolist() == [NO_DEVICE_TIME_US]
+    assert ev_fields["data"][0] == '{"force_n": 14.2}'
     log = b.texts["/events"]
     assert log.level == ["WARN", "INFO"] and "magnets parted" in log.text[0] and "pause" in log.text[1]
-    assert b.raw["/raw/control"].values["from_m"][0] != b.raw["/raw/control"].values["from_m"][0]  # None → NaN
+    assert math.isnan(_unpacked("control", b.raw["/raw/control"])["from_m"][0])  # None → NaN
 
 
 def test_state_changes_go_to_the_event_log_once() -> None:
@@ -140,8 +156,7 @@ def test_batches_concatenate_to_what_one_take_would_give() -> None:
             batches.append(parts.take())
     one, joined = whole.take(), concat_batches(batches)
     for entity in ("/raw/sample", "/raw/estimate"):
-        for k, v in one.raw[entity].values.items():
-            assert np.array_equal(v, joined.raw[entity].values[k]), (entity, k)
+        assert one.raw[entity].values[RAW_COLUMN].tolist() == joined.raw[entity].values[RAW_COLUMN].tolist()
     assert np.array_equal(one.scalars["/position/x2/laser"].seq, joined.scalars["/position/x2/laser"].seq)
 
 
@@ -149,7 +164,7 @@ def test_list_and_dict_fields_become_json_text() -> None:
     m = VizMapper(LIMITS, RAIL)
     m.on_sample(_sample(1))
     m.on_supervisor_state(SupervisorState(seq=1, device_time_us=1007, state="fault", reason="r"))
-    raw = m.take().raw["/raw/supervisor_state"].values
+    raw = _unpacked("supervisor_state", m.take().raw["/raw/supervisor_state"])
     for name, value in raw.items():
         assert value.dtype.kind in "biufU", (name, value.dtype)
 

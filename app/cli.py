@@ -363,6 +363,9 @@ def report_cmd(
         result = report(rec)
     except ValueError as e:
         raise UserInputError(f"{file}: {e}") from None
+    if not rec.finished:  # a killed writer, or bytes missing at the end: say so, and how to repair it
+        typer.echo(f"warning: {file} is unfinished or truncated (no footer, no clean-close marker): its end may be "
+                   f"missing; repair a copy with `magrehab recover {file}`", err=True)
     if plots is not None:
         from magrehab.app.report_plots import write_plots
 

@@ -97,7 +97,7 @@ def prepare_replay(recording: Path, *, session: str, speed: float, from_s: float
     meta = rec.meta
     participant = str(meta.get("participant") or "anonymous")
     record = record or default_replay_path(recordings_dir, recording)
-    check_recording_options(record, participant, viewer)
+    check_recording_options(record, participant, viewer, bind)
     if record.resolve() == recording.resolve():
         raise UserInputError(f"--record {record}: must differ from the recording replayed")
     run = run_dir or recordings_dir / session

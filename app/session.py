@@ -165,7 +165,7 @@ def prepare(opts: SessionOptions) -> SessionOptions:
     check_endpoints(opts.connect, "--connect")
     from magrehab.app.viz_launch import check_recording_options
 
-    check_recording_options(opts.record, opts.participant, opts.viewer)
+    check_recording_options(opts.record, opts.participant, opts.viewer, opts.bind)
     return opts
 
 

@@ -55,12 +55,13 @@ def viz_args(*, record: Path, viewer: str, bind: str, participant: str, protocol
     return args
 
 
-def check_recording_options(record: Path | None, participant: str, viewer: str) -> None:
+def check_recording_options(record: Path | None, participant: str, viewer: str, bind: str = "127.0.0.1") -> None:
     """Flags of the recording and the viewer, checked before anything starts (one line, exit 2)."""
-    from magrehab.viz.viewer import ViewerSpec, has_display
+    from magrehab.viz.viewer import ViewerSpec, check_bind, has_display
 
     check_name(participant, "--participant")
     ViewerSpec.parse(viewer, has_display=has_display())
+    check_bind(bind)
     if record is not None:
         if record.exists():
             raise UserInputError(f"--record {record}: exists already (a recording is never overwritten)")

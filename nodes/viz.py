@@ -56,7 +56,14 @@ from magrehab.viz.decimate import LiveDecimator
 from magrehab.viz.logger import RerunLogger, file_sink, grpc_sink, open_stream
 from magrehab.viz.mapping import DisplayLimits, VizMapper, concat_batches, rail_geometry
 from magrehab.viz.recordings import CLOSED_ENTITY
-from magrehab.viz.viewer import DEFAULT_MEMORY_LIMIT, ViewerProcess, ViewerSpec, has_display, reachable
+from magrehab.viz.viewer import (
+    DEFAULT_MEMORY_LIMIT,
+    ViewerProcess,
+    ViewerSpec,
+    check_bind,
+    has_display,
+    reachable,
+)
 
 NODE_NAME = "viz"
 LINE_PREFIX = "magrehab-viz: "
@@ -262,6 +269,7 @@ def main(argv: list[str]) -> int:
     except OSError as e:
         raise UserInputError(f"--record {record}: cannot create its folder: {e.strerror}") from None
     spec = ViewerSpec.parse(ns.viewer, has_display=has_display())
+    check_bind(ns.bind)
     params = load_platform(args.platform)
     rail = rail_geometry(params)
     limits = DisplayLimits(critical_offset_m=ns.critical_offset_m, warning_offset_m=ns.warning_offset_m,

@@ -352,6 +352,22 @@ def finalize(path: Path) -> tuple[bool, str]:
             os.unlink(tmp)
 
 
+def check_rrd_header(path: Path) -> None:
+    """UserInputError (one line) unless ``path`` starts like a Rerun recording and holds at least one message
+    after its stream header (an empty file, a text file, a header alone: nothing to recover or read)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(_STREAM_HEADER_BYTES + _MSG_HEADER.size)
+    except OSError as e:
+        raise UserInputError(f"{path}: cannot read it: {e.strerror}") from None
+    if not head:
+        raise UserInputError(f"{path}: empty file, not a Rerun recording")
+    if not head.startswith(b"RRF2"):
+        raise UserInputError(f"{path}: not a Rerun recording (it does not start with the RRD header)")
+    if len(head) < _STREAM_HEADER_BYTES + _MSG_HEADER.size:
+        raise UserInputError(f"{path}: a Rerun header and no data: nothing to recover")
+
+
 def recover(path: str | Path, out: str | Path | None = None) -> Path:
     """Repair a footer-less recording: ``rerun rrd merge FILE > OUT`` (bundled binary), then verify OUT.
 
@@ -360,6 +376,7 @@ def recover(path: str | Path, out: str | Path | None = None) -> Path:
     src = Path(path)
     if not src.is_file():
         raise UserInputError(f"{src}: recording not found")
+    check_rrd_header(src)
     dst = Path(out) if out is not None else src.with_name(src.stem + ".recovered.rrd")
     if dst.resolve() == src.resolve():
         raise UserInputError(f"-o {dst}: must differ from the input (the original is never modified)")

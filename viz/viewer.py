@@ -59,6 +59,18 @@ class ViewerSpec:
         raise UserInputError(f"--viewer {v!r}: expected one of {', '.join(VIEWER_MODES)}")
 
 
+def check_bind(bind: str) -> str:
+    """``--bind``: an IPv4 or IPv6 address the viewer's servers can listen on (else UserInputError, one line)."""
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(bind.strip("[]"))
+    except ValueError:
+        raise UserInputError(f"--bind {bind!r}: expected an IP address the viewer can listen on "
+                             "(e.g. 127.0.0.1, the default, or 0.0.0.0 for every interface)") from None
+    return bind
+
+
 def has_display(env: dict[str, str] | None = None) -> bool:
     """A native window can open (X11 or Wayland): rr.spawn would otherwise drop everything silently."""
     e = os.environ if env is None else env

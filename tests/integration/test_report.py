@@ -84,3 +84,18 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path: Path) -> None:
                            timeout=60, check=False)
         assert r.returncode == 2, (f, r.stdout, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+
+
+@pytest.mark.integration
+def test_a_file_missing_its_last_bytes_is_reported_with_a_warning_naming_recover(tmp_path: Path) -> None:
+    cut = tmp_path / "cut7.rrd"
+    cut.write_bytes(SAMPLE.read_bytes()[:-7])
+    r = subprocess.run([str(MAGREHAB), "report", str(cut), "--json"], capture_output=True, text=True, timeout=120,
+                       check=False)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["finished"] is False
+    warning = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
+    assert len(warning) == 1 and f"magrehab recover {cut}" in warning[0], r.stderr
+    whole = subprocess.run([str(MAGREHAB), "report", str(SAMPLE), "--json"], capture_output=True, text=True,
+                           timeout=120, check=False)
+    assert whole.returncode == 0 and "warning" not in whole.stderr, whole.stderr

@@ -71,6 +71,8 @@ class SessionStatus:
     malformed: dict[str, int] = field(default_factory=dict)
     protocol_done: bool = False
     started_s: float | None = None
+    viewer_lag_ms: int | None = None
+    """The live viewer's lag as the viz node measures it (its status ``viewer_lag_ms``; None: no viewer)."""
 
     # -- feeding ---------------------------------------------------------------------------------------
     def on_alive(self, node: str, alive: bool) -> None:
@@ -94,6 +96,8 @@ class SessionStatus:
         if ev.kind == "node_status":
             self.malformed[ev.source] = sum(v for k, v in ev.data.items()
                                             if k.startswith("malformed.") and isinstance(v, int))
+            if ev.source == "viz" and isinstance(ev.data.get("viewer_lag_ms"), int):
+                self.viewer_lag_ms = ev.data["viewer_lag_ms"]
         elif ev.kind == "protocol_done":
             self.protocol_done = True
             self.last_event = ev
@@ -113,6 +117,9 @@ class SessionStatus:
     def nodes_text(self) -> str:
         return " ".join(f"{n}:{'up' if self.alive.get(n) else 'DOWN'}" for n in self.expected_nodes)
 
+    def viewer_lag_text(self) -> str:
+        return "-" if self.viewer_lag_ms is None else f"{self.viewer_lag_ms / 1000:.2f} s"
+
     def line(self, now_s: float) -> str:
         """One plain line (non-interactive runs)."""
         t = 0.0 if self.started_s is None else now_s - self.started_s
@@ -125,7 +132,8 @@ class SessionStatus:
                  f"setpoint {_mm(sp.velocity_mps if sp else None)}/s step {sp.step_index if sp else '-'} "
                  f"{sp.phase if sp else '-'}",
                  f"supervisor {self.supervisor.state if self.supervisor else '-'}",
-                 f"motor {_motor(s.flags) if s else '-'}", f"nodes {self.nodes_text()}"]
+                 f"motor {_motor(s.flags) if s else '-'}", f"viewer lag {self.viewer_lag_text()}",
+                 f"nodes {self.nodes_text()}"]
         return " | ".join(parts)
 
     def render(self, now_s: float) -> Table:
@@ -151,6 +159,8 @@ class SessionStatus:
                               f"{link.rate_hz:.0f} Hz, {link.crc_errors} CRC errors, {link.seq_gaps} lost, "
                               f"{link.commands_sent} commands, {link.commands_rejected} rejected, "
                               f"{link.stale_stops} stale stops" if link else "-")
+        lag = self.viewer_lag_text()
+        table.add_row("viewer lag", f"[red]{lag}[/]" if (self.viewer_lag_ms or 0) > 1000 else lag)
         bad = sum(self.malformed.values())
         table.add_row("malformed", f"{bad} dropped" + (f" ({self.malformed})" if bad else ""))
         ev = self.last_event

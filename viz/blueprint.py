@@ -2,7 +2,9 @@
 
 Why explicit: the viewer's automatic layout puts every entity in its own view and rearranges itself as
 entities appear; a fixed layout (as LeRobot does) keeps the plots where people expect them. The plots show
-the last ``WINDOW_S`` seconds of device time around the cursor; the recording holds everything.
+the last ``WINDOW_S`` seconds of device time around the cursor; the recording holds everything. The live
+viewer gets one entity per plot (``<plot>/live``, ``magrehab.viz.decimate``), a recording one per source:
+the views are subtrees (``origin``), so both show in the same places.
 """
 
 from __future__ import annotations
@@ -10,8 +12,13 @@ from __future__ import annotations
 import rerun.blueprint as rrb
 from magrehab.viz.logger import DEVICE_TIMELINE
 
-WINDOW_S = 10.0
-"""Width of the scrolling time window of the plots (device time)."""
+WINDOW_S = 20.0
+"""Width of the scrolling time window of the plots (device time): 20 s, a few repetitions of a movement."""
+PLOT_ROW_SHARES = (2.0, 2.0, 2.0, 1.5)
+"""Heights of the plot rows (x1, x2, offset, then tabs: forces | state | test ratios | command); the check
+(``magrehab.viz.screenshot_check``) finds the plots from these shares."""
+PLOTS_COLUMN_SHARE = 3.0 / 5.0
+"""The plots take the left 3/5 of the viewport, the rail, event log and session the right 2/5."""
 
 
 def _window() -> rrb.VisibleTimeRange:
@@ -30,10 +37,10 @@ def session_blueprint() -> rrb.Blueprint:
         _plot("/position/x1", "x1 bottom magnet (m)"),
         _plot("/position/x2", "x2 top magnet / armrest (m)"),
         _plot("/offset", "offset x1 − x2 (m) vs limits"),
-        _plot("/force", "forces (N)"),
-        _plot("/innovation", "innovation test ratios"),
-        rrb.Horizontal(_plot("/command", "command (m/s, enable)"), _plot("/safety", "safety state")),
-        row_shares=[2, 2, 2, 1.5, 1, 1],
+        # One of these at a time (a hidden tab is not drawn: every view drawn costs the viewer frame time)
+        rrb.Tabs(_plot("/force", "forces (N)"), _plot("/safety", "safety state"),
+                 _plot("/innovation", "innovation test ratios"), _plot("/command", "command (m/s, enable)")),
+        row_shares=list(PLOT_ROW_SHARES),
     )
     side = rrb.Vertical(
         rrb.Spatial2DView(origin="/rail", name="rail"),
@@ -42,5 +49,8 @@ def session_blueprint() -> rrb.Blueprint:
                  rrb.TextLogView(origin="/events/status", name="node status")),
         row_shares=[1, 2, 1],
     )
-    return rrb.Blueprint(rrb.Horizontal(plots, side, column_shares=[3, 2]),
-                         rrb.TimePanel(timeline=DEVICE_TIMELINE), collapse_panels=False)
+    share = PLOTS_COLUMN_SHARE
+    # The side panels start collapsed: the viewport is what an operator watches (they open with one click).
+    return rrb.Blueprint(rrb.Horizontal(plots, side, column_shares=[share, 1 - share]),
+                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(timeline=DEVICE_TIMELINE, state="collapsed"))

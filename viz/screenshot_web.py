@@ -113,12 +113,16 @@ class DevTools:
             time.sleep(0.2)
         self.ws = _WebSocket(pages[0]["webSocketDebuggerUrl"], timeout_s=60)
         self._id = 0
+        self.events: list[dict[str, Any]] = []
+        """Notifications received while waiting for replies (console messages, once ``Runtime.enable``)."""
 
     def call(self, method: str, **params: Any) -> dict[str, Any]:
         self._id += 1
         self.ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
         while True:
             msg = json.loads(self.ws.recv() or "{}")
+            if "method" in msg and len(self.events) < 10_000:
+                self.events.append(msg)
             if msg.get("id") == self._id:
                 if "error" in msg:
                     raise RuntimeError(f"{method}: {msg['error']}")
@@ -128,6 +132,15 @@ class DevTools:
 def screenshot(url: str, out: Path, *, wait_s: float = 10.0, width: int = 1600, height: int = 1000,
                chromium: str | None = None) -> Path:
     """Open ``url`` in headless Chromium, wait ``wait_s`` for the viewer to load and render, save a PNG."""
+    screenshots(url, [(wait_s, out)], width=width, height=height, chromium=chromium)
+    return out
+
+
+def screenshots(url: str, captures: list[tuple[float, Path]], *, width: int = 1600, height: int = 1000,
+                chromium: str | None = None, on_capture: Any = None) -> list[tuple[float, Path]]:
+    """Open ``url`` once and save a PNG at each (seconds after opening, path) of ``captures`` (in order);
+    ``on_capture(path, seconds)`` runs right after each (e.g. to note the session's time). Returns
+    (seconds after opening actually, path) per capture."""
     exe = chromium or find_chromium()
     if exe is None:
         raise FileNotFoundError("chromium not found (Debian: apt-get install -y chromium)")
@@ -146,9 +159,15 @@ def screenshot(url: str, out: Path, *, wait_s: float = 10.0, width: int = 1600, 
             dt.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1,
                     mobile=False)
             dt.call("Page.navigate", url=url)
-            time.sleep(wait_s)
-            data = dt.call("Page.captureScreenshot", format="png")["data"]
-            out.write_bytes(base64.b64decode(data))
+            t0 = time.monotonic()
+            taken = []
+            for at_s, out in captures:
+                time.sleep(max(0.0, at_s - (time.monotonic() - t0)))
+                data = dt.call("Page.captureScreenshot", format="png")["data"]
+                out.write_bytes(base64.b64decode(data))
+                taken.append((time.monotonic() - t0, out))
+                if on_capture is not None:
+                    on_capture(out, taken[-1][0])
         finally:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGTERM)
@@ -158,7 +177,7 @@ def screenshot(url: str, out: Path, *, wait_s: float = 10.0, width: int = 1600, 
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
-    return out
+    return taken
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -27,7 +27,13 @@ def _window() -> rrb.VisibleTimeRange:
 
 
 def _plot(origin: str, name: str) -> rrb.TimeSeriesView:
-    return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=[_window()])
+    """A scrolling plot: the last ``WINDOW_S`` s before the cursor, always that wide (an axis fitted to the data
+    would stretch the first second of a session over the whole plot)."""
+    from rerun.encodings import TimeRange
+
+    axis = rrb.TimeAxis(view_range=TimeRange(
+        start=rrb.TimeRangeBoundary.cursor_relative(seconds=-WINDOW_S), end=rrb.TimeRangeBoundary.cursor_relative()))
+    return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=[_window()], axis_x=axis)
 
 
 def session_blueprint() -> rrb.Blueprint:

@@ -1,0 +1,94 @@
+"""Does a screenshot of the viewer show data? Pixel analysis of the plot areas (pure: an RGB array in, figures out).
+
+Why pixels: the web viewer draws everything on one canvas (no DOM to query), and a picture of the welcome page,
+of the layout without data, or of a stalled viewer must fail. The layout is ours (``magrehab.viz.blueprint``),
+so the plots' places follow from its shares: the plots take the left ``PLOTS_COLUMN_SHARE`` of the viewport
+(below the viewer's top bar, above its collapsed time panel), stacked by ``PLOT_ROW_SHARES``. Inside each
+plot, away from its title bar, axis labels and legend, a column of pixels "has curve" when it holds a pixel
+of one of the plot's series colours. With the plots' ``WINDOW_S``-second time window, the fraction of the
+plot's width that has curve × ``WINDOW_S`` is how many seconds of curve are on screen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from magrehab.viz.blueprint import PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE, WINDOW_S
+
+TOP_BAR_PX = 36
+"""The viewer's top bar (CSS px at device scale 1)."""
+TIME_PANEL_PX = 28
+"""The collapsed time panel at the bottom."""
+TITLE_PX = 28
+"""A view's title bar."""
+AXIS_LEFT_PX = 70
+"""Room for the y-axis labels (and the legend's left edge is inside it: the legend is masked separately)."""
+AXIS_BOTTOM_PX = 22
+RIGHT_PX = 8
+LEGEND_FRACTION = 0.28
+"""The legend box sits in the top-left of a plot: the left 28 % of the plot's height band below the title
+is skipped for the first third of its height."""
+COLOR_TOLERANCE = 40
+"""Max |channel difference| for a pixel to count as a series colour (anti-aliased lines are blended)."""
+
+PLOT_COLORS: dict[str, tuple[tuple[int, int, int], ...]] = {
+    "x1": ((30, 120, 220), (160, 60, 200), (20, 160, 80)),
+    "x2": ((30, 120, 220), (160, 60, 200), (20, 160, 80)),
+    "offset": ((30, 120, 220), (160, 60, 200), (20, 160, 80)),
+}
+"""The series colours of the three filters (sensor, sensorless, fused: magrehab.viz.logger); not the encoder's
+grey, which the viewer's own text and grid lines share."""
+PLOT_ROWS = {"x1": 0, "x2": 1, "offset": 2}
+
+
+@dataclass(frozen=True)
+class PlotCheck:
+    name: str
+    box: tuple[int, int, int, int]
+    """(x0, y0, x1, y1) of the inner plot area checked, in pixels."""
+    covered_fraction: float
+    seconds: float
+
+
+def plot_boxes(width: int, height: int) -> dict[str, tuple[int, int, int, int]]:
+    """Inner plot areas (x0, y0, x1, y1) of the x1, x2 and offset plots in a ``width`` × ``height`` screenshot."""
+    top, bottom = TOP_BAR_PX, height - TIME_PANEL_PX
+    right = int(width * PLOTS_COLUMN_SHARE)
+    total = sum(PLOT_ROW_SHARES)
+    out = {}
+    y = float(top)
+    for i, share in enumerate(PLOT_ROW_SHARES):
+        h = (bottom - top) * share / total
+        for name, row in PLOT_ROWS.items():
+            if row == i:
+                out[name] = (AXIS_LEFT_PX, int(y) + TITLE_PX, right - RIGHT_PX, int(y + h) - AXIS_BOTTOM_PX)
+        y += h
+    return out
+
+
+def curve_mask(rgb: np.ndarray, colors: tuple[tuple[int, int, int], ...], tol: int = COLOR_TOLERANCE) -> np.ndarray:
+    """Pixels (H × W bool) within ``tol`` of any of ``colors``."""
+    px = rgb[..., :3].astype(np.int16)
+    mask = np.zeros(px.shape[:2], dtype=bool)
+    for c in colors:
+        mask |= (np.abs(px - np.asarray(c, dtype=np.int16)) <= tol).all(axis=-1)
+    return mask
+
+
+def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S) -> list[PlotCheck]:
+    """Seconds of curve on screen in the x1, x2 and offset plots of a viewer screenshot (``rgb``: H × W × 3, uint8)."""
+    h, w = rgb.shape[:2]
+    out = []
+    for name, (x0, y0, x1, y1) in plot_boxes(w, h).items():
+        mask = curve_mask(rgb[y0:y1, x0:x1], PLOT_COLORS[name])
+        legend_w = int((x1 - x0) * LEGEND_FRACTION)
+        legend_h = int((y1 - y0) * 0.75)
+        mask[:legend_h, :legend_w] = False  # the legend's coloured dots are not a curve
+        cols = mask.any(axis=0)
+        frac = float(cols.mean()) if cols.size else 0.0
+        out.append(PlotCheck(name, (x0, y0, x1, y1), frac, frac * window_s))
+    return out
+
+
+__all__ = ["PlotCheck", "check_plots", "curve_mask", "plot_boxes"]

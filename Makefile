@@ -39,9 +39,11 @@ bench: $(STAMP)
 sample-recording: $(STAMP)
 	$(BIN)/python scripts/make_sample_recording.py
 
-# The web viewer of a live simulated session in headless Chromium → viewer.png (docs/recordings.md).
+# The web viewer 30 s into a live 200 Hz simulated session, in headless Chromium → viewer.png, annotated copy
+# docs/viewer.png; fails unless the x1/x2/offset plots show >= 10 s of curve and the lag is <= 1 s (docs/viewer.md).
 screenshot: $(STAMP)
-	$(BIN)/python scripts/screenshot_live_session.py --out viewer.png
+	command -v chromium >/dev/null 2>&1 || (apt-get update && apt-get install -y chromium)
+	$(BIN)/python scripts/screenshot_live_session.py --out viewer.png --annotate docs/viewer.png
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

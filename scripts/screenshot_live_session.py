@@ -1,70 +1,132 @@
-"""A PNG of the Rerun web viewer showing a live simulated session, taken in headless Chromium.
+"""A PNG of the Rerun web viewer showing a live simulated 200 Hz session, taken in headless Chromium, and checked.
 
-What it shows an engineer (or a check on a machine without a display): the session's web viewer really comes
-up with the blueprint's timelines and the rail view while the nodes run. Steps:
+Steps: ``magrehab session start --sim --viewer web`` (recording to a run dir); the web viewer page from the
+launcher's ``viewer web … url`` line, opened at once; a screenshot ``--at`` seconds after the session's
+first line (default 30 s, at least 20); Ctrl-C to the launcher, as an operator would. Then the checks:
 
-1. ``magrehab session start --sim --viewer web --duration S`` (recording to the run dir);
-2. the viewer URL from the launcher's ``viewer web … url`` line;
-3. ``magrehab.viz.screenshot_web`` (headless Chromium over DevTools) after ``--wait`` seconds on the page;
-4. Ctrl-C to the launcher (motor stopped, nodes stopped, recording finished), as an operator would.
+- **data on screen**: the x1, x2 and offset plots each show at least ``--min-curve-s`` (10) seconds of curve,
+  measured in their plot areas (``magrehab.viz.screenshot_check``: pixels of the filters' colours);
+- **lag**: the viewer's lag the viz node measured at that time (its ``viewer_lag_ms`` status, read back from the
+  recording) is at most ``--max-lag-s`` (1 s).
 
-It exits 1 if the picture is still the viewer's loading page: that page is one flat colour with a spinner, so
-fewer than ``MIN_COLOURS`` distinct colours (a loaded viewer with its panels, plot axes and text has
-thousands). Exit 2 with one line when Chromium is missing or the session does not come up.
+It exits 1 when a check fails (the picture is still written, with the figures printed), 2 with one line when
+Chromium is missing or the session does not come up. ``--annotate OUT``: a copy with the checked areas and
+what each panel is drawn on it (docs/viewer.png).
 
-    .venv/bin/python scripts/screenshot_live_session.py --out viewer.png [--wait 15] [--session-s 60]
+    .venv/bin/python scripts/screenshot_live_session.py --out viewer.png [--at 30] [--annotate docs/viewer.png]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import signal
 import subprocess
 import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from magrehab.viz.screenshot_web import find_chromium, screenshot  # noqa: E402
+from magrehab.viz.screenshot_check import check_plots  # noqa: E402
+from magrehab.viz.screenshot_web import find_chromium, screenshots  # noqa: E402
 
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 URL_LINE = re.compile(r"viewer web .*url (\S+)")
-MIN_COLOURS = 500
-"""Distinct RGB colours below which the page is taken for the loading splash (measured: a loaded viewer 2 000+)."""
-START_TIMEOUT_S = 60.0
+START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 30.0
+WIDTH, HEIGHT = 1280, 800
 
 
-def distinct_colours(png: Path) -> int:
+def _rgb(png: Path):
     import matplotlib.image
     import numpy as np
 
-    rgb = (matplotlib.image.imread(png)[..., :3] * 255).astype(np.uint8).reshape(-1, 3)
-    return len(np.unique(rgb, axis=0))
+    return (matplotlib.image.imread(png)[..., :3] * 255).astype(np.uint8)
+
+
+def viewer_lag_s(record: Path, at_wall_ns: int) -> float | None:
+    """The viz node's ``viewer_lag_ms`` status nearest before ``at_wall_ns``, in seconds (None: not there)."""
+    from magrehab.viz.recordings import read_recording
+
+    try:
+        rec = read_recording(record, kinds=("event",))
+    except Exception:
+        return None
+    lags = [(e["wall_ns"], e["data"]["viewer_lag_ms"]) for e in rec.events
+            if e["source"] == "viz" and e["kind"] == "node_status" and "viewer_lag_ms" in e["data"]]
+    before = [lag for t, lag in lags if t <= at_wall_ns] or [lag for _, lag in lags]
+    return before[-1] / 1000 if before else None
+
+
+def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: float) -> None:
+    """The screenshot with the checked plot areas and a caption per panel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.patches as patches
+    import matplotlib.pyplot as plt
+
+    img = _rgb(src)
+    h, w = img.shape[:2]
+    fig = plt.figure(figsize=(w / 100, h / 100), dpi=100)
+    ax = fig.add_axes([0, 0, 1, 1])
+    ax.imshow(img)
+    ax.axis("off")
+    for c in checks:
+        x0, y0, x1, y1 = c.box
+        ok = c.seconds >= 10
+        ax.add_patch(patches.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.5, ls="--",
+                                       ec="lime" if ok else "red"))
+        ax.text(x1 - 4, y0 + 14, f"checked: {c.seconds:.1f} s of curve", ha="right", color="white", fontsize=9,
+                bbox={"facecolor": "green" if ok else "red", "alpha": 0.8, "pad": 2})
+    side = int(w * 0.6)
+    notes = [(side + 10, 130, "rail to scale: end stops (red), soft limits (amber),\ninterrupters, bottom magnet "
+                              "(blue), top magnet + armrest\n(green coupled / amber warning / red detached), "
+                              "offset gauge\n(box = ± critical offset)"),
+             (side + 10, 330, "event log: supervisor transitions, injections,\noperator actions, device events"),
+             (side + 10, 690, "session metadata / node status (tabs)"),
+             (20, h - 50, "tabs: forces | safety state | test ratios | command")]
+    for x, y, text in notes:
+        ax.text(x, y, text, color="black", fontsize=8, bbox={"facecolor": "yellow", "alpha": 0.85, "pad": 3})
+    lag = "n/a" if lag_s is None else f"{lag_s:.2f} s"
+    ax.text(w - 10, h - 10, f"{at_s:.0f} s into a 200 Hz session; viewer lag (viz node) {lag}", ha="right",
+            color="black", fontsize=9, bbox={"facecolor": "white", "alpha": 0.9, "pad": 3})
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True, help="PNG to write.")
-    p.add_argument("--wait", type=float, default=15.0, help="Seconds on the page before the screenshot.")
-    p.add_argument("--session-s", type=float, default=60.0, help="The session's --duration (it is stopped after).")
+    p.add_argument("--at", type=float, default=30.0, help="Seconds into the session of the screenshot (≥ 20).")
+    p.add_argument("--min-curve-s", type=float, default=10.0, help="Seconds of curve each checked plot must show.")
+    p.add_argument("--max-lag-s", type=float, default=1.0, help="Largest viewer lag accepted.")
+    p.add_argument("--rate-hz", type=int, default=200, help="The simulated platform's sample rate.")
+    p.add_argument("--annotate", type=Path, default=None, help="Also write an annotated copy here.")
     p.add_argument("--run-dir", type=Path, default=None, help="Run dir of the session (default: a temporary one).")
+
     def one_line_error(message: str) -> None:  # argparse's usage block would bury the one line that matters
         sys.stderr.write(f"screenshot_live_session: error: {message} (see --help)\n")
         raise SystemExit(2)
 
     p.error = one_line_error  # type: ignore[method-assign]
     ns = p.parse_args(argv)
+    if ns.at < 20:
+        one_line_error(f"--at {ns.at:g}: expected at least 20 s into the session")
     if find_chromium() is None:
         sys.stderr.write("screenshot_live_session: error: chromium not found (Debian: apt-get install -y chromium)\n")
         return 2
     run = ns.run_dir or Path(tempfile.mkdtemp(prefix="magrehab-screenshot-"))
-    cmd = [str(MAGREHAB), "session", "start", "--sim", "--viewer", "web", "--no-status",
-           "--duration", f"{ns.session_s:g}", "--run-dir", str(run / "run"), "--record", str(run / "session.rrd")]
+    record = run / "session.rrd"
+    cmd = [str(MAGREHAB), "session", "start", "--sim", "--viewer", "web", "--no-status", "--rate", str(ns.rate_hz),
+           "--duration", f"{ns.at + 60:g}", "--run-dir", str(run / "run"), "--record", str(record)]
+    t_start = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     url: list[str] = []
@@ -79,12 +141,16 @@ def main(argv: list[str] | None = None) -> int:
                 got_url.set()
 
     threading.Thread(target=pump, daemon=True).start()
+    shot_wall_ns: list[int] = []
     try:
         if not got_url.wait(START_TIMEOUT_S):
             sys.stderr.write(f"screenshot_live_session: error: no web viewer URL from the session: {lines[-3:]}\n")
             return 2
-        print(f"viewer {url[0]}; screenshot in {ns.wait:g} s", flush=True)
-        screenshot(url[0], ns.out, wait_s=ns.wait)
+        opened = time.monotonic() - t_start
+        print(f"viewer {url[0]} (session up after {opened:.1f} s); screenshot {ns.at:g} s into it", flush=True)
+        taken = screenshots(url[0], [(ns.at - opened, ns.out)], width=WIDTH, height=HEIGHT,
+                            on_capture=lambda _p, _s: shot_wall_ns.append(time.time_ns()))
+        at_s = opened + taken[0][0]
     except (TimeoutError, ConnectionError, RuntimeError, OSError) as e:
         sys.stderr.write(f"screenshot_live_session: error: {e}\n")
         return 2
@@ -96,10 +162,20 @@ def main(argv: list[str] | None = None) -> int:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-    colours = distinct_colours(ns.out)
-    print(f"{ns.out}: {colours} distinct colours; session exit {proc.returncode}; recording {run / 'session.rrd'}")
-    if colours < MIN_COLOURS:
-        sys.stderr.write(f"screenshot_live_session: error: {ns.out} looks like the loading page ({colours} colours)\n")
+    checks = check_plots(_rgb(ns.out))
+    lag = viewer_lag_s(record, shot_wall_ns[0]) if shot_wall_ns else None
+    result = {"png": str(ns.out), "seconds_into_session": round(at_s, 1), "rate_hz": ns.rate_hz,
+              "curve_s": {c.name: round(c.seconds, 1) for c in checks},
+              "viewer_lag_s": lag, "recording": str(record), "session_exit": proc.returncode}
+    print(json.dumps(result))
+    if ns.annotate is not None:
+        annotate(ns.out, ns.annotate, checks, lag, at_s)
+    failed = [f"{c.name} plot shows {c.seconds:.1f} s of curve (< {ns.min_curve_s:g})" for c in checks
+              if c.seconds < ns.min_curve_s]
+    if lag is None or lag > ns.max_lag_s:
+        failed.append(f"viewer lag {lag} s (> {ns.max_lag_s:g} s or not measured)")
+    if failed:
+        sys.stderr.write(f"screenshot_live_session: error: {ns.out}: {'; '.join(failed)}\n")
         return 1
     return 0
 

@@ -7,7 +7,8 @@
    read back from the recording and counted. The same run measures the logging path of ``LEGACY_COMMIT``
    (every field a column, the viewer sent everything: the node before the live decimation) exactly so,
    extracted with ``git archive``: ``legacy_*`` keys and ``ratio_cpu_new_to_legacy_*`` (skipped with a note
-   when git or the commit is absent).
+   when git or the commit is absent), and the bus's own floor: a process subscribed to the same keys that does
+   nothing with the messages (``bus_floor_*``; what is left over it is the logging's).
 2. In-process, the logging cost per sample: our path (``VizMapper`` + ``RerunLogger`` into a FileSink, batches of
    100 samples) against Rerun's own batched path (``send_columns`` of prebuilt numpy columns for the same
    entities and values) and against ``rr.log`` per value, all in the same run (ratios are what to compare).
@@ -61,6 +62,10 @@ def messages(i: int, period_us: int) -> tuple[Sample, Estimate, Setpoint, Comman
     tr = Truth(seq=i, device_time_us=t, x1_m=x1, v1_mps=0.02, x2_m=x1 - 2e-4, v2_mps=0.02, hand_force_n=0.0,
                motor_force_n=1.0, laser_blocked=False)
     return s, e, sp, c, tr
+
+
+def _size(path: Path) -> int:
+    return path.stat().st_size if path.exists() else 0
 
 
 def _cpu_s(pid: int) -> float:
@@ -124,7 +129,7 @@ def node_cpu(rate_hz: int, tmp: Path, viewer_url: str, legacy: Path | None = Non
         while True:
             now = time.monotonic() - t0
             if cpu0 is None and now >= WARMUP_S:
-                cpu0, wall0, size0 = _cpu_s(viz.pid), time.monotonic(), record.stat().st_size
+                cpu0, wall0, size0 = _cpu_s(viz.pid), time.monotonic(), _size(record)
             if now >= WARMUP_S + RUN_S:
                 break
             due = int(now * rate_hz)
@@ -136,7 +141,7 @@ def node_cpu(rate_hz: int, tmp: Path, viewer_url: str, legacy: Path | None = Non
             time.sleep(0.001)
         cpu = _cpu_s(viz.pid) - cpu0
         wall = time.monotonic() - wall0
-        size = record.stat().st_size - size0
+        size = _size(record) - size0
         time.sleep(0.5)  # the last messages reach the node before it stops
     finally:
         me.close()
@@ -231,7 +236,46 @@ def logging_cost(tmp: Path) -> dict[str, float]:
             "ours_us_per_row": round(ours_s / rows * 1e6, 3)}
 
 
+def bus_floor_node(argv: list[str]) -> None:
+    """``--bus-floor-node SESSION LISTEN CONNECT``: a node named ``viz`` subscribed to what the viz node
+    subscribes to, doing nothing with it: the bus's own cost of delivering the messages (the floor)."""
+    from magrehab.contracts import messages as m
+
+    session, listen, connect = argv
+    keys = SessionKeys(session)
+    node = Node(BusConfig(listen=(listen,), connect=(connect,)), keys, "viz")
+    node.install_signal_handlers()
+    node.open()
+    for key, type_ in ((keys.sample, m.Sample), (keys.estimate, m.Estimate), (keys.setpoint, m.Setpoint),
+                       (keys.command, m.Command), (keys.truth, m.Truth), (keys.events, m.Event)):
+        node.subscribe(key, type_, lambda _msg: None, bundled=True)
+    node.run()
+    node.close()
+
+
+def floor_cpu(rate_hz: int, tmp: Path) -> dict[str, float]:
+    """``node_cpu`` of the bus-floor node instead of the viz node."""
+    orig = subprocess.Popen
+
+    def popen(args: list[str], **kw: object) -> subprocess.Popen:
+        if args[1:3] == ["-m", "magrehab.nodes.viz"]:
+            opt = {a.split("=", 1)[0]: a.split("=", 1)[1] for a in args if a.startswith("--") and "=" in a}
+            args = [args[0], str(Path(__file__).resolve()), "--bus-floor-node", args[4], opt["--listen"],
+                    opt["--connect"]]
+        return orig(args, **kw)
+
+    subprocess.Popen = popen  # type: ignore[misc]
+    try:
+        out = node_cpu(rate_hz, tmp, "", legacy=tmp)  # legacy=…: no read-back of a recording that is not written
+    finally:
+        subprocess.Popen = orig  # type: ignore[misc]
+    return {f"bus_floor_cpu_fraction_{rate_hz}hz": out[f"legacy_viz_node_cpu_fraction_{rate_hz}hz"]}
+
+
 def main() -> None:
+    if sys.argv[1:2] == ["--bus-floor-node"]:
+        bus_floor_node(sys.argv[2:])
+        return
     result: dict[str, object] = {"bench": "viz"}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -241,6 +285,7 @@ def main() -> None:
         try:
             for rate in (200, 1000):
                 result.update(node_cpu(rate, tmp, url))
+                result.update(floor_cpu(rate, tmp))
                 if legacy is not None:
                     result.update(node_cpu(rate, tmp, url, legacy))
                     result[f"ratio_cpu_new_to_legacy_{rate}hz"] = round(

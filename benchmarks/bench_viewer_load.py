@@ -75,9 +75,12 @@ def load_time(rrd: Path, bp: Path, tmp: Path) -> tuple[float | None, list[tuple[
         while not reachable(grpc_url("127.0.0.1", g)) and time.monotonic() < deadline:
             time.sleep(0.05)
         steps = [(STEP_S * (k + 1), tmp / f"{rrd.stem}-{k}.png") for k in range(int(MAX_S / STEP_S))]
+        t_open = time.monotonic()
         done: list[float] = []
 
         def seen(png: Path, at_s: float) -> None:
+            if time.monotonic() - t_open > MAX_S:  # screenshots themselves are slow on a loaded machine
+                raise _Loaded
             frac = _coverage(png)
             progress.append((round(at_s, 1), round(frac, 3)))
             if frac >= LOADED_FRACTION and not done:
@@ -100,20 +103,21 @@ def main() -> None:
     from magrehab.viz.recordings import read_recording
     from magrehab.viz.screenshot_web import find_chromium
 
-    out: dict[str, object] = {"bench": "viewer_load", "recording": str(SAMPLE.relative_to(ROOT))}
+    sample = Path(sys.argv[1]) if len(sys.argv) > 1 else SAMPLE  # another recording: for comparisons
+    out: dict[str, object] = {"bench": "viewer_load", "recording": str(sample)}
     if find_chromium() is None:
         out["note"] = "skipped: chromium not installed (apt-get install -y chromium)"
         print(json.dumps(out))
         return
-    s = read_recording(SAMPLE, kinds=("sample",)).samples
+    s = read_recording(sample, kinds=("sample",)).samples
     t = s["log_device_time_ns"]
     t0, t1 = float(t.min()) * 1e-9, float(t.max()) * 1e-9
-    out.update(recording_mb=round(SAMPLE.stat().st_size / 2**20, 2), span_s=round(t1 - t0, 1), target_s=10.0)
+    out.update(recording_mb=round(sample.stat().st_size / 2**20, 2), span_s=round(t1 - t0, 1), target_s=10.0)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         bp = tmp / "x1.rbl"
         _blueprint(bp, t0, t1)
-        load_s, progress = load_time(SAMPLE, bp, tmp)
+        load_s, progress = load_time(sample, bp, tmp)
         out.update(load_s=load_s, progress=progress)
         before_10 = [f for at, f in progress if at <= 10.0]
         out["loaded_fraction_at_10s"] = before_10[-1] if before_10 else 0.0

@@ -36,8 +36,12 @@ def _acceptable(path: Path) -> tuple[bool, str]:
     det = r["detachments"]
     faults = [t for t in r["transition_log"] if t["to"] == "fault"]
     late = all(t["device_time_s"] > LATEST_FAULT_S for t in faults)
+    # The protocol must have finished before the operator's stop that ends the session: when the stop wins
+    # that race the replay (no wall clock) finishes first and its decisions differ from the live ones.
+    finished = any(t["trigger"] == "finished" for t in r["transition_log"])
     ok = (len(det) == 1 and det[0]["detected_s"] is not None and det[0]["reattached_s"] is not None and late
-          and r["false_detachments"] == 0 and any(w["sensorless_fraction"] > 0.9 for w in r["laser_blocked_windows"]))
+          and r["false_detachments"] == 0 and finished
+          and any(w["sensorless_fraction"] > 0.9 for w in r["laser_blocked_windows"]))
     return ok, f"detachments {det}, faults {faults}, laser windows {r['laser_blocked_windows']}"
 
 

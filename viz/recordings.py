@@ -326,9 +326,10 @@ def finalize(path: Path) -> tuple[bool, str]:
 
     Why: the live file is written without a footer (its manifest would grow the viz node's memory for the
     whole session, docs/recordings.md), yet a normally ended session's file must pass ``rerun rrd verify`` as
-    it is. The merged file replaces the original only once it verifies; on any failure the original stays
-    (``recover`` still works on it). (``rerun rrd optimize`` would also compact the chunks, but the chunks it
-    writes are read back here with index and component columns of different lengths.) Returns (done, line).
+    it is. ``rerun rrd optimize`` also compacts the chunks (the sample: 1 537 → 76, 6.2 → 4.4 MiB), so a viewer
+    has ~20x fewer messages to take in (docs/viewer.md); the raw messages, one ``msgpack`` cell each, read back
+    identical. The new file replaces the original only once it verifies; on any failure the original stays
+    (``recover`` still works on it). Returns (done, line).
     """
     if has_footer(path) or not closed_cleanly(path):
         return False, "left as it is (has a footer already, or did not close cleanly)"
@@ -339,14 +340,14 @@ def finalize(path: Path) -> tuple[bool, str]:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".part", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            r = _run_cli(["rrd", "merge", str(path)], stdout=f)
+            r = _run_cli(["rrd", "optimize", str(path)], stdout=f)
         if r.returncode != 0:
-            return False, f"rerun rrd merge failed: {_last_line(r.stderr)}"
+            return False, f"rerun rrd optimize failed: {_last_line(r.stderr)}"
         ok, line = verify(Path(tmp))
         if not ok:
-            return False, f"the merged file does not verify: {line}"
+            return False, f"the compacted file does not verify: {line}"
         os.replace(tmp, path)
-        return True, "footer written (rerun rrd merge); rerun rrd verify accepts it"
+        return True, "compacted with its footer (rerun rrd optimize); rerun rrd verify accepts it"
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

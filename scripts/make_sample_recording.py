@@ -22,6 +22,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "recordings" / "sample-spasm-laser.rrd"
 ATTEMPTS = 2
+START_WITHIN_S = 0.25
+"""The live supervisor's start at most this long after the first recorded sample."""
 LATEST_FAULT_S = 17.5
 """A wall-clock staleness fault (busy machine) is tolerated only after the laser block has ended: the
 detachment, its recovery and the sensorless window must be in the recording as the supervisor saw them."""
@@ -39,6 +41,12 @@ def _acceptable(path: Path) -> tuple[bool, str]:
     # The protocol must have finished before the operator's stop that ends the session: when the stop wins
     # that race the replay (no wall clock) finishes first and its decisions differ from the live ones.
     finished = any(t["trigger"] == "finished" for t in r["transition_log"])
+    # ... and the supervisor must have started with the first recorded samples (a recorder that joined before
+    # the supervisor was up records samples a replay's supervisor starts on, earlier than the live one did)
+    rec = read_recording(path, kinds=("sample",))
+    first_s = float(rec.samples["device_time_us"][0]) * 1e-6 if len(rec.samples.get("device_time_us", ())) else 0.0
+    starts = [t["device_time_s"] for t in r["transition_log"] if t["trigger"] == "start"]
+    finished = finished and bool(starts) and starts[0] - first_s < START_WITHIN_S
     ok = (len(det) == 1 and det[0]["detected_s"] is not None and det[0]["reattached_s"] is not None and late
           and r["false_detachments"] == 0 and finished
           and any(w["sensorless_fraction"] > 0.9 for w in r["laser_blocked_windows"]))

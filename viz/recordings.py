@@ -93,7 +93,9 @@ def has_footer(path: Path) -> bool:
             f.seek(0, os.SEEK_END)
             size = f.tell()
             f.seek(max(0, size - FOOTER_TAIL_BYTES))
-            return FOOTER_MAGIC in f.read()
+            tail = f.read()
+            # the file ends with the magic and a 4-byte version: a file cut by even a few bytes has none
+            return len(tail) >= len(FOOTER_MAGIC) + 4 and tail[-len(FOOTER_MAGIC) - 4:-4] == FOOTER_MAGIC
     except OSError:
         return False
 
@@ -195,7 +197,10 @@ def read_recording(path: str | Path, kinds: tuple[str, ...] | None = None) -> Re
                 per_entity.setdefault(kind, []).append(c.to_record_batch())
         elif entity.startswith("/events"):
             texts.append((entity, c.to_record_batch()))
-    rec = Recording(path=p, meta=json.loads(meta_text) if meta_text else {}, finished=closed or has_footer(p))
+    # finished: a footer, or (no footer) the clean-close marker as the very last message; a marker somewhere
+    # in a file cut short (a compacted file missing its footer's last bytes) is not enough
+    finished = has_footer(p) or (closed and closed_cleanly(p))
+    rec = Recording(path=p, meta=json.loads(meta_text) if meta_text else {}, finished=finished)
     for kind, batches in per_entity.items():
         rec.raw[kind] = _columns(batches, kind)
     rec.text_log = _text_rows(texts)

@@ -6,7 +6,8 @@ so the plots' places follow from its shares: the plots take the left ``PLOTS_COL
 (below the viewer's top bar, above its collapsed time panel), stacked by ``PLOT_ROW_SHARES``. Inside each
 plot, away from its title bar, axis labels and legend, a column of pixels "has curve" when it holds a pixel
 of one of the plot's series colours. With the plots' ``WINDOW_S``-second time window, the fraction of the
-plot's width that has curve × ``WINDOW_S`` is how many seconds of curve are on screen.
+plot's width that has curve × ``WINDOW_S`` is how many seconds of curve are on screen; a box counts only if
+it holds our legend (the three filters' coloured dots), so text or another page cannot pass for a plot.
 """
 
 from __future__ import annotations
@@ -32,13 +33,14 @@ is skipped for the first third of its height."""
 COLOR_TOLERANCE = 40
 """Max |channel difference| for a pixel to count as a series colour (anti-aliased lines are blended)."""
 
+_FILTERS = ((30, 120, 220), (160, 60, 200), (20, 160, 80))
+_TRUTH = ((0, 0, 0),)
+_ENCODER = ((90, 90, 90),)
 PLOT_COLORS: dict[str, tuple[tuple[int, int, int], ...]] = {
-    "x1": ((30, 120, 220), (160, 60, 200), (20, 160, 80)),
-    "x2": ((30, 120, 220), (160, 60, 200), (20, 160, 80)),
-    "offset": ((30, 120, 220), (160, 60, 200), (20, 160, 80)),
-}
-"""The series colours of the three filters (sensor, sensorless, fused: magrehab.viz.logger); not the encoder's
-grey, which the viewer's own text and grid lines share."""
+    "x1": _FILTERS + _ENCODER + _TRUTH, "x2": _FILTERS + _TRUTH, "offset": _FILTERS + _TRUTH}
+"""The series colours of each checked plot (magrehab.viz.logger): the three filters (sensor, sensorless,
+fused), the truth (black: drawn last, it hides the filters where they agree with it) and x1's encoder (grey).
+Inside a plot area, away from its legend, nothing else is that dark: grid lines are light, labels outside."""
 PLOT_ROWS = {"x1": 0, "x2": 1, "offset": 2}
 
 
@@ -67,12 +69,20 @@ def plot_boxes(width: int, height: int) -> dict[str, tuple[int, int, int, int]]:
     return out
 
 
+DARK_NEUTRAL_MAX = 150
+"""Thin black/grey lines (truth, encoder) are anti-aliased to any grey up to about this (grid lines are > 220)."""
+
+
 def curve_mask(rgb: np.ndarray, colors: tuple[tuple[int, int, int], ...], tol: int = COLOR_TOLERANCE) -> np.ndarray:
-    """Pixels (H × W bool) within ``tol`` of any of ``colors``."""
+    """Pixels (H × W bool) within ``tol`` of any of ``colors``; a black or grey colour among them stands for any
+    dark neutral pixel (its anti-aliased shades)."""
     px = rgb[..., :3].astype(np.int16)
     mask = np.zeros(px.shape[:2], dtype=bool)
     for c in colors:
-        mask |= (np.abs(px - np.asarray(c, dtype=np.int16)) <= tol).all(axis=-1)
+        if max(c) - min(c) <= 10 and max(c) <= DARK_NEUTRAL_MAX:
+            mask |= (px.max(-1) - px.min(-1) <= 20) & (px.max(-1) <= DARK_NEUTRAL_MAX)
+        else:
+            mask |= (np.abs(px - np.asarray(c, dtype=np.int16)) <= tol).all(axis=-1)
     return mask
 
 
@@ -81,12 +91,17 @@ def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S) -> list[PlotCheck]:
     h, w = rgb.shape[:2]
     out = []
     for name, (x0, y0, x1, y1) in plot_boxes(w, h).items():
-        mask = curve_mask(rgb[y0:y1, x0:x1], PLOT_COLORS[name])
+        box = rgb[y0:y1, x0:x1]
         legend_w = int((x1 - x0) * LEGEND_FRACTION)
         legend_h = int((y1 - y0) * 0.75)
+        legend = rgb[y0:y1, max(0, x0 - AXIS_LEFT_PX):x0 + legend_w]  # it starts left of the axis
+        # A plot of ours has its legend with the three filters' dots: without it (the welcome page, whose big
+        # black text would pass for a curve, or a layout without data) nothing in the box counts.
+        is_plot = all(curve_mask(legend, (c,), tol=25).sum() >= 3 for c in _FILTERS)
+        mask = curve_mask(box, PLOT_COLORS[name])
         mask[:legend_h, :legend_w] = False  # the legend's coloured dots are not a curve
         cols = mask.any(axis=0)
-        frac = float(cols.mean()) if cols.size else 0.0
+        frac = float(cols.mean()) if cols.size and is_plot else 0.0
         out.append(PlotCheck(name, (x0, y0, x1, y1), frac, frac * window_s))
     return out
 

@@ -73,6 +73,10 @@ FILE_FLUSH_PERIOD_S = 0.5
 """Write and flush the file every 500 ms (the batches since the last write, full rate, as one chunk per entity):
 a killed node loses ≤ ~0.5 s; fewer, larger chunks cost less CPU, load faster and take less room (each chunk
 costs ~1-2 kB of schema: at 250 ms they were most of the file)."""
+VIEWER_PERIOD_S = 0.25
+"""Send the live viewer's decimated batches every 250 ms (events at once): each send is ~10 messages, and a
+web viewer rendering in software takes in only ~10 messages a second here (docs/viewer.md); ≤ 0.25 s of it is
+batching, inside the 1 s lag budget."""
 LAG_PROBE_PERIOD_S = 1.0
 """How often the viewer's lag is measured (a blocking flush of the viewer stream, off the handler thread)."""
 LAG_PROBE_TIMEOUT_S = 5.0
@@ -143,6 +147,8 @@ def _parser() -> Any:
     p.add_argument("--scenario", type=Path, default=None)
     p.add_argument("--sim", action="store_true", help="The session runs on the simulated platform.")
     p.add_argument("--flush-period", type=float, default=FLUSH_PERIOD_S, help="Seconds between viewer sends.")
+    p.add_argument("--viewer-period", type=float, default=VIEWER_PERIOD_S,
+                   help="Seconds between sends to the live viewer (events go at once; docs/viewer.md).")
     p.add_argument("--file-flush-period", type=float, default=FILE_FLUSH_PERIOD_S,
                    help="Seconds between file writes+flushes (≤ 0.5: crash safety).")
     p.add_argument("--no-file-footer", dest="file_footer", action="store_false",
@@ -258,7 +264,8 @@ def main(argv: list[str]) -> int:
     args = parse_node_args(_parser(), argv)
     ns = args.extra
     check_name(ns.participant, "participant")
-    for flag, value in (("--flush-period", ns.flush_period), ("--file-flush-period", ns.file_flush_period)):
+    for flag, value in (("--flush-period", ns.flush_period), ("--file-flush-period", ns.file_flush_period),
+                        ("--viewer-period", ns.viewer_period)):
         if not 0 < value <= 0.5:
             raise UserInputError(f"{flag} {value:g}: expected 0 < seconds ≤ 0.5 (crash safety)")
     record: Path = ns.record
@@ -307,22 +314,31 @@ def main(argv: list[str]) -> int:
                                             kind=kind, level="warning", text=text))
 
     pending: list[Any] = []
-    lag = _LagProbe(node, ns.flush_period)
+    lag = _LagProbe(node, ns.viewer_period)
     live = LiveDecimator()
 
-    def flush() -> None:
+    live_pending: list[Any] = []
+    live_sent = [0.0]
+
+    def flush(urgent: bool = False) -> None:
         batch = mapper.take()
         if "viewer" in logger.streams:
-            logger.write(live.take(batch), ("viewer",))  # columns go out as sent: no flush needed
+            live_pending.append(live.take(batch))
+            now = time.monotonic()
+            if urgent or now - live_sent[0] >= ns.viewer_period - 1e-3:
+                # columns go out as sent: no flush needed
+                logger.write(concat_batches(live_pending), ("viewer",))
+                live_pending.clear()
+                live_sent[0] = now
             lag.probe(logger.streams.get("viewer"))
         pending.append(batch)
 
     def at_once(handler: Any) -> Any:
-        """Events, state changes, operator actions: to the viewer now, not at the next tick."""
+        """Events, state changes, operator actions: to the viewer now, not at the next send."""
         def run(msg: Any) -> None:
             handler(msg)
             if mapper.urgent:
-                flush()
+                flush(urgent=True)
         return run
 
     def flush_file() -> None:

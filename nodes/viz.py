@@ -1,9 +1,11 @@
 """The viz node: every bus message of the session → the .rrd recording (always) and a live viewer (optional).
 
 A thin shell (DESIGN §3.1): ``magrehab.viz.mapping.VizMapper`` decides what to log, ``magrehab.viz.logger.RerunLogger``
-sends it. Messages are gathered per entity and sent as columns every ``--flush-period`` (0.1 s); the file stream
-is flushed to the OS at the same time, so a SIGKILL of this node loses at most ~0.1 s (the file then has no
-footer: ``magrehab recover FILE``). The viewer is a separate stream of the same recording: if it dies or
+sends it. Two streams (docs/viewer.md): the file gets every message at full rate, written and flushed to the OS
+every ``--file-flush-period`` (0.5 s), so a SIGKILL of this node loses at most ~0.5 s (the file then has no
+footer: ``magrehab recover FILE``); the live viewer gets them min/max-decimated (``magrehab.viz.decimate``),
+one entity per plot, every ``--viewer-period`` (0.25 s), events at once. The viewer is a separate stream of the
+same recording: if it dies or
 disconnects, a warning Event goes on the bus and into the recording's event log, the viewer stream is
 dropped, and the recording goes on (docs/recordings.md).
 
@@ -68,7 +70,8 @@ from magrehab.viz.viewer import (
 NODE_NAME = "viz"
 LINE_PREFIX = "magrehab-viz: "
 FLUSH_PERIOD_S = 0.05
-"""Gather messages into batches of 50 ms; each goes to the live viewer decimated (``magrehab.viz.decimate``)."""
+"""Gather messages into batches of 50 ms, decimated for the live viewer (``magrehab.viz.decimate``) and sent to
+it every ``VIEWER_PERIOD_S``; the full-rate batches go to the file every ``FILE_FLUSH_PERIOD_S``."""
 FILE_FLUSH_PERIOD_S = 0.5
 """Write and flush the file every 500 ms (the batches since the last write, full rate, as one chunk per entity):
 a killed node loses ≤ ~0.5 s; fewer, larger chunks cost less CPU, load faster and take less room (each chunk

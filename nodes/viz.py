@@ -76,7 +76,7 @@ FILE_FLUSH_PERIOD_S = 0.5
 """Write and flush the file every 500 ms (the batches since the last write, full rate, as one chunk per entity):
 a killed node loses ≤ ~0.5 s; fewer, larger chunks cost less CPU, load faster and take less room (each chunk
 costs ~1-2 kB of schema: at 250 ms they were most of the file)."""
-VIEWER_PERIOD_S = 0.25
+VIEWER_PERIOD_S = 0.5
 """Send the live viewer's decimated batches every 250 ms (events at once): each send is ~10 messages, and a
 web viewer rendering in software takes in only ~10 messages a second here (docs/viewer.md); ≤ 0.25 s of it is
 batching, inside the 1 s lag budget."""

@@ -7,7 +7,9 @@ first line (default 30 s, at least 20); Ctrl-C to the launcher, as an operator w
 - **data on screen**: the x1, x2 and offset plots each show at least ``--min-curve-s`` (10) seconds of curve,
   measured in their plot areas (``magrehab.viz.screenshot_check``: pixels of the filters' colours);
 - **lag**: the viewer's lag the viz node measured at that time (its ``viewer_lag_ms`` status, read back from the
-  recording) is at most ``--max-lag-s`` (1 s).
+  recording) is at most ``--max-lag-s`` (1 s); and so is the picture's own lag while it can be read from it
+  (while the plots' 20 s window still shows the first sample, the curve's length is the device time on screen:
+  the session's span at the capture minus it is how far behind the picture is).
 
 It exits 1 when a check fails (the picture is still written, with the figures printed), 2 with one line when
 Chromium is missing or the session does not come up. ``--annotate OUT``: a copy with the checked areas and
@@ -63,7 +65,31 @@ def viewer_lag_s(record: Path, at_wall_ns: int) -> float | None:
     return before[-1] / 1000 if before else None
 
 
-def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: float) -> None:
+def session_span_s(record: Path, at_wall_ns: int) -> float | None:
+    """Device time from the session's first recorded sample to the last one received by ``at_wall_ns``."""
+    from magrehab.viz.recordings import read_recording
+
+    try:
+        s = read_recording(record, kinds=("sample",)).samples
+    except Exception:
+        return None
+    if not len(s.get("seq", ())):
+        return None
+    seen = s["device_time_us"][s["host_rx_ns"] <= at_wall_ns]
+    return float(seen[-1] - s["device_time_us"][0]) * 1e-6 if len(seen) else 0.0
+
+
+def on_screen_lag_s(span_s: float | None, curve_s: float, window_s: float) -> float | None:
+    """How far behind the session the picture is: while the plots' window still shows the first sample (the
+    curve covers less than the window), the curve's length is the device time on screen since that sample;
+    the session's span at the capture minus it is the lag. None once the window is full (not measurable so)."""
+    if span_s is None or curve_s >= window_s - 0.5:
+        return None
+    return max(0.0, span_s - curve_s)
+
+
+def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: float,
+             screen_lag_s: float | None = None) -> None:
     """The screenshot with the checked plot areas and a caption per panel."""
     import matplotlib
 
@@ -94,7 +120,8 @@ def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: floa
     for x, y, text in notes:
         ax.text(x, y, text, color="black", fontsize=8, bbox={"facecolor": "yellow", "alpha": 0.85, "pad": 3})
     lag = "n/a" if lag_s is None else f"{lag_s:.2f} s"
-    ax.text(w - 10, h - 10, f"{at_s:.0f} s into a 200 Hz session; viewer lag (viz node) {lag}", ha="right",
+    behind = "" if screen_lag_s is None else f"; the picture is {screen_lag_s:.1f} s behind the session"
+    ax.text(w - 10, h - 10, f"{at_s:.0f} s into a 200 Hz session; viewer lag (viz node) {lag}{behind}", ha="right",
             color="black", fontsize=9, bbox={"facecolor": "white", "alpha": 0.9, "pad": 3})
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
@@ -162,18 +189,26 @@ def main(argv: list[str] | None = None) -> int:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+    from magrehab.viz.blueprint import WINDOW_S
+
     checks = check_plots(_rgb(ns.out))
     lag = viewer_lag_s(record, shot_wall_ns[0]) if shot_wall_ns else None
+    span = session_span_s(record, shot_wall_ns[0]) if shot_wall_ns else None
+    x1_curve = next(c.seconds for c in checks if c.name == "x1")
+    screen_lag = on_screen_lag_s(span, x1_curve, WINDOW_S)
     result = {"png": str(ns.out), "seconds_into_session": round(at_s, 1), "rate_hz": ns.rate_hz,
               "curve_s": {c.name: round(c.seconds, 1) for c in checks},
-              "viewer_lag_s": lag, "recording": str(record), "session_exit": proc.returncode}
+              "viewer_lag_s": lag, "session_span_s": span, "on_screen_lag_s": screen_lag,
+              "recording": str(record), "session_exit": proc.returncode}
     print(json.dumps(result))
     if ns.annotate is not None:
-        annotate(ns.out, ns.annotate, checks, lag, at_s)
+        annotate(ns.out, ns.annotate, checks, lag, at_s, screen_lag)
     failed = [f"{c.name} plot shows {c.seconds:.1f} s of curve (< {ns.min_curve_s:g})" for c in checks
               if c.seconds < ns.min_curve_s]
     if lag is None or lag > ns.max_lag_s:
         failed.append(f"viewer lag {lag} s (> {ns.max_lag_s:g} s or not measured)")
+    if screen_lag is not None and screen_lag > ns.max_lag_s:
+        failed.append(f"the picture is {screen_lag:.1f} s behind the session (> {ns.max_lag_s:g} s)")
     if failed:
         sys.stderr.write(f"screenshot_live_session: error: {ns.out}: {'; '.join(failed)}\n")
         return 1

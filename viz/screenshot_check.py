@@ -6,7 +6,8 @@ so the plots' places follow from its shares: the plots take the left ``PLOTS_COL
 (below the viewer's top bar, above its collapsed time panel), stacked by ``PLOT_ROW_SHARES``. Inside each
 plot, away from its title bar, axis labels and legend, a column of pixels "has curve" when it holds a pixel
 of one of the plot's series colours. With the plots' ``WINDOW_S``-second time window, the fraction of the
-plot's width that has curve × ``WINDOW_S`` is how many seconds of curve are on screen; a box counts only if
+plot's width that has curve (a series colour, or any ink standing out from the plot's background: overlapping
+lines blend) × ``WINDOW_S`` is how many seconds of curve are on screen; a box counts only if
 it holds our legend (the three filters' coloured dots), so text or another page cannot pass for a plot.
 """
 
@@ -86,6 +87,21 @@ def curve_mask(rgb: np.ndarray, colors: tuple[tuple[int, int, int], ...], tol: i
     return mask
 
 
+INK_CONTRAST = 60
+"""A pixel differing from the plot's background by more than this (any channel) is drawn data: overlapping
+series blend into colours of their own (four x1 lines on top of each other are dark teal), grid lines differ by
+< 30 and the labels are outside the plot area."""
+
+
+def ink_mask(box: np.ndarray) -> np.ndarray:
+    """Pixels of ``box`` that stand out from its background (its most common colour), in either theme."""
+    px = box[..., :3].astype(np.int16)
+    flat = px.reshape(-1, 3)
+    colors, counts = np.unique(flat, axis=0, return_counts=True)
+    bg = colors[np.argmax(counts)]
+    return (np.abs(px - bg) > INK_CONTRAST).any(axis=-1)
+
+
 def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S) -> list[PlotCheck]:
     """Seconds of curve on screen in the x1, x2 and offset plots of a viewer screenshot (``rgb``: H × W × 3, uint8)."""
     h, w = rgb.shape[:2]
@@ -98,7 +114,7 @@ def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S) -> list[PlotCheck]:
         # A plot of ours has its legend with the three filters' dots: without it (the welcome page, whose big
         # black text would pass for a curve, or a layout without data) nothing in the box counts.
         is_plot = all(curve_mask(legend, (c,), tol=25).sum() >= 3 for c in _FILTERS)
-        mask = curve_mask(box, PLOT_COLORS[name])
+        mask = curve_mask(box, PLOT_COLORS[name]) | ink_mask(box)
         mask[:legend_h, :legend_w] = False  # the legend's coloured dots are not a curve
         cols = mask.any(axis=0)
         frac = float(cols.mean()) if cols.size and is_plot else 0.0

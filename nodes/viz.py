@@ -4,7 +4,7 @@ A thin shell (DESIGN §3.1): ``magrehab.viz.mapping.VizMapper`` decides what to 
 sends it. Two streams (docs/viewer.md): the file gets every message at full rate, written and flushed to the OS
 every ``--file-flush-period`` (0.5 s), so a SIGKILL of this node loses at most ~0.5 s (the file then has no
 footer: ``magrehab recover FILE``); the live viewer gets them min/max-decimated (``magrehab.viz.decimate``),
-one entity per plot, every ``--viewer-period`` (0.25 s), events at once. The viewer is a separate stream of the
+one entity per plot, every ``--viewer-period`` (0.5 s), events at once. The viewer is a separate stream of the
 same recording: if it dies or
 disconnects, a warning Event goes on the bus and into the recording's event log, the viewer stream is
 dropped, and the recording goes on (docs/recordings.md).
@@ -77,9 +77,9 @@ FILE_FLUSH_PERIOD_S = 0.5
 a killed node loses ≤ ~0.5 s; fewer, larger chunks cost less CPU, load faster and take less room (each chunk
 costs ~1-2 kB of schema: at 250 ms they were most of the file)."""
 VIEWER_PERIOD_S = 0.5
-"""Send the live viewer's decimated batches every 250 ms (events at once): each send is ~10 messages, and a
-web viewer rendering in software takes in only ~10 messages a second here (docs/viewer.md); ≤ 0.25 s of it is
-batching, inside the 1 s lag budget."""
+"""Send the live viewer's decimated batches every 500 ms (events at once): each send is ~10 messages, and a
+web viewer rendering in software takes in only ~10 messages a second here (docs/viewer.md; at 250 ms it fell
+further behind); ≤ 0.5 s of the 1 s lag budget is this batching."""
 LAG_PROBE_PERIOD_S = 1.0
 """How often the viewer's lag is measured (a blocking flush of the viewer stream, off the handler thread)."""
 LAG_PROBE_TIMEOUT_S = 5.0

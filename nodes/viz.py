@@ -1,9 +1,11 @@
 """The viz node: every bus message of the session → the .rrd recording (always) and a live viewer (optional).
 
 A thin shell (DESIGN §3.1): ``magrehab.viz.mapping.VizMapper`` decides what to log, ``magrehab.viz.logger.RerunLogger``
-sends it. Messages are gathered per entity and sent as columns every ``--flush-period`` (0.1 s); the file stream
-is flushed to the OS at the same time, so a SIGKILL of this node loses at most ~0.1 s (the file then has no
-footer: ``magrehab recover FILE``). The viewer is a separate stream of the same recording: if it dies or
+sends it. Two streams (docs/viewer.md): the file gets every message at full rate, written and flushed to the OS
+every ``--file-flush-period`` (0.5 s), so a SIGKILL of this node loses at most ~0.5 s (the file then has no
+footer: ``magrehab recover FILE``); the live viewer gets them min/max-decimated (``magrehab.viz.decimate``),
+one entity per plot, every ``--viewer-period`` (0.5 s), events at once. The viewer is a separate stream of the
+same recording: if it dies or
 disconnects, a warning Event goes on the bus and into the recording's event log, the viewer stream is
 dropped, and the recording goes on (docs/recordings.md).
 
@@ -52,18 +54,35 @@ from magrehab.contracts.messages import (
 from magrehab.contracts.node_args import node_main, node_parser, open_node, parse_node_args
 from magrehab.contracts.node_status import final_status_line, report_status_every
 from magrehab.viz.blueprint import session_blueprint
+from magrehab.viz.decimate import LiveDecimator
 from magrehab.viz.logger import RerunLogger, file_sink, grpc_sink, open_stream
-from magrehab.viz.mapping import DisplayLimits, RailGeometry, VizMapper, concat_batches
+from magrehab.viz.mapping import DisplayLimits, VizMapper, concat_batches, rail_geometry
 from magrehab.viz.recordings import CLOSED_ENTITY
-from magrehab.viz.viewer import DEFAULT_MEMORY_LIMIT, ViewerProcess, ViewerSpec, has_display, reachable
+from magrehab.viz.viewer import (
+    DEFAULT_MEMORY_LIMIT,
+    ViewerProcess,
+    ViewerSpec,
+    check_bind,
+    has_display,
+    reachable,
+)
 
 NODE_NAME = "viz"
 LINE_PREFIX = "magrehab-viz: "
-FLUSH_PERIOD_S = 0.1
-"""Send to the live viewer every 100 ms: the plots stay fluid."""
-FILE_FLUSH_PERIOD_S = 0.25
-"""Write and flush the file every 250 ms: a killed node loses ≤ ~0.3 s; fewer, larger chunks than the viewer's
-(each chunk costs ~1-2 kB of schema: at 100 ms the file was ~5x larger)."""
+FLUSH_PERIOD_S = 0.05
+"""Gather messages into batches of 50 ms, decimated for the live viewer (``magrehab.viz.decimate``) and sent to
+it every ``VIEWER_PERIOD_S``; the full-rate batches go to the file every ``FILE_FLUSH_PERIOD_S``."""
+FILE_FLUSH_PERIOD_S = 0.5
+"""Write and flush the file every 500 ms (the batches since the last write, full rate, as one chunk per entity):
+a killed node loses ≤ ~0.5 s; fewer, larger chunks cost less CPU, load faster and take less room (each chunk
+costs ~1-2 kB of schema: at 250 ms they were most of the file)."""
+VIEWER_PERIOD_S = 0.5
+"""Send the live viewer's decimated batches every 500 ms (events at once): each send is ~10 messages, and a
+web viewer rendering in software takes in only ~10 messages a second here (docs/viewer.md; at 250 ms it fell
+further behind); ≤ 0.5 s of the 1 s lag budget is this batching."""
+LAG_PROBE_PERIOD_S = 1.0
+"""How often the viewer's lag is measured (a blocking flush of the viewer stream, off the handler thread)."""
+LAG_PROBE_TIMEOUT_S = 5.0
 FILE_FLUSH_TIMEOUT_S = 2.0
 VIEWER_CHECK_PERIOD_S = 1.0
 FINAL_FLUSH_TIMEOUT_S = 10.0
@@ -131,6 +150,8 @@ def _parser() -> Any:
     p.add_argument("--scenario", type=Path, default=None)
     p.add_argument("--sim", action="store_true", help="The session runs on the simulated platform.")
     p.add_argument("--flush-period", type=float, default=FLUSH_PERIOD_S, help="Seconds between viewer sends.")
+    p.add_argument("--viewer-period", type=float, default=VIEWER_PERIOD_S,
+                   help="Seconds between sends to the live viewer (events go at once; docs/viewer.md).")
     p.add_argument("--file-flush-period", type=float, default=FILE_FLUSH_PERIOD_S,
                    help="Seconds between file writes+flushes (≤ 0.5: crash safety).")
     p.add_argument("--no-file-footer", dest="file_footer", action="store_false",
@@ -209,11 +230,45 @@ def _close_quietly(rec: Any) -> None:
     threading.Thread(target=run, daemon=True, name="viewer-close").start()
 
 
+class _LagProbe:
+    """The live viewer's lag, in the node's status (``viewer_lag_ms``, shown by the session's panel).
+
+    About once a second, off the handler thread: the time a blocking flush of the viewer stream takes (until
+    everything sent so far is in the viewer's hands), plus the age of the oldest row of a batch when it was
+    sent (one batch period). A viewer that does not keep up makes the flush, and so the lag, grow.
+    """
+
+    def __init__(self, node: Any, batch_period_s: float) -> None:
+        self.node = node
+        self.batch_period_s = batch_period_s
+        self.busy = False
+        self.next_s = 0.0
+
+    def probe(self, rec: Any) -> None:
+        now = time.monotonic()
+        if rec is None or self.busy or now < self.next_s:
+            return
+        self.busy, self.next_s = True, now + LAG_PROBE_PERIOD_S
+
+        def run() -> None:
+            t0 = time.monotonic()
+            try:
+                rec.flush(timeout_sec=LAG_PROBE_TIMEOUT_S)
+                lag_s = time.monotonic() - t0 + self.batch_period_s
+                self.node.counters["viewer_lag_ms"] = round(lag_s * 1000)
+            except Exception:  # a viewer going away: check_viewer reports it
+                self.node.counters["viewer_lag_ms"] = round(LAG_PROBE_TIMEOUT_S * 1000)
+            finally:
+                self.busy = False
+        threading.Thread(target=run, daemon=True, name="viewer-lag").start()
+
+
 def main(argv: list[str]) -> int:
     args = parse_node_args(_parser(), argv)
     ns = args.extra
     check_name(ns.participant, "participant")
-    for flag, value in (("--flush-period", ns.flush_period), ("--file-flush-period", ns.file_flush_period)):
+    for flag, value in (("--flush-period", ns.flush_period), ("--file-flush-period", ns.file_flush_period),
+                        ("--viewer-period", ns.viewer_period)):
         if not 0 < value <= 0.5:
             raise UserInputError(f"{flag} {value:g}: expected 0 < seconds ≤ 0.5 (crash safety)")
     record: Path = ns.record
@@ -224,9 +279,9 @@ def main(argv: list[str]) -> int:
     except OSError as e:
         raise UserInputError(f"--record {record}: cannot create its folder: {e.strerror}") from None
     spec = ViewerSpec.parse(ns.viewer, has_display=has_display())
+    check_bind(ns.bind)
     params = load_platform(args.platform)
-    rail = RailGeometry(length_m=params.rail.length_m, interrupters_m=tuple(params.rail.photo_interrupters_m),
-                        end_stops_m=params.rail.end_stops_m, laser_position_m=params.laser.position_m)
+    rail = rail_geometry(params)
     limits = DisplayLimits(critical_offset_m=ns.critical_offset_m, warning_offset_m=ns.warning_offset_m,
                            peak_force_n=ns.peak_force_n, prealarm_force_n=ns.prealarm_force_n)
     recording_id = str(uuid.uuid4())
@@ -235,7 +290,7 @@ def main(argv: list[str]) -> int:
     blueprint = session_blueprint()
 
     mapper = VizMapper(limits, rail)
-    logger = RerunLogger(rail)
+    logger = RerunLogger(rail, limits)
     sink = file_sink(record) if ns.file_footer else _footerless_file_sink(record)
     logger.attach("file", open_stream(recording_id, sink, blueprint), meta, name)
     logger.flush("file", FILE_FLUSH_TIMEOUT_S)
@@ -247,7 +302,8 @@ def main(argv: list[str]) -> int:
         mapper.note(f"viewer did not start ({viewer.describe()}); the recording has everything")
         viewer.lost_reported = True
     elif spec.mode != "none":
-        logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint), meta, name)
+        logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint, live=True), meta, name,
+                      live=True)
     _say(f"viewer {viewer.describe()}")
 
     node = open_node(args, NODE_NAME)
@@ -261,12 +317,32 @@ def main(argv: list[str]) -> int:
                                             kind=kind, level="warning", text=text))
 
     pending: list[Any] = []
+    lag = _LagProbe(node, ns.viewer_period)
+    live = LiveDecimator()
 
-    def flush() -> None:
+    live_pending: list[Any] = []
+    live_sent = [0.0]
+
+    def flush(urgent: bool = False) -> None:
         batch = mapper.take()
-        logger.write(batch, ("viewer",))
-        logger.flush("viewer", 0.0)
+        if "viewer" in logger.streams:
+            live_pending.append(live.take(batch))
+            now = time.monotonic()
+            if urgent or now - live_sent[0] >= ns.viewer_period - 1e-3:
+                # columns go out as sent: no flush needed
+                logger.write(concat_batches(live_pending), ("viewer",))
+                live_pending.clear()
+                live_sent[0] = now
+            lag.probe(logger.streams.get("viewer"))
         pending.append(batch)
+
+    def at_once(handler: Any) -> Any:
+        """Events, state changes, operator actions: to the viewer now, not at the next send."""
+        def run(msg: Any) -> None:
+            handler(msg)
+            if mapper.urgent:
+                flush(urgent=True)
+        return run
 
     def flush_file() -> None:
         flush()
@@ -285,17 +361,20 @@ def main(argv: list[str]) -> int:
             warn("viewer_lost", f"{reason}: live view stopped; the recording continues in {record} "
                                 f"(open it with `rerun {record}`)")
         elif reason is None and not attached and spec.mode == "connect":
-            logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint), meta, name)
+            logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint, live=True), meta, name,
+                      live=True)
             warn("viewer_back", f"viewer at {viewer.url} reachable again: live from now on, earlier data "
                                 f"only in {record}")
 
     handlers: list[tuple[str, type, Any]] = [
         (keys.sample, Sample, mapper.on_sample), (keys.estimate, Estimate, mapper.on_estimate),
         (keys.setpoint, Setpoint, mapper.on_setpoint), (keys.command, Command, mapper.on_command),
-        (keys.supervisor_state, SupervisorState, mapper.on_supervisor_state), (keys.truth, Truth, mapper.on_truth),
-        (keys.events, Event, mapper.on_event), (keys.device_event, DeviceEvent, mapper.on_device_event),
-        (keys.link_status, LinkStatus, mapper.on_link_status), (keys.control, Control, mapper.on_control),
-        (keys.inject, Inject, mapper.on_inject),
+        (keys.supervisor_state, SupervisorState, at_once(mapper.on_supervisor_state)),
+        (keys.truth, Truth, mapper.on_truth),
+        (keys.events, Event, at_once(mapper.on_event)),
+        (keys.device_event, DeviceEvent, at_once(mapper.on_device_event)),
+        (keys.link_status, LinkStatus, mapper.on_link_status), (keys.control, Control, at_once(mapper.on_control)),
+        (keys.inject, Inject, at_once(mapper.on_inject)),
     ]
     try:
         for key, type_, handler in handlers:

@@ -93,7 +93,9 @@ def has_footer(path: Path) -> bool:
             f.seek(0, os.SEEK_END)
             size = f.tell()
             f.seek(max(0, size - FOOTER_TAIL_BYTES))
-            return FOOTER_MAGIC in f.read()
+            tail = f.read()
+            # the file ends with the magic and a 4-byte version: a file cut by even a few bytes has none
+            return len(tail) >= len(FOOTER_MAGIC) + 4 and tail[-len(FOOTER_MAGIC) - 4:-4] == FOOTER_MAGIC
     except OSError:
         return False
 
@@ -195,16 +197,21 @@ def read_recording(path: str | Path, kinds: tuple[str, ...] | None = None) -> Re
                 per_entity.setdefault(kind, []).append(c.to_record_batch())
         elif entity.startswith("/events"):
             texts.append((entity, c.to_record_batch()))
-    rec = Recording(path=p, meta=json.loads(meta_text) if meta_text else {}, finished=closed or has_footer(p))
+    # finished: a footer, or (no footer) the clean-close marker as the very last message; a marker somewhere
+    # in a file cut short (a compacted file missing its footer's last bytes) is not enough
+    finished = has_footer(p) or (closed and closed_cleanly(p))
+    rec = Recording(path=p, meta=json.loads(meta_text) if meta_text else {}, finished=finished)
     for kind, batches in per_entity.items():
-        rec.raw[kind] = _columns(batches)
+        rec.raw[kind] = _columns(batches, kind)
     rec.text_log = _text_rows(texts)
     return rec
 
 
-def _columns(batches: list[Any]) -> dict[str, np.ndarray]:
-    """Concatenate an entity's chunks, in logging order (RowId), each one-value list cell → its value."""
+def _columns(batches: list[Any], kind: str = "") -> dict[str, np.ndarray]:
+    """Concatenate an entity's chunks, in logging order (RowId), each one-value list cell → its value; a
+    ``RAW_COLUMN`` of whole messages (msgpack) is unpacked into one column per field."""
     import pyarrow as pa
+    from magrehab.viz.mapping import KIND_TYPES, RAW_COLUMN, unpack_raw
 
     table = pa.concat_tables([pa.Table.from_batches([b]) for b in batches], promote_options="default")
     order = np.argsort(np.asarray(table.column(_ROW_ID).to_pylist(), dtype=object), kind="stable")
@@ -214,6 +221,14 @@ def _columns(batches: list[Any]) -> dict[str, np.ndarray]:
         if name == _ROW_ID:
             continue
         col = table.column(name).combine_chunks()
+        if name == RAW_COLUMN and kind in KIND_TYPES:
+            if pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+                col = col.flatten()
+            try:
+                out.update(unpack_raw(kind, col.to_pylist()))
+            except (ValueError, TypeError) as e:  # msgspec's DecodeError/ValidationError are ValueErrors
+                raise UserInputError(f"/raw/{kind}: a recorded message does not decode: {e}") from None
+            continue
         if name == "device_time":
             out["log_device_time_ns"] = col.cast(pa.int64()).to_numpy()
             continue
@@ -316,9 +331,10 @@ def finalize(path: Path) -> tuple[bool, str]:
 
     Why: the live file is written without a footer (its manifest would grow the viz node's memory for the
     whole session, docs/recordings.md), yet a normally ended session's file must pass ``rerun rrd verify`` as
-    it is. The merged file replaces the original only once it verifies; on any failure the original stays
-    (``recover`` still works on it). (``rerun rrd optimize`` would also compact the chunks, but the chunks it
-    writes are read back here with index and component columns of different lengths.) Returns (done, line).
+    it is. ``rerun rrd optimize`` also compacts the chunks (the sample: 1 537 → 76, 6.2 → 4.4 MiB), so a viewer
+    has ~20x fewer messages to take in (docs/viewer.md); the raw messages, one ``msgpack`` cell each, read back
+    identical. The new file replaces the original only once it verifies; on any failure the original stays
+    (``recover`` still works on it). Returns (done, line).
     """
     if has_footer(path) or not closed_cleanly(path):
         return False, "left as it is (has a footer already, or did not close cleanly)"
@@ -329,17 +345,33 @@ def finalize(path: Path) -> tuple[bool, str]:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".part", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            r = _run_cli(["rrd", "merge", str(path)], stdout=f)
+            r = _run_cli(["rrd", "optimize", str(path)], stdout=f)
         if r.returncode != 0:
-            return False, f"rerun rrd merge failed: {_last_line(r.stderr)}"
+            return False, f"rerun rrd optimize failed: {_last_line(r.stderr)}"
         ok, line = verify(Path(tmp))
         if not ok:
-            return False, f"the merged file does not verify: {line}"
+            return False, f"the compacted file does not verify: {line}"
         os.replace(tmp, path)
-        return True, "footer written (rerun rrd merge); rerun rrd verify accepts it"
+        return True, "compacted with its footer (rerun rrd optimize); rerun rrd verify accepts it"
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def check_rrd_header(path: Path) -> None:
+    """UserInputError (one line) unless ``path`` starts like a Rerun recording and holds at least one message
+    after its stream header (an empty file, a text file, a header alone: nothing to recover or read)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(_STREAM_HEADER_BYTES + _MSG_HEADER.size)
+    except OSError as e:
+        raise UserInputError(f"{path}: cannot read it: {e.strerror}") from None
+    if not head:
+        raise UserInputError(f"{path}: empty file, not a Rerun recording")
+    if not head.startswith(b"RRF2"):
+        raise UserInputError(f"{path}: not a Rerun recording (it does not start with the RRD header)")
+    if len(head) < _STREAM_HEADER_BYTES + _MSG_HEADER.size:
+        raise UserInputError(f"{path}: a Rerun header and no data: nothing to recover")
 
 
 def recover(path: str | Path, out: str | Path | None = None) -> Path:
@@ -350,6 +382,7 @@ def recover(path: str | Path, out: str | Path | None = None) -> Path:
     src = Path(path)
     if not src.is_file():
         raise UserInputError(f"{src}: recording not found")
+    check_rrd_header(src)
     dst = Path(out) if out is not None else src.with_name(src.stem + ".recovered.rrd")
     if dst.resolve() == src.resolve():
         raise UserInputError(f"-o {dst}: must differ from the input (the original is never modified)")

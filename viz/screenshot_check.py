@@ -1,0 +1,125 @@
+"""Does a screenshot of the viewer show data? Pixel analysis of the plot areas (pure: an RGB array in, figures out).
+
+Why pixels: the web viewer draws everything on one canvas (no DOM to query), and a picture of the welcome page,
+of the layout without data, or of a stalled viewer must fail. The layout is ours (``magrehab.viz.blueprint``),
+so the plots' places follow from its shares: the plots take the left ``PLOTS_COLUMN_SHARE`` of the viewport
+(below the viewer's top bar, above its collapsed time panel), stacked by ``PLOT_ROW_SHARES``. Inside each
+plot, away from its title bar, axis labels and legend, a column of pixels "has curve" when it holds a pixel
+of one of the plot's series colours. With the plots' ``WINDOW_S``-second time window, the fraction of the
+plot's width that has curve (a series colour, or any ink standing out from the plot's background: overlapping
+lines blend) × ``WINDOW_S`` is how many seconds of curve are on screen; a box counts only if
+it holds our legend (the three filters' coloured dots), so text or another page cannot pass for a plot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from magrehab.viz.blueprint import PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE, WINDOW_S
+
+TOP_BAR_PX = 36
+"""The viewer's top bar (CSS px at device scale 1)."""
+TIME_PANEL_PX = 28
+"""The collapsed time panel at the bottom."""
+TITLE_PX = 28
+"""A view's title bar."""
+AXIS_LEFT_PX = 70
+"""Room for the y-axis labels (and the legend's left edge is inside it: the legend is masked separately)."""
+AXIS_BOTTOM_PX = 22
+RIGHT_PX = 8
+LEGEND_FRACTION = 0.28
+"""The legend box sits in the top-left of a plot: the left 28 % of the plot's height band below the title
+is skipped for the first third of its height."""
+COLOR_TOLERANCE = 40
+"""Max |channel difference| for a pixel to count as a series colour (anti-aliased lines are blended)."""
+
+_FILTERS = ((30, 120, 220), (160, 60, 200), (20, 160, 80))
+_TRUTH = ((0, 0, 0),)
+_ENCODER = ((90, 90, 90),)
+PLOT_COLORS: dict[str, tuple[tuple[int, int, int], ...]] = {
+    "x1": _FILTERS + _ENCODER + _TRUTH, "x2": _FILTERS + _TRUTH, "offset": _FILTERS + _TRUTH}
+"""The series colours of each checked plot (magrehab.viz.logger): the three filters (sensor, sensorless,
+fused), the truth (black: drawn last, it hides the filters where they agree with it) and x1's encoder (grey).
+Inside a plot area, away from its legend, nothing else is that dark: grid lines are light, labels outside."""
+PLOT_ROWS = {"x1": 0, "x2": 1, "offset": 2}
+
+
+@dataclass(frozen=True)
+class PlotCheck:
+    name: str
+    box: tuple[int, int, int, int]
+    """(x0, y0, x1, y1) of the inner plot area checked, in pixels."""
+    covered_fraction: float
+    seconds: float
+
+
+def plot_boxes(width: int, height: int) -> dict[str, tuple[int, int, int, int]]:
+    """Inner plot areas (x0, y0, x1, y1) of the x1, x2 and offset plots in a ``width`` × ``height`` screenshot."""
+    top, bottom = TOP_BAR_PX, height - TIME_PANEL_PX
+    right = int(width * PLOTS_COLUMN_SHARE)
+    total = sum(PLOT_ROW_SHARES)
+    out = {}
+    y = float(top)
+    for i, share in enumerate(PLOT_ROW_SHARES):
+        h = (bottom - top) * share / total
+        for name, row in PLOT_ROWS.items():
+            if row == i:
+                out[name] = (AXIS_LEFT_PX, int(y) + TITLE_PX, right - RIGHT_PX, int(y + h) - AXIS_BOTTOM_PX)
+        y += h
+    return out
+
+
+DARK_NEUTRAL_MAX = 150
+"""Thin black/grey lines (truth, encoder) are anti-aliased to any grey up to about this (grid lines are > 220)."""
+
+
+def curve_mask(rgb: np.ndarray, colors: tuple[tuple[int, int, int], ...], tol: int = COLOR_TOLERANCE) -> np.ndarray:
+    """Pixels (H × W bool) within ``tol`` of any of ``colors``; a black or grey colour among them stands for any
+    dark neutral pixel (its anti-aliased shades)."""
+    px = rgb[..., :3].astype(np.int16)
+    mask = np.zeros(px.shape[:2], dtype=bool)
+    for c in colors:
+        if max(c) - min(c) <= 10 and max(c) <= DARK_NEUTRAL_MAX:
+            mask |= (px.max(-1) - px.min(-1) <= 20) & (px.max(-1) <= DARK_NEUTRAL_MAX)
+        else:
+            mask |= (np.abs(px - np.asarray(c, dtype=np.int16)) <= tol).all(axis=-1)
+    return mask
+
+
+INK_CONTRAST = 60
+"""A pixel differing from the plot's background by more than this (any channel) is drawn data: overlapping
+series blend into colours of their own (four x1 lines on top of each other are dark teal), grid lines differ by
+< 30 and the labels are outside the plot area."""
+
+
+def ink_mask(box: np.ndarray) -> np.ndarray:
+    """Pixels of ``box`` that stand out from its background (its most common colour), in either theme."""
+    px = box[..., :3].astype(np.int16)
+    flat = px.reshape(-1, 3)
+    colors, counts = np.unique(flat, axis=0, return_counts=True)
+    bg = colors[np.argmax(counts)]
+    return (np.abs(px - bg) > INK_CONTRAST).any(axis=-1)
+
+
+def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S) -> list[PlotCheck]:
+    """Seconds of curve on screen in the x1, x2 and offset plots of a viewer screenshot (``rgb``: H × W × 3, uint8)."""
+    h, w = rgb.shape[:2]
+    out = []
+    for name, (x0, y0, x1, y1) in plot_boxes(w, h).items():
+        box = rgb[y0:y1, x0:x1]
+        legend_w = int((x1 - x0) * LEGEND_FRACTION)
+        legend_h = int((y1 - y0) * 0.75)
+        legend = rgb[y0:y1, max(0, x0 - AXIS_LEFT_PX):x0 + legend_w]  # it starts left of the axis
+        # A plot of ours has its legend with the three filters' dots: without it (the welcome page, whose big
+        # black text would pass for a curve, or a layout without data) nothing in the box counts.
+        is_plot = all(curve_mask(legend, (c,), tol=25).sum() >= 3 for c in _FILTERS)
+        mask = curve_mask(box, PLOT_COLORS[name]) | ink_mask(box)
+        mask[:legend_h, :legend_w] = False  # the legend's coloured dots are not a curve
+        cols = mask.any(axis=0)
+        frac = float(cols.mean()) if cols.size and is_plot else 0.0
+        out.append(PlotCheck(name, (x0, y0, x1, y1), frac, frac * window_s))
+    return out
+
+
+__all__ = ["PlotCheck", "check_plots", "curve_mask", "plot_boxes"]

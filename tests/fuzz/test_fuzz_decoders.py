@@ -9,7 +9,7 @@ Inputs are both blind (arbitrary bytes, arbitrary msgpack documents) and structu
 and messages with bytes flipped, truncated or extended, fields given hostile values, CRCs recomputed after
 the mutation so the field validation behind the CRC is reached, one type's tag on another's fields).
 Volumes: the defaults keep this file well under a minute on two shared cores; ``FUZZ_EXAMPLES=100000``
-runs every property that many times (docs/testing.md). Each example runs under a watchdog that dumps
+runs every property that many times (docs/performance.md). Each example runs under a watchdog that dumps
 every thread's stack and exits if one example takes longer than WATCHDOG_S (a hang, even inside C code).
 """
 

@@ -9,7 +9,7 @@ changed to other types, out-of-range, huge, negative, NaN/inf or odd strings; ke
 bytes corrupted into non-UTF-8; truncation; TOML syntax errors; absurd nesting), plus empty files and a
 directory where a file is expected. Volume: DEFAULT_MUTANTS per loader (a few seconds each),
 ``FUZZ_EXAMPLES=N`` for N per loader, ``FUZZ_SEED=S`` for another (reproducible) sequence — a failure
-names the seed and index that rebuild its mutant (docs/testing.md).
+names the seed and index that rebuild its mutant (docs/performance.md).
 """
 
 from __future__ import annotations

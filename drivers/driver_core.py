@@ -2,7 +2,7 @@
 
 No I/O, no Zenoh, no clock of its own: the shell (nodes/driver.py) passes the host's monotonic time
 (``now_s``) and receive stamps (``host_rx_ns``) in, and moves the bytes. That makes every safety rule of the
-driver (DESIGN.md §3.3, docs/driver.md) testable to the microsecond without a port or a bus:
+driver (DESIGN.md §3.3, docs/architecture.md) testable to the microsecond without a port or a bus:
 
 * **Validation.** A bus ``Command`` is forwarded only if the supervisor is alive, its ``seq`` increases, its
   velocity is finite and within ``limits.max_speed_mps``, and it does not drive beyond the travel soft limits

@@ -186,7 +186,7 @@ def mismatch_toml(family: str, level, index: int, rng: np.random.Generator, *, s
             events.append((at, []))
     for at, block in events:
         if block:
-            lines += [""] + block
+            lines += ["", *block]
         else:
             force = rng.uniform(*MISMATCH_SPASM_RANGE_N) * (1 if rng.random() < 0.5 else -1)
             lines += ["", "[[perturbation]]", f"at_s = {at:.2f}", f"force_n = {force:.1f}",

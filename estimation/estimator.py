@@ -11,10 +11,12 @@ replay and in the in-process evaluation, so the same samples always give the sam
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from magrehab.contracts.config import PlatformParams
-from magrehab.estimation.ekf import DIST, V1, X1, X2, CouplingEKF, EkfTuning
+from magrehab.estimation.adaptation import AdaptationTuning, ParameterAdapter
+from magrehab.estimation.ekf import DIST, V1, V2, X1, X2, CouplingEKF, EkfTuning
 from magrehab.estimation.health import LASER_STATUS_VALID, LaserHealth, LaserHealthTuning
 from magrehab.estimation.model import PlatformModel
 
@@ -60,6 +62,10 @@ class EstimatorOutput:
     offset_sigma_m: float
     coupling_force_n: float  # the coupling force as seen through the bottom magnet's force balance
     resets: int = 0
+    # Online adaptation (magrehab.estimation.adaptation): the coupling's peak force as adapted (never used
+    # above the model's by the watchdog) and the encoder's travel-per-revolution scale.
+    peak_force_n: float = math.nan
+    travel_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -77,6 +83,7 @@ class EstimatorTuning:
     # While the sensor-based filter believes the magnets apart, this many consecutive rejected laser
     # readings re-initialise it at the laser (instead of LaserHealthTuning.fail_after_s).
     detached_reset_after_readings: int = 2
+    adaptation: AdaptationTuning = field(default_factory=AdaptationTuning)
 
 
 class _Filter:
@@ -114,6 +121,7 @@ class DualEstimator:
         self._prev_v1 = 0.0
         self.resets = 0
         self.mode = SENSORLESS
+        self.adapter = ParameterAdapter(self.model, params.laser.noise_m, self.tuning.adaptation)
 
     def _init(self, x1_m: float) -> None:
         # At session start the armrest sits on the bottom magnet: both filters start coupled (x2 = x1).
@@ -129,14 +137,20 @@ class DualEstimator:
         self._last_time_us = s.device_time_us
         t_s = s.device_time_us * 1e-6
         assert self.sensor is not None and self.sensorless is not None
+        x1 = self.adapter.travel_scale * s.x1_m
         for f in (self.sensor, self.sensorless):
             f.ekf.propagate(dt, s.motor_force_n)
             f.innovation = [0.0, 0.0]
             f.test_ratio = [0.0, 0.0]
-            self._fuse_encoder(f, s.x1_m)
+            if f.ekf.detached:
+                _decorrelate_top(f.ekf)
+            self._fuse_encoder(f, x1)
         self._laser(s, t_s)
         self._force_balance(s, dt)
         self._recapture(self.sensorless)
+        if not self.health.healthy:  # without the laser the sensor-based filter re-finds the magnet the same way
+            self._recapture(self.sensor)
+        self._adapt()
         self.mode = SENSOR if self.health.healthy else SENSORLESS
         sensor, sensorless = self.sensor.output(), self.sensorless.output()
         fused_filter, fused = (self.sensor, sensor) if self.mode == SENSOR else (self.sensorless, sensorless)
@@ -144,7 +158,37 @@ class DualEstimator:
             seq=s.seq, device_time_us=s.device_time_us, mode=self.mode, sensor=sensor,
             sensorless=sensorless, fused=fused, laser_health=self.health.state,
             offset_m=fused.x1_m - fused.x2_m, offset_sigma_m=fused_filter.ekf.offset_sigma_m,
-            coupling_force_n=self._force_balance_n, resets=self.resets)
+            coupling_force_n=self._force_balance_n, resets=self.resets,
+            peak_force_n=self.adapter.peak_force_n, travel_scale=self.adapter.travel_scale)
+
+    def _coupled(self) -> bool:
+        """Both filters believe the magnets together and the force is well below the peak."""
+        assert self.sensor is not None and self.sensorless is not None
+        return (not self.sensor.ekf.detached and not self.sensorless.ekf.detached
+                and abs(self._force_balance_n) < 0.7 * self.model.peak_force_n)
+
+    def _adapt(self) -> None:
+        """Feed the adaptation; hand its model to the filters when it changed."""
+        assert self.sensor is not None and self.sensorless is not None
+        st = self.sensorless.ekf.state
+        self.adapter.on_sample(st[V2], st[DIST], self._coupled())
+        m = self.adapter.model()
+        if m is not self.sensorless.ekf.model:
+            self.sensor.ekf.model = m
+            self.sensorless.ekf.model = m
+
+    def _laser_adapt(self, s: EstimatorInput) -> None:
+        """A valid laser reading: the travel scale (and coupling gain) learn from it; x1 follows a new scale."""
+        assert self.sensor is not None and self.sensorless is not None
+        before = self.adapter.travel_scale
+        st = self.sensorless.ekf.state
+        self.adapter.on_laser(s.x1_m, s.laser_x2_m, st[X1] - st[X2], self._force_balance_n, self._coupled(),
+                              abs(st[V1]) > self.tuning.adaptation.moving_speed_mps)
+        shift = (self.adapter.travel_scale - before) * s.x1_m
+        if shift:
+            for f in (self.sensor, self.sensorless):  # both magnets: the offset is unchanged
+                f.ekf.x[X1, 0] += shift
+                f.ekf.x[X2, 0] += shift
 
     def _fuse_encoder(self, f: _Filter, x1_m: float) -> None:
         y, var = f.ekf.innovation(X1, x1_m, self.encoder_var_m2)
@@ -160,6 +204,7 @@ class DualEstimator:
         if s.laser_status != LASER_STATUS_VALID:
             self.health.on_invalid(t_s)
             return
+        self._laser_adapt(s)
         f = self.sensor
         assert f is not None
         y, var = f.ekf.innovation(X2, s.laser_x2_m, self.laser_var_m2)
@@ -192,7 +237,7 @@ class DualEstimator:
         """A filter that lost the top magnet re-finds it once the bottom magnet feels the coupling again."""
         if not f.ekf.detached or abs(self._force_balance_n) < self.tuning.recapture_force_n:
             return
-        offset = self.model.coupling.offset_for_force(self._force_balance_n)
+        offset = f.ekf.model.coupling.offset_for_force(self._force_balance_n)
         if offset is None:
             return
         x1 = f.ekf.state[X1]
@@ -200,3 +245,11 @@ class DualEstimator:
         f.ekf.x[DIST, 0] = 0.0
         f.ekf.detached = False
         self.resets += 1
+
+
+def _decorrelate_top(ekf: CouplingEKF) -> None:
+    """Magnets apart: what the encoder says of the bottom magnet says nothing of the top one. Without this the
+    covariance left from the coupled phase lets every encoder update push the lost top magnet's velocity."""
+    p = ekf.P
+    p[X2:DIST, X1:X2] = 0.0
+    p[X1:X2, X2:DIST] = 0.0

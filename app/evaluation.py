@@ -134,6 +134,7 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
         "mode_switches": mode_switches,
         "max_switch_jump_sigma": max_switch_jump_sigma,  # over switches while coupled
         "laser_resets": estimator.resets,
+        "adaptation": estimator.adapter.figures(),
         **safety_figures(supervisor, tracker.episodes),
         "end_stop_hits": end_stop_hits,
         "final_state": str(supervisor.state),
@@ -146,7 +147,8 @@ def supervisor_input(est: EstimatorOutput, device_flags: int) -> SupervisorInput
     return SupervisorInput(seq=est.seq, device_time_us=est.device_time_us, x1_m=est.fused.x1_m,
                            coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
                            sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2], sensor_offset_m=s.x1_m - s.x2_m,
-                           fused_offset_sigma_m=est.offset_sigma_m, device_flags=device_flags)
+                           fused_offset_sigma_m=est.offset_sigma_m, device_flags=device_flags,
+                           peak_force_n=est.peak_force_n)
 
 
 def apply_scheduler_action(scheduler: TrajectoryScheduler, action: str, from_m: float | None) -> None:

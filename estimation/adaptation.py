@@ -7,7 +7,8 @@ four slow parameters matter to the estimates:
   encoder's raw x1; while coupled and the reading consistent; bounds ±5 %.
 - coupling strength (a gain on the force law, so on the peak force): the laser's offset against the bottom
   magnet's force balance (reverse regression, offset on force: unbiased by the laser's noise); while coupled,
-  moving and the force below half the peak; bounds 0.6–1.4 ×.
+  moving and the force below half the peak; and never below what the coupling has been seen to hold (the
+  peak is at least the largest force transmitted while coupled, less the read-out noise); bounds 0.6–1.4 ×.
 - friction level (Coulomb + Stribeck magnitude, the hand's normal load included): the sensorless filter's
   disturbance force against the direction of motion; while coupled and moving; bounds 0.3–3 ×.
 - hand load (top mass): from the friction level, read as the normal load (the friction coefficients taken
@@ -55,6 +56,8 @@ class AdaptationTuning:
     gain_max_rel_sigma: float = 0.1
     # The small-offset regression only holds below this fraction of the model's peak force.
     gain_force_fraction: float = 0.5
+    # A held force counts for this much of the peak (the force balance's read-out noise is ~5 %).
+    held_force_margin: float = 0.9
     # Friction level and hand load: bounds; "moving" is |v| above this (the Stribeck regime, not sticking).
     friction_bounds: tuple[float, float] = (0.3, 3.0)
     hand_load_bounds_kg: tuple[float, float] = (0.0, 5.0)
@@ -106,6 +109,7 @@ class ParameterAdapter:
         self._k0 = model.coupling.stiffness_n_per_m
         self._gain = _Ls1(1.0 / self._k0, 50.0, t.memory_readings)
         self.coupling_gain = 1.0
+        self._gain_floor = 0.0
         # Disturbance ≈ −(f − 1)·|friction_model|·sgn(v) − Δm·a2: two one-parameter fits.
         self._friction = _Ls1(0.0, t.friction_prior_samples, t.disturbance_memory_samples)
         self.friction_scale = 1.0
@@ -139,7 +143,7 @@ class ParameterAdapter:
                 k = 1.0 / (c * self._k0)
                 rel = self._gain.sigma(self.laser_sigma_m) / c
                 if rel < t.gain_max_rel_sigma:
-                    self.coupling_gain = min(t.gain_bounds[1], max(t.gain_bounds[0], k))
+                    self.coupling_gain = min(t.gain_bounds[1], max(t.gain_bounds[0], self._gain_floor, k))
 
     def on_sample(self, v2_mps: float, disturbance_n: float, coupled: bool) -> None:
         """Every sample: the sensorless filter's top-magnet velocity and disturbance force."""
@@ -161,6 +165,14 @@ class ParameterAdapter:
             carriage = self.nominal.m2_kg - self.nominal.hand_load_kg
             lo_kg, hi_kg = t.hand_load_bounds_kg
             self.hand_load_kg = min(hi_kg, max(lo_kg, self.friction_scale * self.nominal.m2_kg - carriage))
+
+    def on_force(self, force_n: float, coupled: bool) -> None:
+        """The coupling held ``force_n`` (force balance) while coupled: its peak is at least that much."""
+        t = self.tuning
+        floor = t.held_force_margin * abs(force_n) / self.nominal.peak_force_n
+        if t.enabled and coupled and floor > self.coupling_gain:
+            self.coupling_gain = min(t.gain_bounds[1], floor)
+            self._gain_floor = self.coupling_gain
 
     # -- read-out -----------------------------------------------------------------------------------------------
     @property

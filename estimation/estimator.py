@@ -171,7 +171,9 @@ class DualEstimator:
         """Feed the adaptation; hand its model to the filters when it changed."""
         assert self.sensor is not None and self.sensorless is not None
         st = self.sensorless.ekf.state
-        self.adapter.on_sample(st[V2], st[DIST], self._coupled())
+        coupled = not self.sensor.ekf.detached and not self.sensorless.ekf.detached
+        self.adapter.on_sample(st[V2], st[DIST], coupled and abs(self._force_balance_n) < 0.7 * self.model.peak_force_n)
+        self.adapter.on_force(self._force_balance_n, coupled)
         m = self.adapter.model()
         if m is not self.sensorless.ekf.model:
             self.sensor.ekf.model = m

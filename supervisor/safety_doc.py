@@ -48,27 +48,23 @@ _WATCHDOG = """
 The estimated offset alone cannot show a detachment: at the force peak the slope is zero, so a force below
 the peak fits two offsets and the sensorless filter stays on the attached branch (DESIGN.md §6). The
 watchdog watches the **coupling force seen through the bottom magnet** (motor force − m1·a1 − b1·v1,
-published by the estimator as `coupling_force_n`), with thresholds that are fractions of the model's
-**peak force Fp** (13.78 N with the shipped parameters), derived at start-up from the platform file:
+published by the estimator as `coupling_force_n`) and the laser, with evidence that does not need the real
+coupling's peak known (docs/detection.md has the table, the derivations and the mismatch-sweep figures):
 
+- armed when the force reaches {arm_fraction:.0%} of the peak limit Fp (13.78 N with the shipped
+  parameters; the estimator's adapted peak when lower, never higher);
 - pre-alarm at {prealarm_fraction:.0%} of Fp (→ `warning`: the motor slows), cleared below
-  {prealarm_clear_fraction:.0%} of Fp once the force has fallen slowly;
-- confirmed detachment when the force collapses to {collapse_fraction:.0%} of the peak it reached within
-  {collapse_window_ms:.0f} ms of that peak (a parting collapses at 100–450 N/s, a voluntary push loses
-  < 16 % in that time),
-  the peak having reached at least {confirm_min_peak_fraction:.0%} of Fp (a real parting passes the
-  coupling's peak; an arm resisting the motion near the pre-alarm level does not);
+  {prealarm_clear_fraction:.0%} once disarmed;
+- confirmed when, armed, the force **collapses** by {collapse_drop:.0%} from its maximum within
+  {collapse_window_ms:.0f} ms (at ≥ {collapse_min_rate_per_s:.0f}× the maximum per second), or falls below
+  {gone_fraction:.0%} of it within {gone_window_ms:.0f} ms (the bottom magnet moving without the top one), or the
+  laser's innovations are rejected (≥ 2 readings in a row) within {laser_after_armed_ms:.0f} ms of being armed;
 - or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
-  offset (the force is flat at its peak and cannot see an offset that passes it and comes back).
+  offset.
 
-A force that stays above the pre-alarm without collapsing is a patient resisting the motion (spasticity),
-not a parting: the warning stays on and the motor stays slowed. A strong spasm that the coupling only just
-holds can fade as fast as a slow parting; we accept that rare false alarm (a recovery that finds the
-magnets together within a second) rather than confirm a real parting late. In nominal use (no spasm) the
-shipped 48 four-minute scenarios give no false alarm.
-
-On the shipped spasm scenarios the confirmation comes 20–35 ms after the true crossing of the critical
-offset (`magrehab evaluate scenarios/spasms`).
+Detection runs in every state (`idle`, `paused`, `done`, `fault` and `estop` included): a detachment there
+is reported as an event; where the state allows it the supervisor goes to `recovering`, and a latched state
+remembers it, so the `reset` (or `resume`) that follows goes through recovery, never straight to motion.
 
 ## Recovery (P-controller)
 
@@ -94,8 +90,11 @@ When estimates stop arriving the supervisor latches a fault and keeps sending ze
 
 def render() -> str:
     w, r, a = WatchdogTuning(), RecoveryTuning(), ArbiterTuning()
-    values = {**dataclasses.asdict(w), **dataclasses.asdict(r),
-              "collapse_window_ms": w.collapse_window_s * 1000, "max_position_sigma_mm": r.max_position_sigma_m * 1000,
+    e = w.evidence
+    values = {**dataclasses.asdict(e), **dataclasses.asdict(r),
+              "collapse_window_ms": e.collapse_window_s * 1000, "gone_window_ms": e.gone_window_s * 1000,
+              "laser_after_armed_ms": e.laser_after_armed_s * 1000,
+              "max_position_sigma_mm": r.max_position_sigma_m * 1000,
               "warning_factor": a.warning_speed_factor}
     return (_INTRO.format(**values) + transition_table_markdown() + "\n```mermaid\n" + mermaid_diagram() + "```\n"
             + _WATCHDOG.format(**values))

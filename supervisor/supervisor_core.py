@@ -46,6 +46,7 @@ class SupervisorInput:
     sensor_offset_m: float
     fused_offset_sigma_m: float
     device_flags: int = 0
+    peak_force_n: float = math.nan  # the estimator's adapted peak force (nan: the model's)
 
 
 @dataclass(frozen=True)
@@ -165,7 +166,8 @@ class SupervisorCore:
         if self.state == State.IDLE and self._autostart and not self.active_faults and not self._start_holds \
                 and self._fire(Trigger.START, t_us, "inputs fresh: starting the protocol"):
             self._actions.append(("start", None))
-        verdict, why = self.watchdog.step(WatchdogInput(t_us, inp.coupling_force_n, inp.sensor_offset_m, laser_ok))
+        verdict, why = self.watchdog.step(WatchdogInput(t_us, inp.coupling_force_n, inp.sensor_offset_m, laser_ok,
+                                                        inp.laser_health, inp.peak_force_n))
         if verdict == "prealarm":
             self._fire(Trigger.PREALARM, t_us, why)
         elif verdict == "prealarm_clear":

@@ -54,8 +54,10 @@ def test_a_strong_slow_push_is_not_a_detachment():
 
 
 def test_a_force_held_high_is_a_warning_not_a_detachment():
-    # A patient resisting the motion holds the force near the limit: warning (slower), no detachment.
-    verdicts = _force_trace(DetachmentWatchdog(LIMITS), [12.0] * 400 + [5.0] * 10)
+    # A patient resisting the motion holds the force near the limit, then relaxes over 0.3 s: warning
+    # (slower), no detachment. (A drop from 12 to 5 N within 5 ms is a collapse: no arm lets go that fast.)
+    relax = [12.0 - 7.0 * k / 60 for k in range(61)]
+    verdicts = _force_trace(DetachmentWatchdog(LIMITS), [12.0] * 400 + relax + [5.0] * 10)
     assert [v for _, v in verdicts] == ["prealarm", "prealarm_clear"]
 
 

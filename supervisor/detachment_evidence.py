@@ -1,0 +1,150 @@
+"""Detachment evidence that holds whatever the platform's parameters: the watchdog's detector (pure).
+
+The model's peak force and critical offset are the platform file's; a real coupling may be 30 % weaker or
+stronger (a weaker magnet, a thicker plate). So no rule here needs the true peak; each reads a change:
+
+- armed: the transmitted force reached ``arm_fraction`` of the (adapted, never above the model's) peak;
+- collapse: the force fell by ``collapse_drop`` from its maximum within ``collapse_window_s``, fast;
+- top mass gone: the bottom magnet's force balance (motor force − m1·a1 − b1·v1, the coupling force) fell
+  below ``gone_fraction`` of that maximum within ``gone_window_s``: the bottom magnet moves alone;
+- laser run: the laser health is ``rejected``/``failed`` (≥ 2 consecutive gate-rejected readings) while
+  armed or within ``laser_after_armed_s`` of it: the coupled model and the laser disagree;
+- laser offset: the healthy laser's offset is past the critical offset;
+- pre-alarm: the force reached ``prealarm_fraction`` of the limit (the model-based warning: slower motion).
+
+A confirmation is any of collapse, top mass gone, laser run (while armed), laser offset. The thresholds are
+fractions of the force's own recent maximum, except the arming and pre-alarm levels, which only has to lie below the
+weakest coupling's peak and above what a resting arm transmits; docs/detection.md gives the derivations
+and the figures on the mismatch sweep.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class EvidenceTuning:
+    # Arming: a fraction of the peak limit. The sweep's weakest coupling (Kd 0.7, plate 1.15) peaks at 0.7 Fp;
+    # 0.5 leaves room for the force balance's lag, and is 7 N on this platform: above a resting arm's
+    # 1–3 N RMS push plus friction (≤ 3 N).
+    arm_fraction: float = 0.6
+    # Collapse: a drop of 20 % from the maximum of the last 60 ms. The slowest parting of the sweep (a spasm
+    # that only just parts, 4–5 cm/s of relative speed) loses 20 % within ~50 ms of the crossing; a spasm
+    # released by a coupling that held it (half-sine ≥ 0.25 s) loses 20 % in ≥ 0.05 s from a flat top too:
+    # so the window starts at the maximum and the drop must also be fast (``collapse_min_rate``).
+    collapse_drop: float = 0.35
+    collapse_window_s: float = 0.050
+    # ... at a mean rate of at least this fraction of the maximum per second over the fall from it.
+    collapse_min_rate_per_s: float = 7.0
+    # Top mass gone: the balance below 25 % of its maximum of the last 100 ms. The parting's tail reaches 25 %
+    # at u = 1 (one tail length, ~5 mm past the peak): ≤ 0.1 s at the slowest parting; a push at the
+    # voluntary band's top (1.5 Hz) takes 0.14 s from its crest to 25 %.
+    gone_fraction: float = 0.25
+    gone_window_s: float = 0.100
+    # Both measure the fall from a *peak*: the window's maximum must also be (within 3 %) the maximum of the
+    # last 150 ms, that is a crest the force rose to, not the far edge of a slope it is already sliding down
+    # (a push's steepest fall loses 25 % in 60 ms, but only after its crest, which lies farther back).
+    peak_window_s: float = 0.150
+    peak_tolerance: float = 0.03
+    # Laser run: rejected readings count within this long after the force was armed (a parting's top magnet
+    # is 2–3 cm away ~0.1 s after the crossing, where the gate rejects it).
+    laser_after_armed_s: float = 0.5
+    # Pre-alarm and its clear level (hysteresis), fractions of the limit.
+    prealarm_fraction: float = 0.70
+    prealarm_clear_fraction: float = 0.60
+    # Laser offset confirmation: the healthy sensor-based offset past this × the critical offset.
+    laser_offset_factor: float = 1.0
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """One step's verdict: which evidence fired (names as in the table), and the reason line."""
+
+    confirmed: str | None  # "collapse" | "top_mass_gone" | "laser_run" | "laser_offset" | None
+    prealarm: bool  # the pre-alarm level is reached now
+    armed: bool
+    reason: str
+
+
+class DetachmentEvidence:
+    """Feed ``step`` per estimate; it keeps the force's recent history (device time only)."""
+
+    def __init__(self, peak_force_n: float, critical_offset_m: float, tuning: EvidenceTuning | None = None) -> None:
+        self.model_peak_n = peak_force_n
+        self.limit_n = peak_force_n
+        self.critical_offset_m = critical_offset_m
+        self.tuning = tuning or EvidenceTuning()
+        self._history: deque[tuple[int, float]] = deque()  # (t_us, |F|) over the longest window
+        self._armed_us: int | None = None  # last time the force was at or above the arming level
+        self._rearm = False
+        self.since_max_s = math.inf
+
+    def set_limit(self, adapted_peak_n: float) -> None:
+        """The adapted peak: limits follow it down, never above the model's."""
+        if math.isfinite(adapted_peak_n) and adapted_peak_n > 0:
+            self.limit_n = min(self.model_peak_n, adapted_peak_n)
+
+    def reset(self) -> None:
+        self._history.clear()
+        self._armed_us = None
+        self.since_max_s = math.inf
+
+    @property
+    def armed(self) -> bool:
+        return self._armed_us is not None
+
+    def _window_max(self, t_us: int, window_s: float) -> tuple[float, int]:
+        lo = t_us - int(window_s * 1e6)
+        best, best_us = 0.0, t_us
+        for tu, f in self._history:
+            if tu >= lo and f > best:
+                best, best_us = f, tu
+        return best, best_us
+
+    def step(self, t_us: int, force_n: float, laser_health: str, laser_offset_m: float | None) -> Evidence:
+        t = self.tuning
+        f = abs(force_n)
+        if laser_offset_m is not None and abs(laser_offset_m) > t.laser_offset_factor * self.critical_offset_m:
+            return self._confirm("laser_offset", f"laser offset {laser_offset_m * 1000:.1f} mm past the critical "
+                                 f"{self.critical_offset_m * 1000:.2f} mm")
+        if not math.isfinite(f):
+            return Evidence(None, False, self.armed, "")
+        arm_n = t.arm_fraction * self.limit_n
+        prealarm = f >= t.prealarm_fraction * self.limit_n
+        if self._rearm:  # after a confirmation: only a new rise to the arming level arms again
+            self._rearm = f >= arm_n
+        elif f >= arm_n:
+            self._armed_us = t_us
+        self._history.append((t_us, f))
+        horizon_us = t_us - int(max(t.collapse_window_s, t.gone_window_s, t.peak_window_s) * 1e6)
+        while self._history[0][0] < horizon_us:
+            self._history.popleft()
+        if self._armed_us is None:
+            return Evidence(None, prealarm, False, "")
+        below_s = (t_us - self._armed_us) * 1e-6  # how long the force has been below the arming level
+        if below_s > t.laser_after_armed_s:
+            self._armed_us = None  # fell slowly, and the laser saw nothing: a push, a held spasm let go
+            return Evidence(None, prealarm, False, "")
+        crest = (1.0 - t.peak_tolerance) * self._window_max(t_us, t.peak_window_s)[0]
+        peak, peak_us = self._window_max(t_us, t.collapse_window_s)
+        self.since_max_s = since = (t_us - peak_us) * 1e-6
+        if peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak \
+                and (peak - f) / peak / since >= t.collapse_min_rate_per_s:
+            return self._confirm("collapse", f"coupling force collapsed {peak:.1f} → {f:.1f} N in "
+                                 f"{since * 1000:.0f} ms")
+        peak, peak_us = self._window_max(t_us, t.gone_window_s)
+        if peak >= max(arm_n, crest) and f <= t.gone_fraction * peak:
+            return self._confirm("top_mass_gone", f"bottom magnet moving alone: coupling force {peak:.1f} → "
+                                 f"{f:.1f} N in {(t_us - peak_us) * 1e-3:.0f} ms")
+        if laser_health in ("rejected", "failed"):
+            return self._confirm("laser_run", f"laser rejected within {below_s * 1000:.0f} ms of a coupling "
+                                 f"force of {arm_n:.1f} N or more")
+        return Evidence(None, prealarm, True, "")
+
+    def _confirm(self, kind: str, reason: str) -> Evidence:
+        self._armed_us = None
+        self._rearm = True
+        return Evidence(kind, False, False, reason)

@@ -49,14 +49,21 @@ class EvidenceTuning:
     # (a push's steepest fall loses 25 % in 60 ms, but only after its crest, which lies farther back).
     peak_window_s: float = 0.150
     peak_tolerance: float = 0.03
+    # The collapse must last this long: the coupled mode rings at ~23 Hz after a held spasm's release, and a
+    # ringing force comes back within half a period (~20 ms); a parted one does not.
+    collapse_hold_s: float = 0.010
+    # A laser run counts only once the force has fallen by ``collapse_drop`` from its maximum since armed
+    # (with 10 % outliers, two rejected readings in a row happen about once a minute while coupled).
     # Laser run: rejected readings count within this long after the force was armed (a parting's top magnet
     # is 2–3 cm away ~0.1 s after the crossing, where the gate rejects it).
     laser_after_armed_s: float = 0.5
     # Pre-alarm and its clear level (hysteresis), fractions of the limit.
     prealarm_fraction: float = 0.70
     prealarm_clear_fraction: float = 0.60
-    # Laser offset confirmation: the healthy sensor-based offset past this × the critical offset.
-    laser_offset_factor: float = 1.0
+    # Laser offset confirmation: the healthy sensor-based offset past this × the critical offset. Not 1.0: on
+    # a coupling stronger than the model the filter's offset overstates the true one by up to 1/1.3 (a held
+    # spasm reads 3.8 mm for a true 3.0); a parting is 10+ mm apart within ~0.1 s, so 25 % costs ~5 ms.
+    laser_offset_factor: float = 1.25
 
 
 @dataclass(frozen=True)
@@ -80,6 +87,9 @@ class DetachmentEvidence:
         self._history: deque[tuple[int, float]] = deque()  # (t_us, |F|) over the longest window
         self._armed_us: int | None = None  # last time the force was at or above the arming level
         self._rearm = False
+        self._armed_max_n = 0.0
+        self._collapse_since_us: int | None = None
+        self._collapse_peak_n = 0.0
         self.since_max_s = math.inf
 
     def set_limit(self, adapted_peak_n: float) -> None:
@@ -90,7 +100,13 @@ class DetachmentEvidence:
     def reset(self) -> None:
         self._history.clear()
         self._armed_us = None
+        self._collapse_since_us = None
         self.since_max_s = math.inf
+
+    @property
+    def collapsing(self) -> bool:
+        """A collapse is under way (waiting for ``collapse_hold_s``)."""
+        return self._collapse_since_us is not None
 
     @property
     def armed(self) -> bool:
@@ -117,7 +133,10 @@ class DetachmentEvidence:
         if self._rearm:  # after a confirmation: only a new rise to the arming level arms again
             self._rearm = f >= arm_n
         elif f >= arm_n:
+            if self._armed_us is None:
+                self._armed_max_n = 0.0
             self._armed_us = t_us
+        self._armed_max_n = max(self._armed_max_n, f)
         self._history.append((t_us, f))
         horizon_us = t_us - int(max(t.collapse_window_s, t.gone_window_s, t.peak_window_s) * 1e6)
         while self._history[0][0] < horizon_us:
@@ -131,20 +150,26 @@ class DetachmentEvidence:
         crest = (1.0 - t.peak_tolerance) * self._window_max(t_us, t.peak_window_s)[0]
         peak, peak_us = self._window_max(t_us, t.collapse_window_s)
         self.since_max_s = since = (t_us - peak_us) * 1e-6
-        if peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak \
+        if self._collapse_since_us is not None:
+            if f > (1.0 - t.collapse_drop) * self._collapse_peak_n:
+                self._collapse_since_us = None  # it came back: ringing, not a parting
+            elif (t_us - self._collapse_since_us) * 1e-6 >= t.collapse_hold_s:
+                return self._confirm("collapse", f"coupling force collapsed {self._collapse_peak_n:.1f} → "
+                                     f"{f:.1f} N and stayed down")
+        elif peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak \
                 and (peak - f) / peak / since >= t.collapse_min_rate_per_s:
-            return self._confirm("collapse", f"coupling force collapsed {peak:.1f} → {f:.1f} N in "
-                                 f"{since * 1000:.0f} ms")
+            self._collapse_since_us, self._collapse_peak_n = t_us, peak
         peak, peak_us = self._window_max(t_us, t.gone_window_s)
         if peak >= max(arm_n, crest) and f <= t.gone_fraction * peak:
             return self._confirm("top_mass_gone", f"bottom magnet moving alone: coupling force {peak:.1f} → "
                                  f"{f:.1f} N in {(t_us - peak_us) * 1e-3:.0f} ms")
-        if laser_health in ("rejected", "failed"):
+        if laser_health in ("rejected", "failed") and f <= (1.0 - t.collapse_drop) * self._armed_max_n:
             return self._confirm("laser_run", f"laser rejected within {below_s * 1000:.0f} ms of a coupling "
                                  f"force of {arm_n:.1f} N or more")
         return Evidence(None, prealarm, True, "")
 
     def _confirm(self, kind: str, reason: str) -> Evidence:
         self._armed_us = None
+        self._collapse_since_us = None
         self._rearm = True
         return Evidence(kind, False, False, reason)

@@ -9,6 +9,7 @@ table (``magrehab docs safety`` / ``transition_table_markdown``) so the drawing 
 - ``warning``    the coupling force is near its limit (pre-alarm): set-point reduced.
 - ``paused``     operator pause: zero velocity, plan kept.
 - ``recovering`` magnets detached (confirmed): the P-controller brings the bottom magnet under the top one.
+  Entered from motion at the detection, or by the resume / reset / start after a detachment seen while still.
 - ``fault``      latched: motor stopped until an operator resets (and the cause has cleared).
 - ``estop``      operator emergency stop: motor stopped at once, latched; reset leads to ``paused``.
 - ``done``       the protocol finished: motor at zero.
@@ -39,7 +40,8 @@ class Trigger(StrEnum):
     RESET = "reset"  # operator, after a fault or an emergency stop (only when the cause has cleared)
     PREALARM = "prealarm"  # coupling force near its peak
     PREALARM_CLEAR = "prealarm_clear"
-    DETACHED = "detached"  # detachment confirmed by the watchdog
+    DETACHED = "detached"  # detachment confirmed by the watchdog (in every state: never asleep)
+    RECOVER = "recover"  # resume, reset or start while the magnets are (known) detached: recovery first
     REATTACHED = "reattached"  # re-attachment confirmed (force + offset band + hold time)
     RECOVERY_FAILED = "recovery_failed"  # timeout, or the top position is not known well enough
     FAULT = "fault"  # liveness, staleness, device end stop, link fault, estimator health
@@ -49,6 +51,7 @@ class Trigger(StrEnum):
 S, T = State, Trigger
 _MOTION = (S.RUNNING, S.WARNING)
 _ACTIVE = (S.IDLE, S.RUNNING, S.WARNING, S.PAUSED, S.RECOVERING, S.DONE)
+_STILL = (S.IDLE, S.PAUSED, S.FAULT, S.ESTOP, S.DONE)
 
 TRANSITIONS: dict[tuple[State, Trigger], State] = {
     (S.IDLE, T.START): S.RUNNING,
@@ -56,7 +59,11 @@ TRANSITIONS: dict[tuple[State, Trigger], State] = {
     (S.PAUSED, T.RESUME): S.RUNNING,
     (S.RUNNING, T.PREALARM): S.WARNING,
     (S.WARNING, T.PREALARM_CLEAR): S.RUNNING,
-    **{(s, T.DETACHED): S.RECOVERING for s in (S.RUNNING, S.WARNING, S.PAUSED, S.IDLE, S.DONE)},
+    **{(s, T.DETACHED): S.RECOVERING for s in _MOTION},
+    # Where no motion is commanded a detachment is reported (an event) and remembered, the state kept; the
+    # resume / reset / start that follows goes through recovery (RECOVER), never straight to motion.
+    **{(s, T.DETACHED): s for s in _STILL},
+    **{(s, T.RECOVER): S.RECOVERING for s in (S.IDLE, S.PAUSED, S.FAULT)},
     (S.RECOVERING, T.REATTACHED): S.RUNNING,
     (S.RECOVERING, T.RECOVERY_FAILED): S.FAULT,
     **{(s, T.FAULT): S.FAULT for s in _ACTIVE},

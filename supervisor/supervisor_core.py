@@ -96,6 +96,9 @@ class SupervisorCore:
         self._last_us = 0
         self._uncertain_since_us: int | None = None
         self.history: list[Transition] = []
+        self.detached_while_still = ""
+        """Why the magnets are believed apart (a detection while nothing moved), until a recovery re-attaches
+        them: the next resume / reset / start goes through recovery."""
 
     @property
     def state(self) -> State:
@@ -130,9 +133,12 @@ class SupervisorCore:
             if tr:
                 self._actions.append(("pause", None))
         elif action == "resume":
-            tr = self._fire(Trigger.RESUME, t_us, "operator resume")
-            if tr:
-                self._actions += [("start", None), ("resume", None)]
+            if self.detached_while_still and self.machine.allows(Trigger.RECOVER):
+                tr = self._recover(t_us, "operator resume")
+            else:
+                tr = self._fire(Trigger.RESUME, t_us, "operator resume")
+                if tr:
+                    self._actions += [("start", None), ("resume", None)]
         elif action == "stop":
             tr = self._fire(Trigger.STOP, t_us, "operator emergency stop")
             if tr:
@@ -146,6 +152,8 @@ class SupervisorCore:
             for k in RESET_CLEARS:
                 self.active_faults.pop(k, None)
             self.watchdog.reset()
+            if self.detached_while_still and self.machine.allows(Trigger.RECOVER):
+                return self._recover(t_us, "operator reset")
             tr = self._fire(Trigger.RESET, t_us, "operator reset")
             if tr and tr.state == State.RUNNING:
                 self._actions += [("start", None), ("replan", self._last_x1_m), ("resume", None)]
@@ -163,18 +171,25 @@ class SupervisorCore:
         laser_ok = inp.laser_health == "ok"
         self._device_faults(inp)
         self._estimator_health(inp)
-        if self.state == State.IDLE and self._autostart and not self.active_faults and not self._start_holds \
-                and self._fire(Trigger.START, t_us, "inputs fresh: starting the protocol"):
-            self._actions.append(("start", None))
+        if self.state == State.IDLE and self._autostart and not self.active_faults and not self._start_holds:
+            if self.detached_while_still:
+                self._recover(t_us, "start")
+            elif self._fire(Trigger.START, t_us, "inputs fresh: starting the protocol"):
+                self._actions.append(("start", None))
         verdict, why = self.watchdog.step(WatchdogInput(t_us, inp.coupling_force_n, inp.sensor_offset_m, laser_ok,
                                                         inp.laser_health, inp.peak_force_n))
         if verdict == "prealarm":
             self._fire(Trigger.PREALARM, t_us, why)
         elif verdict == "prealarm_clear":
             self._fire(Trigger.PREALARM_CLEAR, t_us, why)
-        elif verdict == "detached" and self.state != State.RECOVERING and self._fire(Trigger.DETACHED, t_us, why):
-            self.recovery.start(t_us)
-            self._actions.append(("pause", None))
+        elif verdict == "detached" and self.state in (State.RUNNING, State.WARNING):
+            if self._fire(Trigger.DETACHED, t_us, why):
+                self.recovery.start(t_us)
+                self._actions.append(("pause", None))
+        elif verdict == "detached" and self.state != State.RECOVERING \
+                and self._fire(Trigger.DETACHED, t_us, f"{why} (while {self.state}: no motion commanded)"):
+            # Nothing moves: reported (an event, the state kept) and remembered for the next resume/reset.
+            self.detached_while_still = why
         recovery_v = None
         phase = "idle"
         if self.state == State.RECOVERING:
@@ -186,6 +201,7 @@ class SupervisorCore:
                 self._fire(Trigger.RECOVERY_FAILED, t_us, out.reason)
             elif out.reattached:
                 self._fire(Trigger.REATTACHED, t_us, out.reason)
+                self.detached_while_still = ""
                 self.watchdog.reset()
                 self._actions += [("replan", inp.x1_m), ("resume", None)]
             else:
@@ -202,6 +218,14 @@ class SupervisorCore:
         return self.arbiter.decide(State.FAULT, device_time_us, self._last_x1_m, None, None)
 
     # -- internals -------------------------------------------------------------------------------------------
+    def _recover(self, t_us: int, what: str) -> Transition | None:
+        """``what`` (resume / reset / start) while the magnets are known apart: recovery first."""
+        tr = self._fire(Trigger.RECOVER, t_us, f"{what} while detached ({self.detached_while_still}): recovery first")
+        if tr:
+            self.recovery.start(t_us)
+            self._actions.append(("start", None))
+        return tr
+
     def _device_faults(self, inp: SupervisorInput) -> None:
         for flag, key, why in ((FLAG_END_STOP_LATCHED, "device_end_stop", "device end stop latched"),
                                (FLAG_TIMEOUT_STOP, "device_timeout_stop", "device stopped: host commands timed out")):

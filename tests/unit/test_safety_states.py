@@ -25,9 +25,9 @@ EXPECTED = {
     (State.WARNING, Trigger.PREALARM_CLEAR): State.RUNNING,
     (State.RUNNING, Trigger.DETACHED): State.RECOVERING,
     (State.WARNING, Trigger.DETACHED): State.RECOVERING,
-    (State.PAUSED, Trigger.DETACHED): State.RECOVERING,
-    (State.IDLE, Trigger.DETACHED): State.RECOVERING,
-    (State.DONE, Trigger.DETACHED): State.RECOVERING,
+    # Detection never sleeps: where nothing moves it is an event (same state), and recovery comes first after.
+    **{(s, Trigger.DETACHED): s for s in (State.IDLE, State.PAUSED, State.FAULT, State.ESTOP, State.DONE)},
+    **{(s, Trigger.RECOVER): State.RECOVERING for s in (State.IDLE, State.PAUSED, State.FAULT)},
     (State.RECOVERING, Trigger.REATTACHED): State.RUNNING,
     (State.RECOVERING, Trigger.RECOVERY_FAILED): State.FAULT,
     (State.FAULT, Trigger.RESET): State.RUNNING,
@@ -68,10 +68,21 @@ def test_every_other_pair_is_refused_and_changes_nothing(pair):
 
 
 def test_safety_properties_of_the_table():
-    # A latched state is left only by an operator reset (or escalates to estop), never by the system.
-    for (src, trig), _dst in TRANSITIONS.items():
+    # A latched state is left only by an operator (reset, or reset while detached: recovery first) or escalates
+    # to estop, never by the system; a detachment seen there is reported and keeps the state.
+    for (src, trig), dst in TRANSITIONS.items():
         if src in LATCHED_STATES:
-            assert trig in (Trigger.RESET, Trigger.STOP)
+            assert trig in (Trigger.RESET, Trigger.RECOVER, Trigger.STOP) or (trig == Trigger.DETACHED and dst == src)
+    # Detection never sleeps: every state but recovering (already recovering) takes a detachment, and no
+    # state without motion starts motion on it.
+    for s in State:
+        if s != State.RECOVERING:
+            assert (s, Trigger.DETACHED) in TRANSITIONS
+            if s not in MOTION_STATES:
+                assert TRANSITIONS[(s, Trigger.DETACHED)] == s
+    # Resume and reset while detached go to recovery, never to plain motion.
+    assert {TRANSITIONS[(s, Trigger.RECOVER)] for s in State if (s, Trigger.RECOVER) in TRANSITIONS} == {
+        State.RECOVERING}
     # A fault is reachable from every state that can move the motor; so is the emergency stop.
     for s in MOTION_STATES | {State.PAUSED}:
         assert TRANSITIONS[(s, Trigger.FAULT)] == State.FAULT

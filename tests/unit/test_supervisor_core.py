@@ -247,3 +247,42 @@ def test_a_failed_recovery_latches_until_reset_and_reset_clears_it():
     assert core.state == State.FAULT and "recovery" in core.active_faults
     tr = core.operator("reset")
     assert tr is not None and tr.state == State.RUNNING and "recovery" not in core.active_faults
+
+
+def _still_core():
+    core = SupervisorCore(PARAMS, LIMITS, autostart=False)
+    return core
+
+
+def _estimate(t_us, force_n, offset_m=0.0, health="ok"):
+    return SupervisorInput(seq=t_us // DT_US, device_time_us=t_us, x1_m=0.3, coupling_force_n=force_n,
+                           laser_health=health, sensor_x2_m=0.3 - offset_m, sensor_x2_sigma_m=1e-3,
+                           sensor_offset_m=offset_m, fused_offset_sigma_m=1e-3)
+
+
+@pytest.mark.parametrize("still", ["idle", "paused", "fault", "estop", "done"])
+def test_detection_never_sleeps(still):
+    """In a state without motion a detachment is reported (an event), the state kept, no motion commanded."""
+    core = _still_core()
+    core.machine.state = State(still)
+    step = core.step(_estimate(0, 0.1, offset_m=3 * LIMITS.critical_offset_m), None)
+    assert core.state == State(still)
+    assert [(t.trigger, t.state) for t in step.transitions] == [("detached", State(still))]
+    assert step.command.velocity_mps == 0.0
+
+
+def test_resume_while_detached_goes_to_recovery_not_running():
+    core = _still_core()
+    core.machine.state = State.PAUSED
+    core.step(_estimate(0, 0.1, offset_m=3 * LIMITS.critical_offset_m), None)
+    tr = core.operator("resume", DT_US)
+    assert tr is not None and tr.state == State.RECOVERING and tr.trigger == "recover"
+
+
+def test_reset_while_detached_goes_to_recovery_not_running():
+    core = _still_core()
+    core.set_fault("recovery", "re-attachment not confirmed", 0)
+    core.step(_estimate(DT_US, 0.1, offset_m=3 * LIMITS.critical_offset_m), None)
+    assert core.state == State.FAULT
+    tr = core.operator("reset", 2 * DT_US)
+    assert tr is not None and tr.state == State.RECOVERING

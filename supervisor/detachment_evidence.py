@@ -3,14 +3,15 @@
 The model's peak force and critical offset are the platform file's; a real coupling may be 30 % weaker or
 stronger (a weaker magnet, a thicker plate). So no rule here needs the true peak; each reads a change:
 
-- armed: the transmitted force reached ``arm_fraction`` of the (adapted, never above the model's) peak;
+- armed: the transmitted force reached ``arm_fraction`` of the model's peak (below the weakest coupling's);
 - collapse: the force fell by ``collapse_drop`` from its maximum within ``collapse_window_s``, fast;
 - top mass gone: the bottom magnet's force balance (motor force − m1·a1 − b1·v1, the coupling force) fell
   below ``gone_fraction`` of that maximum within ``gone_window_s``: the bottom magnet moves alone;
 - laser run: the laser health is ``rejected``/``failed`` (≥ 2 consecutive gate-rejected readings) while
   armed or within ``laser_after_armed_s`` of it: the coupled model and the laser disagree;
 - laser offset: the healthy laser's offset is past the critical offset;
-- pre-alarm: the force reached ``prealarm_fraction`` of the limit (the model-based warning: slower motion).
+- pre-alarm: the force reached ``prealarm_fraction`` of the limit, the adapted peak when lower than the
+  model's, never higher (the model-based warning: slower motion).
 
 A confirmation is any of collapse, top mass gone, laser run (while armed), laser offset. The thresholds are
 fractions of the force's own recent maximum, except the arming and pre-alarm levels, which only has to lie below the
@@ -52,7 +53,7 @@ class EvidenceTuning:
     # The collapse must last this long: the coupled mode rings at ~23 Hz after a held spasm's release, and a
     # ringing force comes back within half a period (~20 ms); a parted one does not.
     collapse_hold_s: float = 0.010
-    # A laser run counts only once the force has fallen by ``collapse_drop`` from its maximum since armed
+    # A laser run counts only once the force has fallen to ``gone_fraction`` of its maximum since armed
     # (with 10 % outliers, two rejected readings in a row happen about once a minute while coupled).
     # Laser run: rejected readings count within this long after the force was armed (a parting's top magnet
     # is 2–3 cm away ~0.1 s after the crossing, where the gate rejects it).
@@ -87,6 +88,7 @@ class DetachmentEvidence:
         self._history: deque[tuple[int, float]] = deque()  # (t_us, |F|) over the longest window
         self._armed_us: int | None = None  # last time the force was at or above the arming level
         self._rearm = False
+        self._laser_seen_apart = False
         self._armed_max_n = 0.0
         self._collapse_since_us: int | None = None
         self._collapse_peak_n = 0.0
@@ -123,12 +125,16 @@ class DetachmentEvidence:
     def step(self, t_us: int, force_n: float, laser_health: str, laser_offset_m: float | None) -> Evidence:
         t = self.tuning
         f = abs(force_n)
-        if laser_offset_m is not None and abs(laser_offset_m) > t.laser_offset_factor * self.critical_offset_m:
+        past = laser_offset_m is not None and abs(laser_offset_m) > t.laser_offset_factor * self.critical_offset_m
+        if laser_offset_m is not None and not past:
+            self._laser_seen_apart = False
+        if past and not self._laser_seen_apart:  # once per parting: apart until the laser sees them together
+            self._laser_seen_apart = True
             return self._confirm("laser_offset", f"laser offset {laser_offset_m * 1000:.1f} mm past the critical "
                                  f"{self.critical_offset_m * 1000:.2f} mm")
         if not math.isfinite(f):
             return Evidence(None, False, self.armed, "")
-        arm_n = t.arm_fraction * self.limit_n
+        arm_n = t.arm_fraction * self.model_peak_n  # the model's: what a coupled session transmits is no less
         prealarm = f >= t.prealarm_fraction * self.limit_n
         if self._rearm:  # after a confirmation: only a new rise to the arming level arms again
             self._rearm = f >= arm_n
@@ -163,7 +169,7 @@ class DetachmentEvidence:
         if peak >= max(arm_n, crest) and f <= t.gone_fraction * peak:
             return self._confirm("top_mass_gone", f"bottom magnet moving alone: coupling force {peak:.1f} → "
                                  f"{f:.1f} N in {(t_us - peak_us) * 1e-3:.0f} ms")
-        if laser_health in ("rejected", "failed") and f <= (1.0 - t.collapse_drop) * self._armed_max_n:
+        if laser_health in ("rejected", "failed") and f <= t.gone_fraction * self._armed_max_n:
             return self._confirm("laser_run", f"laser rejected within {below_s * 1000:.0f} ms of a coupling "
                                  f"force of {arm_n:.1f} N or more")
         return Evidence(None, prealarm, True, "")

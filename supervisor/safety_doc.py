@@ -51,14 +51,16 @@ watchdog watches the **coupling force seen through the bottom magnet** (motor fo
 published by the estimator as `coupling_force_n`) and the laser, with evidence that does not need the real
 coupling's peak known (docs/detection.md has the table, the derivations and the mismatch-sweep figures):
 
-- armed when the force reaches {arm_fraction:.0%} of the peak limit Fp (13.78 N with the shipped
-  parameters; the estimator's adapted peak when lower, never higher);
-- pre-alarm at {prealarm_fraction:.0%} of Fp (→ `warning`: the motor slows), cleared below
+- armed when the force reaches {arm_fraction:.0%} of the model's peak force Fp (13.78 N with the shipped
+  parameters);
+- pre-alarm at {prealarm_fraction:.0%} of the peak limit (Fp, or the estimator's adapted peak when lower,
+  never higher) (→ `warning`: the motor slows), cleared below
   {prealarm_clear_fraction:.0%} once disarmed;
 - confirmed when, armed, the force **collapses** by {collapse_drop:.0%} from its maximum within
   {collapse_window_ms:.0f} ms (at ≥ {collapse_min_rate_per_s:.0f}× the maximum per second), or falls below
   {gone_fraction:.0%} of it within {gone_window_ms:.0f} ms (the bottom magnet moving without the top one), or the
-  laser's innovations are rejected (≥ 2 readings in a row) within {laser_after_armed_ms:.0f} ms of being armed;
+  laser's innovations are rejected (≥ 2 readings in a row) within {laser_after_armed_ms:.0f} ms of being armed,
+  the force down to {gone_fraction:.0%} of its maximum since;
 - or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
   offset.
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from magrehab.app.metrics import FILTERS, CoupledTracker, match_detachments
 from magrehab.app.metrics import RmseAccumulator as _Rmse
+from magrehab.app.mismatch_figures import family_table
 from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.units import encoder_x1_m, laser_x2_m
@@ -185,6 +186,7 @@ def summarize(results: list[dict]) -> dict:
                 t[name][axis] = sum(vals) / len(vals) if vals else None
         out[table] = t
     out["scenarios"] = len(results)
+    out["families"] = family_table(results)
     return out
 
 

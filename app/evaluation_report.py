@@ -25,3 +25,8 @@ def render_evaluation(result: dict, console: Console | None = None) -> None:
     s = result["summary"]["rmse_coupled_m"]
     table.add_row("[b]mean[/b]", "", *[f"{_mm(s[n].get('x1'))} / {_mm(s[n]['x2'])}" for n in ESTIMATES])
     console.print(table)
+    families = result["summary"].get("families", {})
+    if set(families) - {"other"}:  # the mismatch sweep: figures per family
+        from magrehab.app.mismatch_figures import family_markdown
+
+        console.print(family_markdown(families), markup=False)

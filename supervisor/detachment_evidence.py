@@ -57,7 +57,7 @@ class EvidenceTuning:
     # (with 10 % outliers, two rejected readings in a row happen about once a minute while coupled).
     # Laser run: rejected readings count within this long after the force was armed (a parting's top magnet
     # is 2–3 cm away ~0.1 s after the crossing, where the gate rejects it).
-    laser_after_armed_s: float = 0.5
+    laser_after_armed_s: float = 0.25
     # Pre-alarm and its clear level (hysteresis), fractions of the limit.
     prealarm_fraction: float = 0.70
     prealarm_clear_fraction: float = 0.60

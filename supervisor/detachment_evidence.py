@@ -31,7 +31,7 @@ class EvidenceTuning:
     # Arming: a fraction of the peak limit. The sweep's weakest coupling (Kd 0.7, plate 1.15) peaks at 0.7 Fp;
     # 0.5 leaves room for the force balance's lag, and is 7 N on this platform: above a resting arm's
     # 1–3 N RMS push plus friction (≤ 3 N).
-    arm_fraction: float = 0.6
+    arm_fraction: float = 0.65
     # Collapse: a drop of 20 % from the maximum of the last 60 ms. The slowest parting of the sweep (a spasm
     # that only just parts, 4–5 cm/s of relative speed) loses 20 % within ~50 ms of the crossing; a spasm
     # released by a coupling that held it (half-sine ≥ 0.25 s) loses 20 % in ≥ 0.05 s from a flat top too:
@@ -45,6 +45,12 @@ class EvidenceTuning:
     # voluntary band's top (1.5 Hz) takes 0.14 s from its crest to 25 %.
     gone_fraction: float = 0.25
     gone_window_s: float = 0.100
+    # ... not for this long after a reset (a re-attachment, an operator reset): the resumed motion drags an
+    # arm still tense from the spasm, 10–12 N that drop to ~1 N within 0.1 s once it follows (shipped spasm
+    # scenarios); collapse, laser run and laser offset stay on.
+    gone_holdoff_s: float = 2.0
+    # ... and meanwhile a collapse counts only from a crest of at least this fraction of the model's peak.
+    holdoff_min_crest_fraction: float = 0.8
     # Both measure the fall from a *peak*: the window's maximum must also be (within 3 %) the maximum of the
     # last 150 ms, that is a crest the force rose to, not the far edge of a slope it is already sliding down
     # (a push's steepest fall loses 25 % in 60 ms, but only after its crest, which lies farther back).
@@ -88,6 +94,8 @@ class DetachmentEvidence:
         self._history: deque[tuple[int, float]] = deque()  # (t_us, |F|) over the longest window
         self._armed_us: int | None = None  # last time the force was at or above the arming level
         self._rearm = False
+        self._holdoff_pending = False
+        self._gone_after_us = 0
         self._laser_seen_apart = False
         self._armed_max_n = 0.0
         self._collapse_since_us: int | None = None
@@ -100,6 +108,7 @@ class DetachmentEvidence:
             self.limit_n = min(self.model_peak_n, adapted_peak_n)
 
     def reset(self) -> None:
+        self._holdoff_pending = True
         self._history.clear()
         self._armed_us = None
         self._collapse_since_us = None
@@ -134,6 +143,9 @@ class DetachmentEvidence:
                                  f"{self.critical_offset_m * 1000:.2f} mm")
         if not math.isfinite(f):
             return Evidence(None, False, self.armed, "")
+        if self._holdoff_pending:
+            self._holdoff_pending = False
+            self._gone_after_us = t_us + int(t.gone_holdoff_s * 1e6)
         arm_n = t.arm_fraction * self.model_peak_n  # the model's: what a coupled session transmits is no less
         prealarm = f >= t.prealarm_fraction * self.limit_n
         if self._rearm:  # after a confirmation: only a new rise to the arming level arms again
@@ -163,10 +175,11 @@ class DetachmentEvidence:
                 return self._confirm("collapse", f"coupling force collapsed {self._collapse_peak_n:.1f} → "
                                      f"{f:.1f} N and stayed down")
         elif peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak \
-                and (peak - f) / peak / since >= t.collapse_min_rate_per_s:
+                and (peak - f) / peak / since >= t.collapse_min_rate_per_s \
+                and (t_us >= self._gone_after_us or peak >= t.holdoff_min_crest_fraction * self.model_peak_n):
             self._collapse_since_us, self._collapse_peak_n = t_us, peak
         peak, peak_us = self._window_max(t_us, t.gone_window_s)
-        if peak >= max(arm_n, crest) and f <= t.gone_fraction * peak:
+        if peak >= max(arm_n, crest) and f <= t.gone_fraction * peak and t_us >= self._gone_after_us:
             return self._confirm("top_mass_gone", f"bottom magnet moving alone: coupling force {peak:.1f} → "
                                  f"{f:.1f} N in {(t_us - peak_us) * 1e-3:.0f} ms")
         if laser_health in ("rejected", "failed") and f <= t.gone_fraction * self._armed_max_n:

@@ -6,7 +6,8 @@ stronger (a weaker magnet, a thicker plate). So no rule here needs the true peak
 - armed: the transmitted force reached ``arm_fraction`` of the model's peak (below the weakest coupling's);
 - collapse: the force fell by ``collapse_drop`` from its maximum within ``collapse_window_s``, fast;
 - top mass gone: the bottom magnet's force balance (motor force − m1·a1 − b1·v1, the coupling force) fell
-  below ``gone_fraction`` of that maximum within ``gone_window_s``: the bottom magnet moves alone;
+  below ``gone_fraction`` of that maximum within ``gone_window_s``: the bottom magnet moves alone (used
+  while the laser is not healthy: with it, the laser rules confirm);
 - laser run: the laser health is ``rejected``/``failed`` (≥ 2 consecutive gate-rejected readings) while
   armed or within ``laser_after_armed_s`` of it: the coupled model and the laser disagree;
 - laser offset: the healthy laser's offset is past the critical offset;
@@ -45,7 +46,9 @@ class EvidenceTuning:
     # voluntary band's top (1.5 Hz) takes 0.14 s from its crest to 25 %.
     gone_fraction: float = 0.25
     gone_window_s: float = 0.100
-    # ... not for this long after a reset (a re-attachment, an operator reset): the resumed motion drags an
+    # Only without a healthy laser: with one, a parting is confirmed by the laser within ~0.1 s, and a tensed
+    # arm letting go after a held spasm looks the same to the force alone (shipped spasm scenarios).
+    # ... and not for this long after a reset (a re-attachment, an operator reset): the resumed motion drags an
     # arm still tense from the spasm, 10–12 N that drop to ~1 N within 0.1 s once it follows (shipped spasm
     # scenarios); collapse, laser run and laser offset stay on.
     gone_holdoff_s: float = 2.0
@@ -179,7 +182,8 @@ class DetachmentEvidence:
                 and (t_us >= self._gone_after_us or peak >= t.holdoff_min_crest_fraction * self.model_peak_n):
             self._collapse_since_us, self._collapse_peak_n = t_us, peak
         peak, peak_us = self._window_max(t_us, t.gone_window_s)
-        if peak >= max(arm_n, crest) and f <= t.gone_fraction * peak and t_us >= self._gone_after_us:
+        if peak >= max(arm_n, crest) and f <= t.gone_fraction * peak and t_us >= self._gone_after_us \
+                and laser_health != "ok":
             return self._confirm("top_mass_gone", f"bottom magnet moving alone: coupling force {peak:.1f} → "
                                  f"{f:.1f} N in {(t_us - peak_us) * 1e-3:.0f} ms")
         if laser_health in ("rejected", "failed") and f <= t.gone_fraction * self._armed_max_n:

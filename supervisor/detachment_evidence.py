@@ -52,7 +52,8 @@ class EvidenceTuning:
     # arm still tense from the spasm, 10–12 N that drop to ~1 N within 0.1 s once it follows (shipped spasm
     # scenarios); collapse, laser run and laser offset stay on.
     gone_holdoff_s: float = 2.0
-    # ... and meanwhile a collapse counts only from a crest of at least this fraction of the model's peak.
+    # ... and meanwhile, or while the laser is healthy (its rules confirm a weak coupling's parting), a collapse
+    # counts only from a crest of at least this fraction of the model's peak.
     holdoff_min_crest_fraction: float = 0.8
     # Both measure the fall from a *peak*: the window's maximum must also be (within 3 %) the maximum of the
     # last 150 ms, that is a crest the force rose to, not the far edge of a slope it is already sliding down
@@ -179,7 +180,8 @@ class DetachmentEvidence:
                                      f"{f:.1f} N and stayed down")
         elif peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak \
                 and (peak - f) / peak / since >= t.collapse_min_rate_per_s \
-                and (t_us >= self._gone_after_us or peak >= t.holdoff_min_crest_fraction * self.model_peak_n):
+                and (peak >= t.holdoff_min_crest_fraction * self.model_peak_n
+                     or (t_us >= self._gone_after_us and laser_health != "ok")):
             self._collapse_since_us, self._collapse_peak_n = t_us, peak
         peak, peak_us = self._window_max(t_us, t.gone_window_s)
         if peak >= max(arm_n, crest) and f <= t.gone_fraction * peak and t_us >= self._gone_after_us \

@@ -60,9 +60,11 @@ class EvidenceTuning:
     # (a push's steepest fall loses 25 % in 60 ms, but only after its crest, which lies farther back).
     peak_window_s: float = 0.150
     peak_tolerance: float = 0.03
-    # The collapse must last this long: the coupled mode rings at ~23 Hz after a held spasm's release, and a
-    # ringing force comes back within half a period (~20 ms); a parted one does not.
-    collapse_hold_s: float = 0.010
+    # The collapse may be asked to last this long (the coupled mode rings at ~23 Hz after a held spasm's
+    # release and a ringing force comes back within half a period; a parted one does not). Off: one sample
+    # (5 ms) of hold already cost the 50 ms budget on a blocked-laser parting, and did not remove the sweep's
+    # false collapses (Kd × 1.3), which stay down.
+    collapse_hold_s: float = 0.0
     # A laser run counts only once the force has fallen to ``gone_fraction`` of its maximum since armed
     # (with 10 % outliers, two rejected readings in a row happen about once a minute while coupled).
     # Laser run: rejected readings count within this long after the force was armed (a parting's top magnet
@@ -183,6 +185,9 @@ class DetachmentEvidence:
                 and (peak >= t.holdoff_min_crest_fraction * self.model_peak_n
                      or (t_us >= self._gone_after_us and laser_health != "ok")):
             self._collapse_since_us, self._collapse_peak_n = t_us, peak
+            if t.collapse_hold_s <= 0:
+                return self._confirm("collapse", f"coupling force collapsed {peak:.1f} → {f:.1f} N in "
+                                     f"{since * 1000:.0f} ms")
         peak, peak_us = self._window_max(t_us, t.gone_window_s)
         if peak >= max(arm_n, crest) and f <= t.gone_fraction * peak and t_us >= self._gone_after_us \
                 and laser_health != "ok":

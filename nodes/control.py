@@ -54,7 +54,7 @@ from magrehab.contracts.paths import DEFAULT_PROTOCOL
 from magrehab.drivers import protocol as proto
 from magrehab.drivers.driver_core import DEFAULT_COMMAND_STALE_S, DriverCore, DriverLimits, ReconnectBackoff
 from magrehab.estimation.estimator import DualEstimator
-from magrehab.nodes.driver import LINK_ERRORS, WRITE_TIMEOUT_S, write_all
+from magrehab.nodes.driver import LINK_ERRORS, WRITE_TIMEOUT_S, try_write
 from magrehab.nodes.estimator import estimate_message, estimator_input
 from magrehab.nodes.scheduler import PROTOCOL_DONE, apply_control, setpoint_message
 from magrehab.nodes.supervisor import (
@@ -202,12 +202,8 @@ class LoopPort:
         port = self.port
         if port is None or self.broken:
             return False
-        try:
-            write_all(port, frame, WRITE_TIMEOUT_S)
-        except (*LINK_ERRORS, serial.SerialTimeoutException) as e:
-            self.broken = f"write failed: {e}"
-            return False
-        return True
+        self.broken = try_write(port, frame)
+        return not self.broken
 
     def close(self) -> None:
         port, self.port, self.fd = self.port, None, None

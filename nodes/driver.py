@@ -92,12 +92,8 @@ class PortLink:
             port = self._port
             if port is None or self.broken:
                 return False
-            try:
-                write_all(port, frame, WRITE_TIMEOUT_S)
-            except (*LINK_ERRORS, serial.SerialTimeoutException) as e:
-                self.broken = f"write failed: {e}"
-                return False
-            return True
+            self.broken = try_write(port, frame)
+            return not self.broken
 
     def close(self) -> None:
         with self._write_lock:
@@ -105,6 +101,15 @@ class PortLink:
         if port is not None:
             with contextlib.suppress(*LINK_ERRORS):
                 port.close()
+
+
+def try_write(port: serial.SerialBase, frame: bytes) -> str | None:
+    """Write one frame within ``WRITE_TIMEOUT_S``: None, or the failure's text (the link is then broken)."""
+    try:
+        write_all(port, frame, WRITE_TIMEOUT_S)
+    except (*LINK_ERRORS, serial.SerialTimeoutException) as e:
+        return f"write failed: {e}"
+    return None
 
 
 def write_all(port: serial.SerialBase, frame: bytes, timeout_s: float) -> None:

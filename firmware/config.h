@@ -13,6 +13,23 @@
 #define FW_VERSION_MINOR 2
 #define FW_VERSION_PATCH 0
 
+/* ---- arithmetic -------------------------------------------------------------------------------- */
+/* fw_real_t: the type of the velocities and limits. float on the AVR (where double is 32-bit anyway);
+ * double in the host build, so the simulator's set-points are the same numbers, bit for bit, as the
+ * double-precision reference model's (the evaluation figures do not depend on float32 rounding).        */
+#ifndef FW_REAL_DOUBLE
+#ifdef __AVR__
+#define FW_REAL_DOUBLE 0
+#else
+#define FW_REAL_DOUBLE 1
+#endif
+#endif
+#if FW_REAL_DOUBLE
+typedef double fw_real_t;
+#else
+typedef float fw_real_t;
+#endif
+
 /* ---- timing -------------------------------------------------------------------------------------- */
 #ifndef FW_TICK_RATE_HZ
 #define FW_TICK_RATE_HZ 1000u        /* control tick: reflexes, slew, sample scheduling (Timer1 CTC) */

@@ -1,10 +1,11 @@
 """The simulated platform's device: the shipped firmware's C core driving the Python physics, in device time.
 
 ``SimulatedFirmware`` owns the simulated world (SimulatedPlant, SensorSuite, PatientModel) and, once per
-control tick (``firmware.physics_rate_hz``), steps the drive with the set-point the firmware gave last tick,
-reads the sensors from the new state and hands them to the firmware's C core (firmware/core, loaded by
-magrehab.drivers.sim.firmware_core), which runs the reflexes, clamps and slews the host's command into the
-next set-point and, every 1/sample_rate, sends a SAMPLE. Host bytes go to the core as they arrive
+control tick (``firmware.physics_rate_hz``), runs the firmware's C core (firmware/core, loaded by
+magrehab.drivers.sim.firmware_core) in two halves around the physics step: the core slews the host's
+clamped command into this tick's set-point, the drive steps with it, then the core gets the sensors read
+from the new state, runs the reflexes and, every 1/sample_rate, sends a SAMPLE (the host build computes
+velocities in double, so the figures do not depend on float32 rounding). Host bytes go to the core as they arrive
 (``receive``); everything it sends comes out of ``tick()``. No I/O, no wall clock: the shell
 (drivers/sim/simulated.py) paces ``tick()`` to real time and moves the bytes, so the same scenario and the
 same incoming bytes give the same outgoing bytes, bit for bit.
@@ -118,7 +119,6 @@ class SimulatedFirmware:
         self._next_force_s = 0.0
         self._force_reading_n = 0.0
         self._hand_force_n = 0.0
-        self.setpoint_mps = 0.0  # what the firmware gives the drive for the next physics step
         self._tx = bytearray(self.core.take_tx())  # HELLO at boot
         self._truth: Truth | None = None
 
@@ -130,13 +130,24 @@ class SimulatedFirmware:
         self._tx += self.core.take_tx()  # drained per call: a burst of replies never overflows the core's ring
 
     def handle(self, msg: Message) -> None:
-        """A host message, framed as the host would (tests and the in-process evaluation use this)."""
+        """A host message in process (tests and the evaluation): a COMMAND goes to the core's command handler
+        with its velocity at host precision (no float32 wire rounding, as the reference model took it); any
+        other message is framed as the host would send it."""
+        if isinstance(msg, Command):
+            if self.core.command(msg.seq, msg.velocity_mps, msg.enable):
+                self._tx += self.core.take_tx()
+            return
         self.receive(host_frame(msg))
 
     # ---- the core's state (from C) -----------------------------------------------------------------------
 
     def status(self) -> FwStatus:
         return self.core.status()
+
+    @property
+    def setpoint_mps(self) -> float:
+        """The firmware's set-point now (0 at once after a reflex stop; the drive gets it next tick)."""
+        return self.status().setpoint_mps
 
     @property
     def target_mps(self) -> float:
@@ -197,7 +208,8 @@ class SimulatedFirmware:
         plant = self.plant
         t_s = self.ticks / self._physics_rate_hz
         self._hand_force_n = self.patient.hand_force_n(t_s, plant.state.x2_m, plant.state.v2_mps)
-        state = plant.step(self.setpoint_mps, self._hand_force_n)
+        core = self.core
+        state = plant.step(core.drive(), self._hand_force_n)  # slewed now, as the reference model did
         self.ticks += 1
         now_s = self.ticks / self._physics_rate_hz
         if self.ticks % PRUNE_PERIOD_TICKS == 0:
@@ -213,11 +225,9 @@ class SimulatedFirmware:
             self._next_force_s += sensors.force_period_s
         x1 = state.x1_m
         laser = sensors.laser
-        core = self.core
-        waiting = core.tick(sensors.encoder_counts(x1), sensors.interrupters(x1), laser.range_mm, laser.status,
-                            laser_new, self._force_reading_n)
-        last = core.last
-        self.now_us, self.setpoint_mps = last.now_us, last.velocity_mps
+        waiting = core.sense(sensors.encoder_counts(x1), sensors.interrupters(x1), laser.range_mm, laser.status,
+                             laser_new, self._force_reading_n)
+        self.now_us = core.last.now_us
         if waiting:
             self._tx += core.take_tx()
         if not self._tx:

@@ -40,10 +40,14 @@ def firmware_dir() -> Path:
     return Path(str(files("magrehab.firmware")))
 
 
+FW_REAL = ctypes.c_double
+"""fw_real_t of the host build (firmware/config.h: double off the AVR): velocities and limits."""
+
+
 class FwConfig(ctypes.Structure):
     _fields_ = (("tick_rate_hz", ctypes.c_uint16), ("sample_rate_hz", ctypes.c_uint16),
                 ("command_timeout_ms", ctypes.c_uint16), ("extra_flags", ctypes.c_uint16),
-                ("max_speed_mps", ctypes.c_float), ("max_accel_mps2", ctypes.c_float),
+                ("max_speed_mps", FW_REAL), ("max_accel_mps2", FW_REAL),
                 ("counts_per_rev", ctypes.c_uint32))
 
 
@@ -56,8 +60,8 @@ class FwStatus(ctypes.Structure):
     """fwh_status_t (firmware/host/fw_host.c): the core's state, flat."""
 
     _fields_ = (("now_us", ctypes.c_uint64), ("last_command_us", ctypes.c_uint64), ("ticks", ctypes.c_uint32),
-                ("sample_seq", ctypes.c_uint32), ("command_seq", ctypes.c_uint32), ("target_mps", ctypes.c_float),
-                ("setpoint_mps", ctypes.c_float), ("max_speed_mps", ctypes.c_float), ("flags", ctypes.c_uint16),
+                ("sample_seq", ctypes.c_uint32), ("command_seq", ctypes.c_uint32), ("target_mps", FW_REAL),
+                ("setpoint_mps", FW_REAL), ("max_speed_mps", FW_REAL), ("flags", ctypes.c_uint16),
                 ("command_timeout_ms", ctypes.c_uint16), ("enabled", ctypes.c_uint8),
                 ("end_stop_latched", ctypes.c_uint8), ("timeout_stop", ctypes.c_uint8), ("laser_seq", ctypes.c_uint8),
                 ("counters", FwCounters))
@@ -66,8 +70,8 @@ class FwStatus(ctypes.Structure):
 class FwTickOut(ctypes.Structure):
     """fwh_tick_out_t: what a tick gives the plant."""
 
-    _fields_ = (("now_us", ctypes.c_uint64), ("velocity_mps", ctypes.c_float), ("drive_enable", ctypes.c_uint8),
-                ("_pad", ctypes.c_uint8 * 3))
+    _fields_ = (("now_us", ctypes.c_uint64), ("velocity_mps", FW_REAL), ("drive_enable", ctypes.c_uint8),
+                ("_pad", ctypes.c_uint8 * 7))
 
 
 _SIZEOF = {1: FwConfig, 4: FwStatus, 5: FwTickOut}  # fwh_sizeof() ids of the structs mirrored here
@@ -152,6 +156,10 @@ class FirmwareLibrary:
         lib.fwh_tick.argtypes = [p, ctypes.c_int32, ctypes.c_uint8, ctypes.c_uint16, ctypes.c_uint8, ctypes.c_uint8,
                                  ctypes.c_float, ctypes.POINTER(FwTickOut)]
         lib.fwh_tick.restype = ctypes.c_int
+        lib.fwh_drive.argtypes, lib.fwh_drive.restype = [p, ctypes.POINTER(FwTickOut)], None
+        lib.fwh_sense.argtypes, lib.fwh_sense.restype = lib.fwh_tick.argtypes, ctypes.c_int
+        lib.fwh_command.argtypes = [p, ctypes.c_uint32, ctypes.c_double, ctypes.c_uint8]
+        lib.fwh_command.restype = ctypes.c_int
 
     def default_config(self) -> FwConfig:
         cfg = FwConfig()
@@ -170,6 +178,7 @@ class FirmwareCore:
         self._state = ctypes.create_string_buffer(state_bytes)
         self._tick = lib.fwh_tick
         self._tx_read = lib.fwh_tx_read
+        self._drive, self._sense, self._command = lib.fwh_drive, lib.fwh_sense, lib.fwh_command
         self.last = FwTickOut()  # the last tick's device time and set-point
         self._last_ref = ctypes.byref(self.last)
         self._tx = ctypes.create_string_buffer(TX_READ_BYTES)
@@ -184,6 +193,21 @@ class FirmwareCore:
         """One control tick; ``last`` holds its device time and the set-point. Returns the TX bytes waiting."""
         return self._tick(self._state, encoder_counts, interrupters, laser_range_mm, laser_status, laser_new,
                           motor_force_n, self._last_ref)
+
+    def drive(self) -> float:
+        """First half of a split tick: the set-point for this tick's plant step (also in ``last``)."""
+        self._drive(self._state, self._last_ref)
+        return self.last.velocity_mps
+
+    def sense(self, encoder_counts: int, interrupters: int, laser_range_mm: int, laser_status: int,
+              laser_new: bool, motor_force_n: float) -> int:
+        """Second half: the stepped plant's readings (clock, reflexes, SAMPLE). Returns the TX bytes waiting."""
+        return self._sense(self._state, encoder_counts, interrupters, laser_range_mm, laser_status, laser_new,
+                           motor_force_n, self._last_ref)
+
+    def command(self, seq: int, velocity_mps: float, enable: bool) -> int:
+        """A COMMAND's fields without the frame (velocity at host precision). Returns the TX bytes waiting."""
+        return self._command(self._state, seq % (1 << 32), velocity_mps, 1 if enable else 0)
 
     def take_tx(self) -> bytes:
         """Every byte the core queued for the host since the last call (whole frames)."""

@@ -21,7 +21,7 @@ static uint8_t is_finite_f32(float v) {
   return ((bits >> 23) & 0xFFu) != 0xFFu;
 }
 
-static float abs_f(float v) { return v < 0.0f ? -v : v; }
+static fw_real_t abs_r(fw_real_t v) { return v < 0 ? -v : v; }
 
 void fw_default_config(fw_config_t *cfg) {
   memset(cfg, 0, sizeof *cfg);
@@ -126,13 +126,15 @@ void fw_init(fw_state_t *st, const fw_config_t *cfg) {
   if (timeout_ms > FW_COMMAND_TIMEOUT_MAX_MS) timeout_ms = FW_COMMAND_TIMEOUT_MAX_MS; /* u32: the max may be 65535 */
   c->command_timeout_ms = (uint16_t)timeout_ms;
   /* The compiled limits are ceilings: a configuration can only tighten them (NaN fails every test). */
-  if (!(c->max_speed_mps >= 0.0f && c->max_speed_mps <= FW_MAX_SPEED_MPS)) c->max_speed_mps = FW_MAX_SPEED_MPS;
-  if (!(c->max_accel_mps2 > 0.0f && c->max_accel_mps2 <= FW_MAX_ACCEL_MPS2)) c->max_accel_mps2 = FW_MAX_ACCEL_MPS2;
+  /* The ceilings are compared in float: 0.088 (double) is not above the float ceiling 0.088f. */
+  if (!(c->max_speed_mps >= 0 && (float)c->max_speed_mps <= FW_MAX_SPEED_MPS)) c->max_speed_mps = FW_MAX_SPEED_MPS;
+  if (!(c->max_accel_mps2 > 0 && (float)c->max_accel_mps2 <= FW_MAX_ACCEL_MPS2))
+    c->max_accel_mps2 = FW_MAX_ACCEL_MPS2;
   st->us_per_tick = 1000000ul / c->tick_rate_hz;
   st->us_rem_per_tick = 1000000ul % c->tick_rate_hz;
   st->us_rem_acc = c->tick_rate_hz / 2u; /* device time = round(ticks * 1e6 / tick_rate) */
   st->timeout_us = (uint32_t)c->command_timeout_ms * 1000ul;
-  st->max_dv_per_tick_mps = c->max_accel_mps2 / (float)c->tick_rate_hz;
+  st->max_dv_per_tick_mps = c->max_accel_mps2 / (fw_real_t)c->tick_rate_hz;
   st->brake_hold_ticks = (uint16_t)((uint32_t)FW_BRAKE_HOLD_MS * c->tick_rate_hz / 1000u);
   st->in.laser_range_mm = 8190u; /* what the VL53L0X reports before its first valid range */
   st->in.laser_status = 2u;
@@ -143,8 +145,8 @@ void fw_init(fw_state_t *st, const fw_config_t *cfg) {
 
 static void stop_now(fw_state_t *st) {
   st->enabled = 0;
-  st->target_mps = 0.0f;
-  st->setpoint_mps = 0.0f;
+  st->target_mps = 0;
+  st->setpoint_mps = 0;
 }
 
 static void reject(fw_state_t *st, int32_t reason, uint32_t seq) {
@@ -152,8 +154,8 @@ static void reject(fw_state_t *st, int32_t reason, uint32_t seq) {
   send_event(st, FW_EVENT_COMMAND_REJECTED, reason, (int32_t)seq);
 }
 
-static void handle_command(fw_state_t *st, uint32_t seq, float v, uint8_t enable) {
-  if (!is_finite_f32(v)) {
+static void handle_command(fw_state_t *st, uint32_t seq, fw_real_t v, uint8_t finite, uint8_t enable) {
+  if (!finite) {
     reject(st, FW_REJECT_VELOCITY_NOT_FINITE, seq); /* not a heartbeat: the motor keeps its state */
     return;
   }
@@ -164,13 +166,13 @@ static void handle_command(fw_state_t *st, uint32_t seq, float v, uint8_t enable
   st->last_command_us = st->now_us;
   st->command_seq = seq;
   if (enable) {
-    float lim = st->cfg.max_speed_mps;
-    st->clamped = abs_f(v) > lim * (1.0f + FW_CLAMP_TOLERANCE);
+    fw_real_t lim = st->cfg.max_speed_mps;
+    st->clamped = abs_r(v) > lim * ((fw_real_t)1 + FW_CLAMP_TOLERANCE);
     st->target_mps = v > lim ? lim : (v < -lim ? -lim : v);
     st->enabled = 1;
   } else {
     st->clamped = 0;
-    st->target_mps = 0.0f; /* a controlled stop: the set-point ramps down at the slew limit */
+    st->target_mps = 0; /* a controlled stop: the set-point ramps down at the slew limit */
     st->enabled = 0;
   }
 }
@@ -179,7 +181,7 @@ static void handle_reset(fw_state_t *st, uint32_t seq) {
   st->end_stop_latched = 0;
   st->timeout_stop = 0;
   st->enabled = 0;
-  st->target_mps = 0.0f;
+  st->target_mps = 0;
   st->clamped = 0;
   st->limited = 0;
   send_hello(st);
@@ -203,7 +205,8 @@ static void handle_frame(fw_state_t *st) {
   }
   if (pkt[0] == FW_TYPE_COMMAND && n == FW_LEN_COMMAND && pkt[10] <= 1u) {
     st->counters.frames_ok++;
-    handle_command(st, fw_get_u32(pkt + 2), fw_get_f32(pkt + 6), pkt[10]);
+    float v = fw_get_f32(pkt + 6);
+    handle_command(st, fw_get_u32(pkt + 2), (fw_real_t)v, is_finite_f32(v), pkt[10]);
   } else if (pkt[0] == FW_TYPE_RESET && n == FW_LEN_RESET) {
     st->counters.frames_ok++;
     handle_reset(st, fw_get_u32(pkt + 2));
@@ -242,8 +245,8 @@ static void reflexes(fw_state_t *st) {
   if (st->end_stop_latched) return;
   uint8_t mask = st->in.interrupters;
   uint8_t index = 0xFF;
-  if (st->setpoint_mps < 0.0f && (mask & (1u << FW_INTERRUPTER_LOW_END))) index = FW_INTERRUPTER_LOW_END;
-  if (st->setpoint_mps > 0.0f && (mask & (1u << FW_INTERRUPTER_HIGH_END))) index = FW_INTERRUPTER_HIGH_END;
+  if (st->setpoint_mps < 0 && (mask & (1u << FW_INTERRUPTER_LOW_END))) index = FW_INTERRUPTER_LOW_END;
+  if (st->setpoint_mps > 0 && (mask & (1u << FW_INTERRUPTER_HIGH_END))) index = FW_INTERRUPTER_HIGH_END;
   if (index != 0xFF) {
     st->end_stop_latched = 1;
     stop_now(st);
@@ -254,14 +257,14 @@ static void reflexes(fw_state_t *st) {
 /* The set-point for the next tick: the target, refused towards a blocked end stop, slewed. */
 static uint8_t slew(fw_state_t *st) {
   uint8_t limited = 0;
-  float target = st->target_mps;
+  fw_real_t target = st->target_mps;
   uint8_t mask = st->in.interrupters;
-  if ((target < 0.0f && (mask & (1u << FW_INTERRUPTER_LOW_END))) ||
-      (target > 0.0f && (mask & (1u << FW_INTERRUPTER_HIGH_END)))) {
-    target = 0.0f;
+  if ((target < 0 && (mask & (1u << FW_INTERRUPTER_LOW_END))) ||
+      (target > 0 && (mask & (1u << FW_INTERRUPTER_HIGH_END)))) {
+    target = 0;
     limited = 1;
   }
-  float dv = target - st->setpoint_mps, lim = st->max_dv_per_tick_mps;
+  fw_real_t dv = target - st->setpoint_mps, lim = st->max_dv_per_tick_mps;
   if (dv > lim) {
     st->setpoint_mps += lim;
     limited = 1;
@@ -269,12 +272,17 @@ static uint8_t slew(fw_state_t *st) {
     st->setpoint_mps -= lim;
     limited = 1;
   } else {
+#if FW_REAL_DOUBLE
+    st->setpoint_mps += dv; /* the reference model's expression (may differ from target in the last bit) */
+#else
     st->setpoint_mps = target;
+#endif
   }
   return limited;
 }
 
-void fw_tick(fw_state_t *st, const fw_inputs_t *in, fw_outputs_t *out) {
+/* The clock, this tick's readings, the reflexes. */
+static void sense(fw_state_t *st, const fw_inputs_t *in) {
   st->ticks++;
   st->now_us += st->us_per_tick;
   st->us_rem_acc += st->us_rem_per_tick;
@@ -285,16 +293,44 @@ void fw_tick(fw_state_t *st, const fw_inputs_t *in, fw_outputs_t *out) {
   st->in = *in;
   if (in->laser_new) st->laser_seq++;
   reflexes(st);
+}
+
+/* The set-point for the drive. */
+static void drive(fw_state_t *st, fw_outputs_t *out) {
   st->limited = slew(st);
-  if (st->enabled || st->setpoint_mps != 0.0f)
+  if (st->enabled || st->setpoint_mps != 0)
     st->brake_ticks_left = st->brake_hold_ticks;
   else if (st->brake_ticks_left > 0)
     st->brake_ticks_left--;
   out->velocity_mps = st->setpoint_mps;
-  out->drive_enable = st->enabled || st->setpoint_mps != 0.0f || st->brake_ticks_left > 0;
+  out->drive_enable = st->enabled || st->setpoint_mps != 0 || st->brake_ticks_left > 0;
+}
+
+/* The sample schedule: floor(ticks * sample_rate / tick_rate) SAMPLEs after `ticks` ticks. */
+static void schedule(fw_state_t *st) {
   st->sample_acc += st->cfg.sample_rate_hz;
   if (st->sample_acc >= st->cfg.tick_rate_hz) {
     st->sample_acc -= st->cfg.tick_rate_hz;
     send_sample(st);
   }
 }
+
+void fw_tick(fw_state_t *st, const fw_inputs_t *in, fw_outputs_t *out) {
+  sense(st, in);
+  drive(st, out);
+  schedule(st);
+}
+
+#ifndef __AVR__
+void fw_tick_drive(fw_state_t *st, fw_outputs_t *out) { drive(st, out); }
+
+void fw_tick_sense(fw_state_t *st, const fw_inputs_t *in) {
+  sense(st, in);
+  schedule(st);
+}
+
+void fw_command(fw_state_t *st, uint32_t seq, fw_real_t velocity_mps, uint8_t enable) {
+  st->counters.frames_ok++; /* as if framed */
+  handle_command(st, seq, velocity_mps, velocity_mps - velocity_mps == 0, enable ? 1u : 0u);
+}
+#endif

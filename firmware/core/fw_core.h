@@ -19,8 +19,8 @@ typedef struct {
   uint16_t sample_rate_hz;     /* SAMPLEs per second, 1..tick_rate_hz */
   uint16_t command_timeout_ms; /* heartbeat timeout; clipped to FW_COMMAND_TIMEOUT_MAX_MS */
   uint16_t extra_flags;        /* OR-ed into every SAMPLE's flags (FW_FLAG_SIMULATED in the simulator) */
-  float max_speed_mps;         /* clipped to FW_MAX_SPEED_MPS */
-  float max_accel_mps2;        /* clipped to FW_MAX_ACCEL_MPS2 */
+  fw_real_t max_speed_mps;     /* clipped to FW_MAX_SPEED_MPS */
+  fw_real_t max_accel_mps2;    /* clipped to FW_MAX_ACCEL_MPS2 */
   uint32_t counts_per_rev;     /* reported in HELLO */
 } fw_config_t;
 
@@ -35,7 +35,7 @@ typedef struct {
 } fw_inputs_t;
 
 typedef struct {
-  float velocity_mps;          /* set-point for the drive, slewed and clamped; 0 = hold still */
+  fw_real_t velocity_mps;      /* set-point for the drive, slewed and clamped; 0 = hold still */
   uint8_t drive_enable;        /* 1 = drive enabled (also during the braked stop after a disable) */
   uint8_t _pad[3];
 } fw_outputs_t;
@@ -55,7 +55,7 @@ typedef struct {
   uint32_t sample_acc;
   uint32_t sample_seq;
   /* motion */
-  float target_mps, setpoint_mps, max_dv_per_tick_mps;
+  fw_real_t target_mps, setpoint_mps, max_dv_per_tick_mps;
   uint8_t enabled;             /* host asked for enable=1 and no stop is latched */
   uint8_t end_stop_latched, timeout_stop;
   uint8_t clamped;             /* the last COMMAND's velocity was beyond the speed limit */
@@ -87,6 +87,18 @@ void fw_rx_byte(fw_state_t *st, uint8_t b);
 
 /* One control tick: advance the clock, run the reflexes on inputs, slew, maybe queue a SAMPLE. */
 void fw_tick(fw_state_t *st, const fw_inputs_t *in, fw_outputs_t *out);
+
+#ifndef __AVR__
+/* The host build's split tick, for a simulator that steps its plant between the two halves, as the
+ * reference model did: fw_tick_drive() slews (the set-point for this tick's step), then the plant steps,
+ * then fw_tick_sense() advances the clock, runs the reflexes on the new readings and maybe queues a
+ * SAMPLE. fw_tick() is sense-then-drive in one call (the board reads, then drives). */
+void fw_tick_drive(fw_state_t *st, fw_outputs_t *out);
+void fw_tick_sense(fw_state_t *st, const fw_inputs_t *in);
+
+/* A COMMAND's fields without the frame (the in-process simulator: velocity at host precision). */
+void fw_command(fw_state_t *st, uint32_t seq, fw_real_t velocity_mps, uint8_t enable);
+#endif
 
 /* TX ring: bytes waiting, and take one (returns 0 if empty). */
 uint16_t fw_tx_pending(const fw_state_t *st);

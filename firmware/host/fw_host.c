@@ -14,9 +14,9 @@ typedef struct {
   uint32_t ticks;
   uint32_t sample_seq;
   uint32_t command_seq;
-  float target_mps;
-  float setpoint_mps;
-  float max_speed_mps;
+  fw_real_t target_mps;
+  fw_real_t setpoint_mps;
+  fw_real_t max_speed_mps;
   uint16_t flags;
   uint16_t command_timeout_ms;
   uint8_t enabled, end_stop_latched, timeout_stop, laser_seq;
@@ -26,9 +26,9 @@ typedef struct {
 /* What one fwh_tick() returns besides the count of bytes waiting: written into the caller's record. */
 typedef struct {
   uint64_t now_us;
-  float velocity_mps;
+  fw_real_t velocity_mps;
   uint8_t drive_enable;
-  uint8_t _pad[3];
+  uint8_t _pad[7];
 } fwh_tick_out_t;
 
 size_t fwh_sizeof(int which) {
@@ -86,5 +86,36 @@ int fwh_tick(fw_state_t *st, int32_t encoder_counts, uint8_t interrupters, uint1
   res->now_us = st->now_us;
   res->velocity_mps = out.velocity_mps;
   res->drive_enable = out.drive_enable;
+  return (int)fw_tx_pending(st);
+}
+
+/* The split tick (fw_core.h): the set-point for this tick's plant step... */
+void fwh_drive(fw_state_t *st, fwh_tick_out_t *res) {
+  fw_outputs_t out;
+  fw_tick_drive(st, &out);
+  res->now_us = st->now_us;
+  res->velocity_mps = out.velocity_mps;
+  res->drive_enable = out.drive_enable;
+}
+
+/* ...then the readings of the stepped plant; returns the TX bytes waiting. */
+int fwh_sense(fw_state_t *st, int32_t encoder_counts, uint8_t interrupters, uint16_t laser_range_mm,
+              uint8_t laser_status, uint8_t laser_new, float motor_force_n, fwh_tick_out_t *res) {
+  fw_inputs_t in = {0};
+  in.encoder_counts = encoder_counts;
+  in.interrupters = interrupters;
+  in.laser_range_mm = laser_range_mm;
+  in.laser_status = laser_status;
+  in.laser_new = laser_new;
+  in.motor_force_n = motor_force_n;
+  fw_tick_sense(st, &in);
+  res->now_us = st->now_us;
+  res->velocity_mps = st->setpoint_mps;
+  return (int)fw_tx_pending(st);
+}
+
+/* A COMMAND without its frame; returns the TX bytes waiting. */
+int fwh_command(fw_state_t *st, uint32_t seq, double velocity_mps, uint8_t enable) {
+  fw_command(st, seq, (fw_real_t)velocity_mps, enable);
   return (int)fw_tx_pending(st);
 }

@@ -318,7 +318,7 @@ static void test_clamp_and_slew(void) {
   rig_init(&r);
   command(&r, 1.0f, 1);
   ticks(&r, 20, NAN);
-  CHECK(r.st.target_mps == FW_MAX_SPEED_MPS && fabsf(r.out.velocity_mps - 0.02f) < 1e-5f, "clamp and slew");
+  CHECK(r.st.target_mps == FW_MAX_SPEED_MPS && fabs(r.out.velocity_mps - 0.02) < 1e-5, "clamp and slew");
   ticks(&r, 200, NAN);
   CHECK(r.out.velocity_mps == FW_MAX_SPEED_MPS && (r.last_flags & FW_FLAG_COMMAND_CLAMPED), "speed clamp flag");
   command(&r, 0.05f, 1);

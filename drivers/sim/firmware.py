@@ -200,8 +200,13 @@ class SimulatedFirmware:
     # ---- the tick -------------------------------------------------------------------------------------
 
     def tick(self) -> list[Message]:
-        """One physics step; returns what the firmware sends during it (events, HELLO, maybe a SAMPLE)."""
-        return [msg for _, msg in self.tick_frames()]
+        """One physics step; returns what the firmware sends during it (events, HELLO, maybe a SAMPLE).
+
+        In process (tests, the evaluation) a SAMPLE carries this tick's force reading at host precision, as
+        the reference model gave it; the frame on the wire (``tick_frames``) has it in float32.
+        """
+        return [msgspec.structs.replace(msg, motor_force_n=self._force_reading_n) if isinstance(msg, Sample)
+                else msg for _, msg in self.tick_frames()]
 
     def tick_frames(self) -> list[tuple[bytes, Message]]:
         """One physics step; (frame bytes as sent, decoded message) for everything the firmware sends."""

@@ -281,8 +281,7 @@ static uint8_t slew(fw_state_t *st) {
   return limited;
 }
 
-/* The clock, this tick's readings, the reflexes. */
-static void sense(fw_state_t *st, const fw_inputs_t *in) {
+void fw_tick(fw_state_t *st, const fw_inputs_t *in, fw_outputs_t *out) {
   st->ticks++;
   st->now_us += st->us_per_tick;
   st->us_rem_acc += st->us_rem_per_tick;
@@ -293,10 +292,23 @@ static void sense(fw_state_t *st, const fw_inputs_t *in) {
   st->in = *in;
   if (in->laser_new) st->laser_seq++;
   reflexes(st);
+  st->limited = slew(st);
+  if (st->enabled || st->setpoint_mps != 0)
+    st->brake_ticks_left = st->brake_hold_ticks;
+  else if (st->brake_ticks_left > 0)
+    st->brake_ticks_left--;
+  out->velocity_mps = st->setpoint_mps;
+  out->drive_enable = st->enabled || st->setpoint_mps != 0 || st->brake_ticks_left > 0;
+  st->sample_acc += st->cfg.sample_rate_hz;
+  if (st->sample_acc >= st->cfg.tick_rate_hz) {
+    st->sample_acc -= st->cfg.tick_rate_hz;
+    send_sample(st);
+  }
 }
 
-/* The set-point for the drive. */
-static void drive(fw_state_t *st, fw_outputs_t *out) {
+#ifndef __AVR__
+/* fw_tick() in two halves (fw_core.h); the same statements, kept apart so the AVR's fw_tick is untouched. */
+void fw_tick_drive(fw_state_t *st, fw_outputs_t *out) {
   st->limited = slew(st);
   if (st->enabled || st->setpoint_mps != 0)
     st->brake_ticks_left = st->brake_hold_ticks;
@@ -306,27 +318,22 @@ static void drive(fw_state_t *st, fw_outputs_t *out) {
   out->drive_enable = st->enabled || st->setpoint_mps != 0 || st->brake_ticks_left > 0;
 }
 
-/* The sample schedule: floor(ticks * sample_rate / tick_rate) SAMPLEs after `ticks` ticks. */
-static void schedule(fw_state_t *st) {
+void fw_tick_sense(fw_state_t *st, const fw_inputs_t *in) {
+  st->ticks++;
+  st->now_us += st->us_per_tick;
+  st->us_rem_acc += st->us_rem_per_tick;
+  if (st->us_rem_acc >= st->cfg.tick_rate_hz) {
+    st->us_rem_acc -= st->cfg.tick_rate_hz;
+    st->now_us++;
+  }
+  st->in = *in;
+  if (in->laser_new) st->laser_seq++;
+  reflexes(st);
   st->sample_acc += st->cfg.sample_rate_hz;
   if (st->sample_acc >= st->cfg.tick_rate_hz) {
     st->sample_acc -= st->cfg.tick_rate_hz;
     send_sample(st);
   }
-}
-
-void fw_tick(fw_state_t *st, const fw_inputs_t *in, fw_outputs_t *out) {
-  sense(st, in);
-  drive(st, out);
-  schedule(st);
-}
-
-#ifndef __AVR__
-void fw_tick_drive(fw_state_t *st, fw_outputs_t *out) { drive(st, out); }
-
-void fw_tick_sense(fw_state_t *st, const fw_inputs_t *in) {
-  sense(st, in);
-  schedule(st);
 }
 
 void fw_command(fw_state_t *st, uint32_t seq, fw_real_t velocity_mps, uint8_t enable) {

@@ -118,7 +118,8 @@ def operator_action(info: RunningSession, action: str, out: TextIO = sys.stdout)
                 if ev.kind == "operator_refused" and ev.data.get("action") == action:
                     out.write(f"{info.session}: {action} refused: {ev.text}\n")
                     return 1
-                if ev.kind == "transition" and ev.data.get("trigger") == action:
+                if ev.kind == "transition" and (ev.data.get("trigger") == action or (
+                        action in ("reset", "resume") and ev.data.get("trigger") == "recover")):
                     out.write(f"{info.session}: {ev.data.get('from')} → {ev.data.get('to')} ({ev.text})\n")
                     return 0
         out.write(f"{info.session}: {action} sent; no answer from the supervisor within {ANSWER_TIMEOUT_S:g} s\n")

@@ -83,6 +83,12 @@ class SupervisorStep:
     recovery_phase: str
 
 
+ESTIMATE_GAP_US = 100_000
+"""Device time between two estimates beyond which the detector starts afresh (20 samples at 200 Hz)."""
+GAP_SETTLE_US = 200_000
+"""How long after such a gap the estimator's derived force is not evidence (its filters re-converge)."""
+
+
 class SupervisorCore:
     def __init__(self, params: PlatformParams, limits: SafetyLimits, tuning: SupervisorTuning | None = None,
                  *, autostart: bool = True) -> None:
@@ -100,6 +106,7 @@ class SupervisorCore:
         self._actions: list[tuple[str, float | None]] = []
         self._last_x1_m = math.nan
         self._last_us = 0
+        self._detect_after_us = 0
         self._device_reset_at_us: int | None = None  # an operator reset cleared a device latch (grace above)
         self._uncertain_since_us: int | None = None
         self.history: list[Transition] = []
@@ -176,6 +183,11 @@ class SupervisorCore:
     # -- the per-estimate step ------------------------------------------------------------------------------
     def step(self, inp: SupervisorInput, setpoint: SetpointInput | None) -> SupervisorStep:
         t_us = inp.device_time_us
+        if self._last_us and t_us - self._last_us > ESTIMATE_GAP_US:
+            # After a gap (a lost link, a stall) the estimator's derived coupling force jumps while it catches up:
+            # no detachment evidence from before the gap, and none from the first GAP_SETTLE_US after it.
+            self.watchdog.reset()
+            self._detect_after_us = t_us + GAP_SETTLE_US
         self._last_us, self._last_x1_m = t_us, inp.x1_m
         laser_ok = inp.laser_health == "ok"
         self._device_faults(inp)
@@ -187,6 +199,8 @@ class SupervisorCore:
                 self._actions.append(("start", None))
         verdict, why = self.watchdog.step(WatchdogInput(t_us, inp.coupling_force_n, inp.sensor_offset_m, laser_ok,
                                                         inp.laser_health, inp.peak_force_n))
+        if t_us < self._detect_after_us:
+            verdict = None
         if verdict == "prealarm":
             self._fire(Trigger.PREALARM, t_us, why)
         elif verdict == "prealarm_clear":

@@ -60,8 +60,10 @@ def main() -> int:
         with tempfile.TemporaryDirectory() as tmp:
             rec = Path(tmp) / "sample.rrd"
             env = dict(os.environ, HOME=tmp)  # the viewer binary's config stays out of the user's home
+            # --isolate: the isolated supervisor acts on the launcher's closing stop as it arrives, where the
+            # recorder sees it; the composed loop drains it at its next cycle, which a replay cannot place exactly.
             code = subprocess.call(
-                [str(magrehab), "session", "start", "--sim", "--scenario", "scenarios/sample-session.toml",
+                [str(magrehab), "session", "start", "--isolate", "--sim", "--scenario", "scenarios/sample-session.toml",
                  "--protocol", "protocols/sample-session.toml", "--viewer", "none", "--no-status",
                  "--participant", "SAMPLE", "--session", "sample-spasm-laser", "--record", str(rec),
                  "--run-dir", str(Path(tmp) / "run")], cwd=ROOT, env=env, stdout=subprocess.DEVNULL)

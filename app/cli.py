@@ -29,6 +29,10 @@ PlatformOpt = Annotated[
     Path | None, typer.Option("--platform", help="Platform parameter file (default: the shipped one).")
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
+CalibrationOpt = Annotated[
+    Path | None, typer.Option("--calibration", help="Overrides of platform-file keys (`magrehab calibrate --out`) "
+                              "for what magrehab believes; a simulated plant ignores them.")
+]
 
 
 def _emit_json(obj: object) -> None:
@@ -126,19 +130,43 @@ def evaluate_cmd(
     platform: PlatformOpt = None,
     jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, max=64,
                                       help="Scenarios run in parallel (processes); results are identical.")] = 1,
+    calibration: CalibrationOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Run scenarios in one process (simulated platform + the live cores), deterministic and fast: RMSE."""
     from magrehab.app.evaluation import evaluate
     from magrehab.app.evaluation_report import render_evaluation
+    from magrehab.contracts.calibration import load_believed
     from magrehab.contracts.config import load_platform
     from magrehab.contracts.paths import DEFAULT_PROTOCOL
 
-    result = evaluate(load_platform(platform), scenarios, protocol, DEFAULT_PROTOCOL, jobs=jobs)
+    params = load_platform(platform)
+    believed = load_believed(params, calibration) if calibration else None
+    result = evaluate(params, scenarios, protocol, DEFAULT_PROTOCOL, jobs=jobs, believed=believed)
     if json_out:
         _emit_json(result)
     else:
         render_evaluation(result)
+
+
+@app.command("calibrate")
+def calibrate_cmd(
+    recordings: Annotated[list[Path], typer.Argument(help="Session recordings (.rrd) made with the laser.")],
+    out: Annotated[Path, typer.Option("--out", help="Write the identified values here (platform-file keys).")],
+    platform: PlatformOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Fit the model (eqs 1-8) to recorded samples: Kd, travel per revolution, friction, masses."""
+    from magrehab.app.calibrate import calibrate, read_calibration_inputs, render_text, write_overrides
+    from magrehab.contracts.config import load_platform
+
+    params = load_platform(platform)
+    result = calibrate(read_calibration_inputs(recordings), params)
+    write_overrides(result, out)
+    if json_out:
+        _emit_json(result.as_json())
+    else:
+        render_text(result)
 
 
 session_app = typer.Typer(help="Run a session: the control loop (or, --isolate, every component as its own "

@@ -67,9 +67,15 @@ def scenario_files(paths: list[Path]) -> list[Path]:
 
 
 def run_scenario(params: PlatformParams, scenario: Scenario, protocol: TrajectoryProtocol,
-                 estimator_tuning: EstimatorTuning | None = None) -> dict:
-    """Run one scenario closed-loop, return its figures (the ``evaluate --json`` per-scenario object)."""
+                 estimator_tuning: EstimatorTuning | None = None, believed: PlatformParams | None = None,
+                 record: list | None = None) -> dict:
+    """Run one scenario closed-loop, return its figures (the ``evaluate --json`` per-scenario object).
+
+    ``believed``: the parameters magrehab's cores use (a calibration applied); the simulated plant stays
+    ``params`` × the scenario's ``[plant]`` factors. ``record``: when given, every device Sample is appended.
+    """
     fw = SimulatedFirmware(params, scenario)
+    params = believed or params  # from here on: what magrehab believes
     start = protocol.start_m
     fw.plant.state = PlantState(start, 0.0, start, 0.0)  # the session put the armrest at the start
     scheduler = TrajectoryScheduler(protocol, params)
@@ -98,6 +104,8 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
             if not isinstance(msg, Sample):
                 continue
             samples += 1
+            if record is not None:
+                record.append(msg)
             t_s = msg.device_time_us * 1e-6
             x1 = encoder_x1_m(params, msg.encoder_counts)
             est = estimator.step(EstimatorInput(
@@ -185,12 +193,13 @@ def summarize(results: list[dict]) -> dict:
     return out
 
 
-def _run_job(job: tuple[PlatformParams, Scenario, TrajectoryProtocol]) -> dict:
-    return run_scenario(*job)
+def _run_job(job: tuple[PlatformParams, Scenario, TrajectoryProtocol, PlatformParams | None]) -> dict:
+    params, sc, proto, believed = job
+    return run_scenario(params, sc, proto, believed=believed)
 
 
 def evaluate(params: PlatformParams, paths: list[Path], protocol_path: Path | None,
-             default_protocol: Path, jobs: int = 1) -> dict:
+             default_protocol: Path, jobs: int = 1, believed: PlatformParams | None = None) -> dict:
     """Run every scenario; ``jobs`` > 1 runs them in that many processes (results identical, in order)."""
     files = scenario_files(paths)
     scenarios = [load_scenario(f) for f in files]  # validate all before running any
@@ -199,10 +208,10 @@ def evaluate(params: PlatformParams, paths: list[Path], protocol_path: Path | No
     def protocol_for(sc: Scenario) -> TrajectoryProtocol:
         p = protocol_path or _scenario_protocol(sc) or default_protocol
         if p not in protocol_cache:
-            protocol_cache[p] = load_protocol(p, params)
+            protocol_cache[p] = load_protocol(p, believed or params)
         return protocol_cache[p]
 
-    work = [(params, sc, protocol_for(sc)) for sc in scenarios]
+    work = [(params, sc, protocol_for(sc), believed) for sc in scenarios]
     if jobs > 1 and len(work) > 1:
         import multiprocessing
 

@@ -1,0 +1,265 @@
+"""``magrehab calibrate``: identify the platform's parameters from recorded sessions (a fit of eqs 1–8).
+
+Only what a real platform records is used: the encoder's counts (x1 at the platform file's scale), the laser's
+range while valid (x2), the motor's force reading; never a simulator's truth entities.
+
+Two least-squares fits (scipy.optimize.least_squares), each robust first (soft-L1, so laser outliers do not
+pull it), then refit on its inliers; uncertainties from the Jacobian at the solution, cov = inv(JᵀJ)·s².
+
+1. **Force balance of the whole drive** (eqs 6–8 summed: the coupling force cancels), every sample while
+   moving: ``f_motor = M·a1 + b·v1 + Fc·tanh(v1/v0) + f0`` (a1, v1 from the encoder by a Savitzky–Golay
+   filter). Gives the total moving mass M (→ ``mass.top_carriage_kg``, the bottom mass and the nominal hand
+   load taken as the file's), the viscous damping b (→ ``friction.bottom_viscous_ns_per_m``) and the top
+   magnet's Coulomb friction Fc (→ ``friction.top_kinetic_coeff`` through eq. 3's normal load).
+2. **Laser against encoder through the coupling** (eqs 1–2), every new valid laser reading while coupled:
+   ``x2_laser = s·x1_enc − D(F/k) − τ·v1 + c``, with F the transmitted force of the bottom magnet's balance
+   (eq. 6: ``f_motor − m1·a1 − b1·v1``), D(·) the inverse of eq. 2 on its attached branch, k the coupling
+   gain relative to the file's (Kd enters eq. 2 as a factor), τ the laser's lag, c the laser mount's offset.
+   Gives ``drive.travel_per_rev_m`` (= s × the file's) and ``magnet.energy_constant_n_per_m2`` (= k × the
+   file's). The offset regresses on the force (not the force on the noisy offset), so the laser's noise
+   does not bias k.
+
+A recording that does not excite a parameter is refused in one line (UserInputError → exit 2): no laser,
+too little motion, too small a range of transmitted force.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from magrehab.contracts.config import PlatformParams
+from magrehab.contracts.errors import UserInputError
+from magrehab.estimation.model import CouplingForce
+
+MIN_LASER_READINGS = 300
+"""Fewer new valid laser readings than this (~9 s at 33 Hz) cannot fit scale, offset, lag and gain."""
+MIN_TRAVEL_M = 0.1
+"""The encoder must span this much rail: the travel per revolution is a slope over x1."""
+MIN_FORCE_SPREAD_N = 1.0
+"""Standard deviation of the transmitted force below this: the coupling's gain is not excited."""
+MIN_ACCEL_SPREAD_MPS2 = 0.02
+"""Standard deviation of the encoder's acceleration below this: the moving mass is not excited."""
+COUPLED_GATE_M = 0.01
+"""A laser reading farther than this from the encoder's x1 is a detachment or an outlier, not coupling."""
+FORCE_FRACTION = 0.8
+"""Readings whose transmitted force exceeds this fraction of the file's peak are left out (near parting)."""
+SMOOTH_S = 0.1
+"""Savitzky–Golay window for x1's velocity/acceleration and the force (long enough for 37 µm counts)."""
+MOVING_MPS = 0.005
+INLIER_SIGMA = 4.0
+
+
+@dataclass
+class CalibrationInput:
+    """One recording's sample columns (``messages.Sample`` field names) and where it came from."""
+
+    name: str
+    samples: dict[str, np.ndarray]
+
+
+@dataclass
+class Estimate:
+    value: float
+    uncertainty: float
+    nominal: float
+
+
+@dataclass
+class CalibrationResult:
+    parameters: dict[str, Estimate] = field(default_factory=dict)
+    residual_rms_m: float = 0.0
+    laser_readings: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def as_json(self) -> dict[str, Any]:
+        return {"parameters": {k: {"value": e.value, "uncertainty": e.uncertainty, "nominal": e.nominal}
+                               for k, e in self.parameters.items()},
+                "residual_rms_m": self.residual_rms_m, "laser_readings": self.laser_readings, **self.extra}
+
+
+def read_calibration_inputs(paths: list[Path]) -> list[CalibrationInput]:
+    """The samples of each recording (a bad or foreign file: one UserInputError line)."""
+    from magrehab.viz.recordings import check_rrd_header, read_recording
+
+    out = []
+    for p in paths:
+        if not p.is_file():
+            raise UserInputError(f"{p}: recording not found")
+        check_rrd_header(p)
+        try:
+            rec = read_recording(p, kinds=("sample",))
+        except UserInputError:
+            raise
+        except Exception as e:  # a corrupt file: one line, never a traceback
+            raise UserInputError(f"{p}: cannot read recording: {e}") from None
+        out.append(CalibrationInput(str(p), rec.samples))
+    return out
+
+
+def _savgol(y: np.ndarray, dt: float, deriv: int) -> np.ndarray:
+    from scipy.signal import savgol_filter
+
+    win = max(5, round(SMOOTH_S / dt) | 1)
+    return savgol_filter(y, win, 2, deriv=deriv, delta=dt, mode="interp")
+
+
+@dataclass
+class _Prepared:
+    t: np.ndarray
+    x1: np.ndarray
+    v1: np.ndarray
+    a1: np.ndarray
+    force: np.ndarray
+    laser_idx: np.ndarray
+    x2_laser: np.ndarray
+
+
+def _prepare(inp: CalibrationInput, params: PlatformParams) -> _Prepared:
+    s = inp.samples
+    need = ("device_time_us", "encoder_counts", "laser_range_m", "laser_valid", "laser_seq", "motor_force_n")
+    missing = [k for k in need if k not in s]
+    if missing or len(s.get("seq", ())) < 50:
+        raise UserInputError(f"{inp.name}: no device samples to calibrate from (a session recording is needed)")
+    t = s["device_time_us"].astype(float) * 1e-6
+    dt = float(np.median(np.diff(t)))
+    if not dt > 0:
+        raise UserInputError(f"{inp.name}: sample times do not increase")
+    x1 = (s["encoder_counts"].astype(float) + 0.5) * params.encoder_m_per_count
+    if float(np.ptp(x1)) < MIN_TRAVEL_M:
+        raise UserInputError(f"{inp.name}: the bottom magnet moved {np.ptp(x1) * 100:.1f} cm, at least "
+                             f"{MIN_TRAVEL_M * 100:.0f} cm is needed (run protocols/calibration.toml)")
+    v1, a1 = _savgol(x1, dt, 1), _savgol(x1, dt, 2)
+    force = _savgol(s["motor_force_n"].astype(float), dt, 0)
+    seq = s["laser_seq"].astype(np.int64)
+    new = np.r_[True, np.diff(seq) != 0] & s["laser_valid"].astype(bool)
+    idx = np.flatnonzero(new)
+    x2 = params.laser.position_m + s["laser_range_m"].astype(float)[idx]
+    return _Prepared(t, x1, v1, a1, force, idx, x2)
+
+
+def _fit(fun: Any, x0: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robust fit, then a plain refit on the inliers: (solution, its σ, inlier residuals)."""
+    from scipy.optimize import least_squares
+
+    r0 = fun(x0, None)
+    scale = max(1.4826 * float(np.median(np.abs(r0 - np.median(r0)))), 1e-12)
+    rob = least_squares(lambda p: fun(p, None), x0, loss="soft_l1", f_scale=scale, x_scale="jac")
+    r = fun(rob.x, None)
+    sig = 1.4826 * float(np.median(np.abs(r)))
+    mask = np.abs(r) < INLIER_SIGMA * max(sig, 1e-12)
+    fit = least_squares(lambda p: fun(p, mask), rob.x, x_scale="jac")
+    res = fit.fun
+    dof = max(len(res) - n_params, 1)
+    s2 = float(res @ res) / dof
+    jtj = fit.jac.T @ fit.jac
+    cov = np.linalg.pinv(jtj) * s2
+    return fit.x, np.sqrt(np.maximum(np.diag(cov), 0.0)), res
+
+
+def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> CalibrationResult:
+    """Identify Kd, travel per revolution, friction and the top mass from recordings made with the laser."""
+    if not inputs:
+        raise UserInputError("calibrate: no recordings given")
+    preps = [_prepare(i, params) for i in inputs]
+    for inp, p in zip(inputs, preps, strict=True):
+        if len(p.laser_idx) < MIN_LASER_READINGS:
+            raise UserInputError(f"{inp.name}: {len(p.laser_idx)} valid laser readings, at least "
+                                 f"{MIN_LASER_READINGS} needed: travel per revolution and Kd need the laser")
+    m, fr = params.mass, params.friction
+    m1, b1 = m.bottom_kg, fr.bottom_viscous_ns_per_m
+    coupling = CouplingForce.from_params(params)
+    result = CalibrationResult()
+
+    # --- 1. the whole drive's force balance: total mass, viscous damping, top Coulomb friction ---------------
+    v = np.concatenate([p.v1 for p in preps])
+    a = np.concatenate([p.a1 for p in preps])
+    f = np.concatenate([p.force for p in preps])
+    moving = np.abs(v) > MOVING_MPS
+    if moving.sum() < 200:
+        raise UserInputError(f"{inputs[0].name}: too little motion to calibrate (run protocols/calibration.toml)")
+    v, a, f = v[moving], a[moving], f[moving]
+    sgn = np.tanh(v / MOVING_MPS)
+    m_top_total = m.top_carriage_kg + m.nominal_hand_load_kg
+    fc0 = fr.top_kinetic_coeff * m_top_total * m.gravity_mps2
+
+    def drive_res(q: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+        r = q[0] * a + q[1] * v + q[2] * sgn + q[3] - f
+        return r if mask is None else r[mask]
+
+    q, qs, _ = _fit(drive_res, np.array([m1 + m_top_total, b1 + fr.top_viscous_ns_per_m, fc0, 0.0]), 4)
+    accel_excited = float(np.std(a)) >= MIN_ACCEL_SPREAD_MPS2
+
+    # --- 2. laser against encoder through the coupling: travel per rev, coupling gain -------------------------
+    d_grid = np.linspace(-coupling.peak_offset_m, coupling.peak_offset_m, 2001)
+    f_grid = np.array([coupling.force(float(d)) for d in d_grid])
+    x1l, v1l, fl, x2l = [], [], [], []
+    for p in preps:
+        i = p.laser_idx
+        ftr = p.force[i] - m1 * p.a1[i] - b1 * p.v1[i]
+        ok = (np.abs(p.x2_laser - p.x1[i]) < COUPLED_GATE_M) & (np.abs(ftr) < FORCE_FRACTION * coupling.peak_force_n)
+        x1l.append(p.x1[i][ok])
+        v1l.append(p.v1[i][ok])
+        fl.append(ftr[ok])
+        x2l.append(p.x2_laser[ok])
+    x1c, v1c, fc, x2c = (np.concatenate(z) for z in (x1l, v1l, fl, x2l))
+    if len(x2c) < MIN_LASER_READINGS:
+        raise UserInputError(f"{inputs[0].name}: {len(x2c)} laser readings while coupled, at least "
+                             f"{MIN_LASER_READINGS} needed")
+    if float(np.std(fc)) < MIN_FORCE_SPREAD_N:
+        raise UserInputError(f"{inputs[0].name}: transmitted force spread {np.std(fc):.2f} N, at least "
+                             f"{MIN_FORCE_SPREAD_N} N is needed to identify Kd (the participant pushes and pulls "
+                             "on the armrest: protocols/calibration.toml)")
+
+    def offset(force_n: np.ndarray, gain: float) -> np.ndarray:
+        return np.interp(force_n / gain, f_grid, d_grid)
+
+    def laser_res(q2: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+        s, k, tau, c = q2
+        r = s * x1c - offset(fc, k) - tau * v1c + c - x2c
+        return r if mask is None else r[mask]
+
+    q2, q2s, res = _fit(laser_res, np.array([1.0, 1.0, 0.0, 0.0]), 4)
+
+    travel = params.drive.travel_per_rev_m
+    kd = params.magnet.energy_constant_n_per_m2
+    result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
+    result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
+    # The whole drive's fit, reported but not written as platform keys: with a participant at the armrest, the
+    # arm's damping and voluntary push load the same balance, so M, b and Fc are not the platform's alone.
+    drive = {"moving_mass_kg": float(q[0]), "moving_mass_sigma_kg": float(qs[0]),
+             "drive_viscous_ns_per_m": float(q[1]), "top_coulomb_n": float(q[2]), "accel_excited": accel_excited}
+    result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
+    result.laser_readings = len(res)
+    result.extra = {"laser_lag_s": float(q2[2]), "laser_offset_m": float(q2[3]), "drive_fit": drive}
+    return result
+
+
+# Parameters written to the overrides file: those a calibration may change in what magrehab believes.
+WRITTEN_KEYS = ("drive.travel_per_rev_m", "magnet.energy_constant_n_per_m2")
+
+
+def write_overrides(result: CalibrationResult, out: Path) -> None:
+    """FILE.toml: platform-file keys with the identified values (see contracts/calibration.py)."""
+    by_section: dict[str, list[str]] = {}
+    for key in WRITTEN_KEYS:
+        if key in result.parameters:
+            sec, name = key.split(".", 1)
+            e = result.parameters[key]
+            by_section.setdefault(sec, []).append(f"{name} = {e.value!r}  # ± {e.uncertainty:.3g}, file {e.nominal!r}")
+    text = "# magrehab calibrate: overrides of platform-file keys (use with --calibration)\n"
+    for sec, lines in by_section.items():
+        text += f"\n[{sec}]\n" + "\n".join(lines) + "\n"
+    try:
+        out.write_text(text)
+    except OSError as e:
+        raise UserInputError(f"{out}: cannot write calibration: {e.strerror}") from None
+
+
+def render_text(result: CalibrationResult) -> None:
+    for key, e in result.parameters.items():
+        print(f"{key:36s} {e.value:12.6g} ± {e.uncertainty:.3g}   (file {e.nominal:g})")
+    print(f"laser residual RMS {result.residual_rms_m * 1e3:.3f} mm over {result.laser_readings} readings")

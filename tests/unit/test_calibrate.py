@@ -1,0 +1,134 @@
+"""`magrehab calibrate` on a recorded 2-minute simulated session with the laser, on a mismatched plant.
+
+The session runs in-process (app.evaluation.run_scenario: the simulated firmware and the live cores), its
+device samples go to the bus form (driver_core.sample_to_bus) and into an .rrd through viz.mapping and
+viz.logger (what the viz node records). `magrehab calibrate` reads that file: samples only, no truth.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import msgspec
+import pytest
+from magrehab.app.calibrate import calibrate, read_calibration_inputs
+from magrehab.app.evaluation import run_scenario
+from magrehab.contracts.calibration import load_believed, load_calibration
+from magrehab.contracts.config import load_platform
+from magrehab.contracts.errors import UserInputError
+from magrehab.drivers.driver_core import sample_to_bus
+from magrehab.drivers.protocol import LASER_SIGNAL_FAIL
+from magrehab.drivers.sim.scenario import load_scenario
+from magrehab.scheduler.protocol_file import load_protocol
+
+from tests.support import ROOT
+
+MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
+KD_FACTOR, TRAVEL_FACTOR = 0.8, 1.01
+SCENARIO = f"""
+name = "calibration-check"
+seed = 12
+duration_s = 120.0
+
+[participant]
+hand_load_kg = 0.6
+voluntary_force_n = 3.5   # pushing and pulling on the armrest, as protocols/calibration.toml asks
+
+[plant]
+Kd = {KD_FACTOR}
+travel_per_rev = {TRAVEL_FACTOR}
+"""
+
+pytestmark = pytest.mark.slow
+
+
+def _write_rrd(path: Path, params, samples) -> None:
+    from magrehab.viz.logger import RerunLogger, file_sink, open_stream
+    from magrehab.viz.mapping import DisplayLimits, VizMapper, rail_geometry
+
+    rail = rail_geometry(params)
+    mapper = VizMapper(DisplayLimits(0.0035, 0.002, 13.8, 9.7), rail)
+    logger = RerunLogger(rail)
+    stream = open_stream("calibrate-test", file_sink(path))
+    logger.attach("file", stream, "{}", "calibrate-test")
+    for i, s in enumerate(samples):
+        mapper.on_sample(s)
+        if (i + 1) % 1000 == 0:
+            logger.write(mapper.take())
+    logger.write(mapper.take())
+    logger.flush("file", 30)
+    stream.disconnect()
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("cal")
+    params = load_platform()
+    sc_path = tmp / "scenario.toml"
+    sc_path.write_text(SCENARIO)
+    scenario = load_scenario(sc_path)
+    protocol = load_protocol(ROOT / "protocols" / "calibration.toml", params)
+    raw: list = []
+    run_scenario(params, scenario, protocol, record=raw)
+    bus = [sample_to_bus(params, m, 0) for m in raw]
+    rrd = tmp / "laser.rrd"
+    _write_rrd(rrd, params, bus)
+    blind = [msgspec.structs.replace(s, laser_status=LASER_SIGNAL_FAIL, laser_valid=False) for s in bus]
+    no_laser = tmp / "no-laser.rrd"
+    _write_rrd(no_laser, params, blind)
+    return {"tmp": tmp, "params": params, "scenario": scenario, "protocol": protocol, "rrd": rrd,
+            "no_laser": no_laser}
+
+
+def test_calibrate_identifies_kd_and_travel_and_the_calibration_fixes_estimation(session):
+    params, tmp = session["params"], session["tmp"]
+    out = tmp / "cal.toml"
+    p = subprocess.run([str(MAGREHAB), "calibrate", str(session["rrd"]), "--out", str(out), "--json"],
+                       capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout)
+    kd = res["parameters"]["magnet.energy_constant_n_per_m2"]
+    travel = res["parameters"]["drive.travel_per_rev_m"]
+    true_kd = params.magnet.energy_constant_n_per_m2 * KD_FACTOR
+    true_travel = params.drive.travel_per_rev_m * TRAVEL_FACTOR
+    assert abs(kd["value"] / true_kd - 1) < 0.10, kd
+    assert abs(travel["value"] / true_travel - 1) < 0.002, travel
+    assert kd["nominal"] == params.magnet.energy_constant_n_per_m2 and kd["uncertainty"] > 0
+    assert 0 < res["residual_rms_m"] < 0.005
+    overrides = load_calibration(out)
+    assert overrides["drive.travel_per_rev_m"] == pytest.approx(travel["value"])
+
+    # The same simulated participant and plant, magrehab believing the calibration: coupled x2 within 0.15 mm.
+    believed = load_believed(params, out)
+    r = run_scenario(params, session["scenario"], session["protocol"], believed=believed)
+    for f in ("sensor", "sensorless", "fused"):
+        assert r["rmse_coupled_m"][f]["x2"] <= 0.15e-3, (f, r["rmse_coupled_m"])
+    assert r["faults"] == []
+
+
+def test_calibrate_refuses_a_recording_without_laser(session):
+    with pytest.raises(UserInputError, match="laser"):
+        calibrate(read_calibration_inputs([session["no_laser"]]), session["params"])
+    p = subprocess.run([str(MAGREHAB), "calibrate", str(session["no_laser"]), "--out", str(session["tmp"] / "x.toml")],
+                       capture_output=True, text=True, timeout=180)
+    assert p.returncode == 2 and "laser" in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_calibrate_refuses_a_bad_file(tmp_path):
+    bad = tmp_path / "bad.rrd"
+    bad.write_bytes(b"not a recording")
+    p = subprocess.run([str(MAGREHAB), "calibrate", str(bad), "--out", str(tmp_path / "x.toml")],
+                       capture_output=True, text=True, timeout=180)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_a_calibration_file_with_an_unknown_key_is_one_line(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("[magnet]\nstrength = 3.0\n")
+    with pytest.raises(UserInputError, match=r"magnet\.strength"):
+        load_calibration(f)
+    f.write_text("[drive]\ntravel_per_rev_m = -1.0\n")
+    with pytest.raises(UserInputError, match="travel_per_rev_m"):
+        load_calibration(f)

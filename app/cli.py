@@ -208,6 +208,7 @@ def session_start(
         "--recover", help="Repair unfinished (footer-less) recordings found at start instead of only naming them.")
                        ] = False,
     platform: PlatformOpt = None,
+    calibration: CalibrationOpt = None,
     allow_fault_injection: Annotated[bool, typer.Option(
         "--allow-fault-injection", help="Real hardware: accept software-side fault injection (laser mask in the "
         "driver, kill NODE). Always allowed with --sim.")] = False,
@@ -221,7 +222,8 @@ def session_start(
 
     opts = SessionOptions(
         session=session or default_session_name(), protocol=protocol or DEFAULT_PROTOCOL, sim=sim, port=port,
-        scenario=scenario, rate_hz=rate, duration_s=duration, platform=platform, connect=tuple(connect or ()),
+        scenario=scenario, rate_hz=rate, duration_s=duration, platform=platform, calibration=calibration,
+        connect=tuple(connect or ()),
         status_panel=not no_status and sys.stdout.isatty(), run_dir=run_dir, viewer=viewer, bind=bind,
         record=record, participant=participant, recover=recover,
         allow_fault_injection=allow_fault_injection, isolate=isolate)

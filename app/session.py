@@ -101,6 +101,8 @@ class SessionOptions:
     rate_hz: float | None = None
     duration_s: float | None = None
     platform: Path | None = None
+    calibration: Path | None = None
+    """Overrides of platform-file keys for every node but the simulator (a simulated plant ignores them)."""
     connect: tuple[str, ...] = ()
     """Endpoints of nodes running elsewhere (e.g. a driver on another host); every local node connects."""
     status_panel: bool = True
@@ -171,6 +173,10 @@ def prepare(opts: SessionOptions) -> SessionOptions:
     if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
         raise UserInputError(f"--duration: expected seconds > 0, got {opts.duration_s:g}")
     params = load_platform(opts.platform)
+    if opts.calibration is not None:
+        from magrehab.contracts.calibration import load_believed
+
+        params = load_believed(params, opts.calibration)
     load_protocol(opts.protocol, params)
     if opts.sim:
         configure(params, rate_hz=opts.rate_hz)
@@ -306,6 +312,8 @@ class SessionLauncher:
                 f"--bus-credentials={identity_file(self.credentials, name)}"]  # a path: never the password
         if self.opts.platform is not None:
             args.append(f"--platform={self.opts.platform}")
+        if self.opts.calibration is not None and name != "sim":
+            args.append(f"--calibration={self.opts.calibration}")
         return args
 
     def _launch(self, name: str, extra: list[str]) -> NodeProcess:
@@ -322,10 +330,11 @@ class SessionLauncher:
 
     def _supervisor_args(self) -> list[str]:
         """The model's derived limits (the supervisor never imports estimation/) and the nodes it watches."""
+        from magrehab.contracts.calibration import load_believed
         from magrehab.contracts.config import load_platform
         from magrehab.estimation.model import PlatformModel
 
-        model = PlatformModel.from_params(load_platform(self.opts.platform))
+        model = PlatformModel.from_params(load_believed(load_platform(self.opts.platform), self.opts.calibration))
         watched = [n for n in self.opts.expected_nodes if n != "supervisor"]
         return [f"--peak-force-n={model.peak_force_n!r}", f"--critical-offset-m={model.critical_offset_m!r}",
                 f"--expect={','.join(watched)}"]

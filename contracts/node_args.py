@@ -16,11 +16,14 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from magrehab.contracts.bus import BusConfig, Node, endpoints
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.keys import SessionKeys
+
+if TYPE_CHECKING:
+    from magrehab.contracts.config import PlatformParams
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
 """Loopback on a free port unless told otherwise: nothing is reachable from the network by accident."""
@@ -45,6 +48,8 @@ def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
                    help="Zenoh endpoint of another node to connect to (repeatable, or comma-separated).")
     p.add_argument("--platform", type=Path, default=None, metavar="FILE",
                    help="Platform parameter file (default: the shipped one).")
+    p.add_argument("--calibration", type=Path, default=None, metavar="FILE",
+                   help="Overrides of platform-file keys (`magrehab calibrate --out`): what this node believes.")
     add_security_flags(p)
     return p
 
@@ -85,6 +90,14 @@ class NodeArgs:
     bus: BusConfig
     platform: Path | None
     extra: argparse.Namespace
+    calibration: Path | None = None
+
+    def params(self) -> PlatformParams:
+        """The platform file with the calibration's overrides applied (what magrehab believes)."""
+        from magrehab.contracts.calibration import load_believed
+        from magrehab.contracts.config import load_platform
+
+        return load_believed(load_platform(self.platform), self.calibration)
 
 
 def check_endpoints(values: Sequence[str], flag: str) -> tuple[str, ...]:
@@ -104,7 +117,9 @@ def parse_node_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None 
     bus = BusConfig(listen=listen, connect=check_endpoints(ns.connect, "--connect"), **security_options(ns, keys))
     if ns.platform is not None and not ns.platform.is_file():
         raise UserInputError(f"--platform {ns.platform}: file not found")
-    return NodeArgs(keys=keys, bus=bus, platform=ns.platform, extra=ns)
+    if ns.calibration is not None and not ns.calibration.is_file():
+        raise UserInputError(f"--calibration {ns.calibration}: file not found")
+    return NodeArgs(keys=keys, bus=bus, platform=ns.platform, extra=ns, calibration=ns.calibration)
 
 
 def open_node(args: NodeArgs, name: str, *, signals: bool = True) -> Node:

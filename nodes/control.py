@@ -46,7 +46,7 @@ import serial
 from magrehab.contracts import messages as bus
 from magrehab.contracts.awake_clock import AwakeClock
 from magrehab.contracts.bus import Node
-from magrehab.contracts.config import PlatformParams, load_platform
+from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.node_args import node_main, node_parser, open_node, parse_node_args
 from magrehab.contracts.node_status import STATUS_KIND, status_data
@@ -633,7 +633,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--nice", type=int, default=None, help="Nice value (negative needs privileges).")
     args = parse_node_args(parser, argv)
     ns = args.extra
-    params = load_platform(args.platform)
+    params = args.params()
     baud = ns.baud if ns.baud is not None else params.firmware.baud
     if baud <= 0:
         raise UserInputError(f"--baud: expected a positive integer, got {baud}")

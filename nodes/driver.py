@@ -34,7 +34,7 @@ import zenoh
 from magrehab.contracts import messages as bus
 from magrehab.contracts.awake_clock import AwakeClock
 from magrehab.contracts.bus import BusConfig, Node, endpoints
-from magrehab.contracts.config import PlatformParams, load_platform
+from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.keys import SessionKeys, check_name
 from magrehab.contracts.node_args import add_security_flags, security_options
@@ -393,7 +393,7 @@ def run(argv: list[str]) -> int:
     keys = SessionKeys(args.session)
     name = check_name(args.name, "--name")
     supervisor = check_name(args.supervisor, "--supervisor")
-    params: PlatformParams = load_platform(args.platform)
+    params: PlatformParams = args.params()
     baud = args.baud if args.baud is not None else params.firmware.baud
     if baud <= 0:
         raise UserInputError(f"--baud: expected a positive integer, got {baud}")

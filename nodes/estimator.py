@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from magrehab.contracts.config import PlatformParams, load_platform
+from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.messages import Estimate, FilterState, Sample
 from magrehab.contracts.node_args import node_main
 from magrehab.contracts.node_shape import Input, NodeShape, run_node
@@ -73,7 +73,7 @@ class EstimatorNode(NodeShape):
 
 def main(argv: list[str]) -> int:
     return run_node("magrehab.nodes.estimator", "The estimator node (EKFs) of a session.",
-                    lambda args: EstimatorNode(load_platform(args.platform)), argv=argv)
+                    lambda args: EstimatorNode(args.params()), argv=argv)
 
 
 if __name__ == "__main__":

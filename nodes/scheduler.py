@@ -15,7 +15,7 @@ import argparse
 import time
 from pathlib import Path
 
-from magrehab.contracts.config import PlatformParams, load_platform
+from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.messages import Control, Event, Sample, Setpoint
 from magrehab.contracts.node_args import NodeArgs, node_main
 from magrehab.contracts.node_shape import Input, NodeShape, run_node
@@ -83,7 +83,7 @@ def _flags(parser: argparse.ArgumentParser) -> None:
 
 
 def _make(args: NodeArgs) -> SchedulerNode:
-    params = load_platform(args.platform)
+    params = args.params()
     return SchedulerNode(load_protocol(args.extra.protocol, params), params)
 
 

@@ -37,7 +37,6 @@ import math
 import time
 
 from magrehab.contracts.awake_clock import AwakeClock
-from magrehab.contracts.config import load_platform
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.keys import check_name
 from magrehab.contracts.messages import (
@@ -289,7 +288,7 @@ def _flags(parser: argparse.ArgumentParser) -> None:
 
 def _make(args: NodeArgs) -> SupervisorShell:
     ns = args.extra
-    core = SupervisorCore(load_platform(args.platform), SafetyLimits(ns.peak_force_n, ns.critical_offset_m))
+    core = SupervisorCore(args.params(), SafetyLimits(ns.peak_force_n, ns.critical_offset_m))
     return SupervisorShell(core, ns.expect, ns.input_stale, pair_wait_s=ns.pair_wait,
                            restart_check=ns.restart_check, pending_max=ns.pending_max)
 

@@ -34,7 +34,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from magrehab.contracts.config import default_platform_path, load_platform
+from magrehab.contracts.config import default_platform_path
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.keys import check_name
 from magrehab.contracts.messages import (
@@ -280,7 +280,7 @@ def main(argv: list[str]) -> int:
         raise UserInputError(f"--record {record}: cannot create its folder: {e.strerror}") from None
     spec = ViewerSpec.parse(ns.viewer, has_display=has_display())
     check_bind(ns.bind)
-    params = load_platform(args.platform)
+    params = args.params()
     rail = rail_geometry(params)
     limits = DisplayLimits(critical_offset_m=ns.critical_offset_m, warning_offset_m=ns.warning_offset_m,
                            peak_force_n=ns.peak_force_n, prealarm_force_n=ns.prealarm_force_n)

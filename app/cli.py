@@ -372,6 +372,7 @@ def replay_cmd(
         "--run-dir", help="Where endpoints.json and the node logs go (default: recordings/<session>/).")] = None,
     no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bar (auto when not a TTY).")
                            ] = False,
+    calibration: CalibrationOpt = None,
 ) -> None:
     """Replay a recording through the current estimator and supervisor (open loop), recording the result."""
     import math
@@ -385,6 +386,14 @@ def replay_cmd(
         file, session=session or "r" + default_session_name()[1:], speed=parse_speed(speed), from_s=from_s,
         to_s=math.inf if to_s is None else to_s, loop=loop, record=record, viewer=viewer, bind=bind,
         run_dir=run_dir, status_panel=not no_progress and sys.stdout.isatty(), recordings_dir=RECORDINGS_DIR)
+    if calibration is not None:  # applied to the replay's estimator and supervisor over the recorded platform
+        import dataclasses
+
+        from magrehab.contracts.calibration import load_believed
+        from magrehab.contracts.config import load_platform
+
+        load_believed(load_platform(opts.platform), calibration)  # a bad file: one line, before any launch
+        opts = dataclasses.replace(opts, calibration=calibration)
     raise SystemExit(run_replay(opts))
 
 

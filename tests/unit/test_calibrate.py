@@ -132,3 +132,12 @@ def test_a_calibration_file_with_an_unknown_key_is_one_line(tmp_path):
     f.write_text("[drive]\ntravel_per_rev_m = -1.0\n")
     with pytest.raises(UserInputError, match="travel_per_rev_m"):
         load_calibration(f)
+
+
+def test_evaluate_refuses_a_bad_calibration_file_in_one_line(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("[magnet]\nenergy_constant_n_per_m2 = 'strong'\n")
+    p = subprocess.run([str(MAGREHAB), "evaluate", str(ROOT / "scenarios" / "nominal.toml"), "--calibration", str(f)],
+                       capture_output=True, text=True, timeout=180)
+    assert p.returncode == 2 and "energy_constant_n_per_m2" in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1, p.stderr

@@ -3,21 +3,20 @@
 Only what a real platform records is used: the encoder's counts (x1 at the platform file's scale), the laser's
 range while valid (x2), the motor's force reading; never a simulator's truth entities.
 
-Two least-squares fits (scipy.optimize.least_squares), each robust first (soft-L1, so laser outliers do not
-pull it), then refit on its inliers; uncertainties from the Jacobian at the solution, cov = inv(JᵀJ)·s².
+One least-squares fit (scipy.optimize.least_squares), robust first (soft-L1, so laser outliers do not pull
+it), then refit on its inliers; uncertainties from the Jacobian at the solution, cov = inv(JᵀJ)·s².
 
-1. **Force balance of the whole drive** (eqs 6–8 summed: the coupling force cancels), every sample while
-   moving: ``f_motor = M·a1 + b·v1 + Fc·tanh(v1/v0) + f0`` (a1, v1 from the encoder by a Savitzky–Golay
-   filter). Gives the total moving mass M (→ ``mass.top_carriage_kg``, the bottom mass and the nominal hand
-   load taken as the file's), the viscous damping b (→ ``friction.bottom_viscous_ns_per_m``) and the top
-   magnet's Coulomb friction Fc (→ ``friction.top_kinetic_coeff`` through eq. 3's normal load).
-2. **Laser against encoder through the coupling** (eqs 1–2), every new valid laser reading while coupled:
-   ``x2_laser = s·x1_enc − D(F/k) − τ·v1 + c``, with F the transmitted force of the bottom magnet's balance
-   (eq. 6: ``f_motor − m1·a1 − b1·v1``), D(·) the inverse of eq. 2 on its attached branch, k the coupling
-   gain relative to the file's (Kd enters eq. 2 as a factor), τ the laser's lag, c the laser mount's offset.
-   Gives ``drive.travel_per_rev_m`` (= s × the file's) and ``magnet.energy_constant_n_per_m2`` (= k × the
-   file's). The offset regresses on the force (not the force on the noisy offset), so the laser's noise
-   does not bias k.
+**Laser against encoder through the coupling** (eqs 1–2 and 6), every new valid laser reading while coupled:
+``x2_laser = s·x1_enc − D(F/k) − τ·v1 + c``, with F the transmitted force of the bottom magnet's balance
+(eq. 6: ``f_motor − m1·a1 − b1·v1``; v1, a1 from the encoder by a Savitzky–Golay filter), D(·) the inverse
+of eq. 2 on its attached branch, k the coupling gain relative to the file's (Kd enters eq. 2 as a factor),
+τ the laser's lag, c the laser mount's offset. Gives ``drive.travel_per_rev_m`` (= s × the file's) and
+``magnet.energy_constant_n_per_m2`` (= k × the file's). The offset regresses on the force (not the force on
+the noisy offset), so the laser's noise does not bias k.
+
+Not identified: the top magnet's friction and the masses. With a participant at the armrest their push and
+arm damping load the same force balance (a push of a few N against a Coulomb friction of ~0.14 N), so a
+fit of them to such a session is the participant's, not the platform's.
 
 A recording that does not excite a parameter is refused in one line (UserInputError → exit 2): no laser,
 too little motion, too small a range of transmitted force.
@@ -41,8 +40,6 @@ MIN_TRAVEL_M = 0.1
 """The encoder must span this much rail: the travel per revolution is a slope over x1."""
 MIN_FORCE_SPREAD_N = 1.0
 """Standard deviation of the transmitted force below this: the coupling's gain is not excited."""
-MIN_ACCEL_SPREAD_MPS2 = 0.02
-"""Standard deviation of the encoder's acceleration below this: the moving mass is not excited."""
 COUPLED_GATE_M = 0.01
 """A laser reading farther than this from the encoder's x1 is a detachment or an outlier, not coupling."""
 FORCE_FRACTION = 0.8
@@ -161,7 +158,7 @@ def _fit(fun: Any, x0: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarra
 
 
 def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> CalibrationResult:
-    """Identify Kd, travel per revolution, friction and the top mass from recordings made with the laser."""
+    """Identify Kd and the travel per revolution from recordings made with the laser."""
     if not inputs:
         raise UserInputError("calibrate: no recordings given")
     preps = [_prepare(i, params) for i in inputs]
@@ -174,24 +171,9 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     coupling = CouplingForce.from_params(params)
     result = CalibrationResult()
 
-    # --- 1. the whole drive's force balance: total mass, viscous damping, top Coulomb friction ---------------
-    v = np.concatenate([p.v1 for p in preps])
-    a = np.concatenate([p.a1 for p in preps])
-    f = np.concatenate([p.force for p in preps])
-    moving = np.abs(v) > MOVING_MPS
+    moving = np.concatenate([np.abs(p.v1) > MOVING_MPS for p in preps])
     if moving.sum() < 200:
         raise UserInputError(f"{inputs[0].name}: too little motion to calibrate (run protocols/calibration.toml)")
-    v, a, f = v[moving], a[moving], f[moving]
-    sgn = np.tanh(v / MOVING_MPS)
-    m_top_total = m.top_carriage_kg + m.nominal_hand_load_kg
-    fc0 = fr.top_kinetic_coeff * m_top_total * m.gravity_mps2
-
-    def drive_res(q: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-        r = q[0] * a + q[1] * v + q[2] * sgn + q[3] - f
-        return r if mask is None else r[mask]
-
-    q, qs, _ = _fit(drive_res, np.array([m1 + m_top_total, b1 + fr.top_viscous_ns_per_m, fc0, 0.0]), 4)
-    accel_excited = float(np.std(a)) >= MIN_ACCEL_SPREAD_MPS2
 
     # --- 2. laser against encoder through the coupling: travel per rev, coupling gain -------------------------
     d_grid = np.linspace(-coupling.peak_offset_m, coupling.peak_offset_m, 2001)
@@ -228,13 +210,9 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     kd = params.magnet.energy_constant_n_per_m2
     result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
     result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
-    # The whole drive's fit, reported but not written as platform keys: with a participant at the armrest, the
-    # arm's damping and voluntary push load the same balance, so M, b and Fc are not the platform's alone.
-    drive = {"moving_mass_kg": float(q[0]), "moving_mass_sigma_kg": float(qs[0]),
-             "drive_viscous_ns_per_m": float(q[1]), "top_coulomb_n": float(q[2]), "accel_excited": accel_excited}
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
     result.laser_readings = len(res)
-    result.extra = {"laser_lag_s": float(q2[2]), "laser_offset_m": float(q2[3]), "drive_fit": drive}
+    result.extra = {"laser_lag_s": float(q2[2]), "laser_offset_m": float(q2[3])}
     return result
 
 

@@ -48,6 +48,8 @@ SMOOTH_S = 0.1
 """Savitzky–Golay window for x1's velocity/acceleration and the force (long enough for 37 µm counts)."""
 MOVING_MPS = 0.005
 INLIER_SIGMA = 4.0
+KD_MAX_REL_SIGMA = 0.1
+"""Kd known to less than this relative standard error: the recordings do not excite the coupling."""
 
 
 @dataclass
@@ -205,19 +207,67 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         return r if mask is None else r[mask]
 
     q2, q2s, res = _fit(laser_res, np.array([1.0, 1.0, 0.0, 0.0]), 4)
+    if not (q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA):
+        raise UserInputError(f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± "
+                             f"{q2s[1]:.2g}): the participant pushes and pulls on the armrest "
+                             "(protocols/calibration.toml)")
 
     travel = params.drive.travel_per_rev_m
     kd = params.magnet.energy_constant_n_per_m2
     result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
     result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
+    _fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
     result.laser_readings = len(res)
-    result.extra = {"laser_lag_s": float(q2[2]), "laser_offset_m": float(q2[3])}
+    result.extra.update({"laser_lag_s": float(q2[2]), "laser_offset_m": float(q2[3])})
     return result
 
 
+FRICTION_MAX_REL_SIGMA = 0.15
+"""The friction level is reported (and written) only when known to this relative standard error."""
+
+
+def _fit_friction(preps: list[_Prepared], params: PlatformParams, result: CalibrationResult) -> None:
+    """Eq. 3's level from the top magnet's balance: ``F − m_top·a1 = f·friction(v1) + b·v1 + c`` while moving.
+
+    ``f`` scales the file's Coulomb and Stribeck terms together (at the protocol's speeds, below the Stribeck
+    velocity, they cannot be told apart); ``b`` takes the arm's damping, ``c`` a steady push. A participant's
+    voluntary push is noise here: with one, ``f`` is seldom known well enough and is then not reported.
+    """
+    from magrehab.estimation.model import StribeckFriction
+
+    m, fr = params.mass, params.friction
+    m_top = m.top_carriage_kg + m.nominal_hand_load_kg
+    top = StribeckFriction.for_top(params, m.nominal_hand_load_kg)
+    levels = []
+    for p in preps:  # one fit per recording, combined by inverse variance (a pushing participant's is noisy)
+        ftr = p.force - m.bottom_kg * p.a1 - fr.bottom_viscous_ns_per_m * p.v1
+        keep = np.abs(p.v1) > MOVING_MPS
+        y, v = (ftr - m_top * p.a1)[keep], p.v1[keep]
+        r = np.abs(v) / top.stribeck_velocity_mps
+        basis = (top.kinetic_n + (top.static_n - top.kinetic_n) * np.exp(-r * r)) * np.tanh(v / MOVING_MPS)
+
+        def res(q: np.ndarray, mask: np.ndarray | None, basis=basis, v=v, y=y) -> np.ndarray:
+            e = q[0] * basis + q[1] * v + q[2] - y
+            return e if mask is None else e[mask]
+
+        q, qs, _ = _fit(res, np.array([1.0, 0.0, 0.0]), 3)
+        # A slow push's residuals are correlated over ~1 s: the Jacobian's σ assumes independent samples.
+        dt = float(np.median(np.diff(p.t)))
+        levels.append((float(q[0]), float(qs[0]) * math.sqrt(max(1.0, 1.0 / dt))))
+    w = np.array([1.0 / max(sd, 1e-12) ** 2 for _, sd in levels])
+    q = [float(np.sum(w * np.array([lv for lv, _ in levels])) / np.sum(w))]
+    qs = [float(1.0 / math.sqrt(float(np.sum(w))))]
+    result.extra["friction_level"] = {"value": float(q[0]), "uncertainty": float(qs[0])}
+    if q[0] > 0 and qs[0] / q[0] < FRICTION_MAX_REL_SIGMA:
+        for key in ("top_kinetic_coeff", "top_static_coeff"):
+            nominal = getattr(fr, key)
+            result.parameters[f"friction.{key}"] = Estimate(float(q[0] * nominal), float(qs[0] * nominal), nominal)
+
+
 # Parameters written to the overrides file: those a calibration may change in what magrehab believes.
-WRITTEN_KEYS = ("drive.travel_per_rev_m", "magnet.energy_constant_n_per_m2")
+WRITTEN_KEYS = ("drive.travel_per_rev_m", "magnet.energy_constant_n_per_m2", "friction.top_kinetic_coeff",
+                "friction.top_static_coeff")
 
 
 def write_overrides(result: CalibrationResult, out: Path) -> None:

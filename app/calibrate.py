@@ -14,9 +14,15 @@ of eq. 2 on its attached branch, k the coupling gain relative to the file's (Kd 
 ``magnet.energy_constant_n_per_m2`` (= k × the file's). The offset regresses on the force (not the force on
 the noisy offset), so the laser's noise does not bias k.
 
-Not identified: the top magnet's friction and the masses. With a participant at the armrest their push and
-arm damping load the same force balance (a push of a few N against a Coulomb friction of ~0.14 N), so a
-fit of them to such a session is the participant's, not the platform's.
+**Friction level** (eq. 3 with eq. 7's top-magnet balance), per recording, every sample while moving:
+``F − m_top·a1 = f·friction(v1) + b·v1 + c``; ``f`` scales ``friction.top_kinetic_coeff`` and
+``top_static_coeff`` together (below the Stribeck velocity they cannot be told apart; the file's hand load
+stands for the participant's normal load), ``b`` takes the arm's damping. Per-recording values are combined by
+inverse variance and reported only when known to 15 %: a pushing participant's push is noise here, so
+friction needs a recording with the participant relaxed (protocols/calibration.toml).
+
+Not identified: the masses. A push of a few N next to the inertia of 0.5 kg at 0.2 m/s² (0.1 N) leaves the
+masses unobservable in these sessions.
 
 A recording that does not excite a parameter is refused in one line (UserInputError → exit 2): no laser,
 too little motion, too small a range of transmitted force.

@@ -156,7 +156,7 @@ def calibrate_cmd(
     platform: PlatformOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
-    """Fit the model (eqs 1-8) to recorded samples: Kd, travel per revolution, friction, masses."""
+    """Fit the model (eqs 1-8) to recorded samples: Kd, travel per revolution, friction (not the masses)."""
     from magrehab.app.calibrate import calibrate, read_calibration_inputs, render_text, write_overrides
     from magrehab.contracts.config import load_platform
 

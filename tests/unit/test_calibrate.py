@@ -41,6 +41,9 @@ Kd = {KD_FACTOR}
 travel_per_rev = {TRAVEL_FACTOR}
 """
 
+PASSIVE = SCENARIO.replace("voluntary_force_n = 3.5", "voluntary_force_n = 0.0").replace("seed = 12", "seed = 13")
+HAND_KG = 0.6
+
 pytestmark = pytest.mark.slow
 
 
@@ -75,11 +78,16 @@ def session(tmp_path_factory):
     bus = [sample_to_bus(params, m, 0) for m in raw]
     rrd = tmp / "laser.rrd"
     _write_rrd(rrd, params, bus)
+    (tmp / "passive.toml").write_text(PASSIVE)  # the same plant, the participant relaxed: friction shows
+    raw = []
+    run_scenario(params, load_scenario(tmp / "passive.toml"), protocol, record=raw)
+    passive = tmp / "passive.rrd"
+    _write_rrd(passive, params, [sample_to_bus(params, m, 0) for m in raw])
     blind = [msgspec.structs.replace(s, laser_status=LASER_SIGNAL_FAIL, laser_valid=False) for s in bus]
     no_laser = tmp / "no-laser.rrd"
     _write_rrd(no_laser, params, blind)
     return {"tmp": tmp, "params": params, "scenario": scenario, "protocol": protocol, "rrd": rrd,
-            "no_laser": no_laser}
+            "no_laser": no_laser, "passive": passive}
 
 
 def test_calibrate_identifies_kd_and_travel_and_the_calibration_fixes_estimation(session):
@@ -141,3 +149,21 @@ def test_evaluate_refuses_a_bad_calibration_file_in_one_line(tmp_path):
                        capture_output=True, text=True, timeout=180)
     assert p.returncode == 2 and "energy_constant_n_per_m2" in p.stderr, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_a_relaxed_participant_shows_friction_and_alone_is_refused_for_kd(session):
+    params = session["params"]
+    with pytest.raises(UserInputError, match="Kd is not excited"):
+        calibrate(read_calibration_inputs([session["passive"]]), params)
+    res = calibrate(read_calibration_inputs([session["rrd"], session["passive"]]), params)
+    # eq. 3's coefficients times the normal load: the file's hand load (0.5 kg) stands for the participant's
+    m = params.mass
+    true_level = (m.top_carriage_kg + HAND_KG) / (m.top_carriage_kg + m.nominal_hand_load_kg)
+    for key in ("top_kinetic_coeff", "top_static_coeff"):
+        e = res.parameters[f"friction.{key}"]
+        assert abs(e.value / (getattr(params.friction, key) * true_level) - 1) < 0.05, (key, e)
+    kd = res.parameters["magnet.energy_constant_n_per_m2"].value
+    assert abs(kd / (params.magnet.energy_constant_n_per_m2 * KD_FACTOR) - 1) < 0.10
+    # the pushing session alone does not know friction well enough: not reported
+    alone = calibrate(read_calibration_inputs([session["rrd"]]), params)
+    assert "friction.top_kinetic_coeff" not in alone.parameters

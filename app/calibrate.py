@@ -7,10 +7,12 @@ One least-squares fit (scipy.optimize.least_squares), robust first (soft-L1, so 
 it), then refit on its inliers; uncertainties from the Jacobian at the solution, cov = inv(JᵀJ)·s².
 
 **Laser against encoder through the coupling** (eqs 1–2 and 6), every new valid laser reading while coupled:
-``x2_laser = s·x1_enc − D(F/k) − τ·v1 + c``, with F the transmitted force of the bottom magnet's balance
+``x2_laser = s·x1_enc − D(F/k) − τ·v1``, with F the transmitted force of the bottom magnet's balance
 (eq. 6: ``f_motor − m1·a1 − b1·v1``; v1, a1 from the encoder by a Savitzky–Golay filter), D(·) the inverse
 of eq. 2 on its attached branch, k the coupling gain relative to the file's (Kd enters eq. 2 as a factor),
-τ the laser's lag, c the laser mount's offset. Gives ``drive.travel_per_rev_m`` (= s × the file's) and
+τ the laser's lag; the laser's mount is the file's ``laser.position_m`` (an offset fitted along with the
+scale trades against it: ±0.4 mm at mid-rail from 2 min of 2 mm noise, more than the 0.15 mm the estimate
+needs). Gives ``drive.travel_per_rev_m`` (= s × the file's) and
 ``magnet.energy_constant_n_per_m2`` (= k × the file's). The offset regresses on the force (not the force on
 the noisy offset), so the laser's noise does not bias k.
 
@@ -208,11 +210,11 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         return np.interp(force_n / gain, f_grid, d_grid)
 
     def laser_res(q2: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-        s, k, tau, c = q2
-        r = s * x1c - offset(fc, k) - tau * v1c + c - x2c
+        s, k, tau = q2
+        r = s * x1c - offset(fc, k) - tau * v1c - x2c
         return r if mask is None else r[mask]
 
-    q2, q2s, res = _fit(laser_res, np.array([1.0, 1.0, 0.0, 0.0]), 4)
+    q2, q2s, res = _fit(laser_res, np.array([1.0, 1.0, 0.0]), 3)
     if not (q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA):
         raise UserInputError(f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± "
                              f"{q2s[1]:.2g}): the participant pushes and pulls on the armrest "
@@ -225,7 +227,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     _fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
     result.laser_readings = len(res)
-    result.extra.update({"laser_lag_s": float(q2[2]), "laser_offset_m": float(q2[3])})
+    result.extra.update({"laser_lag_s": float(q2[2])})
     return result
 
 

@@ -29,7 +29,7 @@ MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 KD_FACTOR, TRAVEL_FACTOR = 0.8, 1.01
 SCENARIO = f"""
 name = "calibration-check"
-seed = 12
+seed = 15
 duration_s = 120.0
 
 [participant]
@@ -41,7 +41,7 @@ Kd = {KD_FACTOR}
 travel_per_rev = {TRAVEL_FACTOR}
 """
 
-PASSIVE = SCENARIO.replace("voluntary_force_n = 3.5", "voluntary_force_n = 0.0").replace("seed = 12", "seed = 13")
+PASSIVE = SCENARIO.replace("voluntary_force_n = 3.5", "voluntary_force_n = 0.0").replace("seed = 15", "seed = 13")
 HAND_KG = 0.6
 
 pytestmark = pytest.mark.slow

@@ -29,6 +29,10 @@ PlatformOpt = Annotated[
     Path | None, typer.Option("--platform", help="Platform parameter file (default: the shipped one).")
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
+CalibrationOpt = Annotated[
+    Path | None, typer.Option("--calibration", help="Overrides of platform-file keys (`magrehab calibrate --out`) "
+                              "for what magrehab believes; a simulated plant ignores them.")
+]
 
 
 def _emit_json(obj: object) -> None:
@@ -126,19 +130,43 @@ def evaluate_cmd(
     platform: PlatformOpt = None,
     jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, max=64,
                                       help="Scenarios run in parallel (processes); results are identical.")] = 1,
+    calibration: CalibrationOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Run scenarios in one process (simulated platform + the live cores), deterministic and fast: RMSE."""
     from magrehab.app.evaluation import evaluate
     from magrehab.app.evaluation_report import render_evaluation
+    from magrehab.contracts.calibration import load_believed
     from magrehab.contracts.config import load_platform
     from magrehab.contracts.paths import DEFAULT_PROTOCOL
 
-    result = evaluate(load_platform(platform), scenarios, protocol, DEFAULT_PROTOCOL, jobs=jobs)
+    params = load_platform(platform)
+    believed = load_believed(params, calibration) if calibration else None
+    result = evaluate(params, scenarios, protocol, DEFAULT_PROTOCOL, jobs=jobs, believed=believed)
     if json_out:
         _emit_json(result)
     else:
         render_evaluation(result)
+
+
+@app.command("calibrate")
+def calibrate_cmd(
+    recordings: Annotated[list[Path], typer.Argument(help="Session recordings (.rrd) made with the laser.")],
+    out: Annotated[Path, typer.Option("--out", help="Write the identified values here (platform-file keys).")],
+    platform: PlatformOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Fit the model (eqs 1-8) to recorded samples: Kd, travel per revolution, friction (not the masses)."""
+    from magrehab.app.calibrate import calibrate, read_calibration_inputs, render_text, write_overrides
+    from magrehab.contracts.config import load_platform
+
+    params = load_platform(platform)
+    result = calibrate(read_calibration_inputs(recordings), params)
+    write_overrides(result, out)
+    if json_out:
+        _emit_json(result.as_json())
+    else:
+        render_text(result)
 
 
 session_app = typer.Typer(help="Run a session: the control loop (or, --isolate, every component as its own "
@@ -180,6 +208,7 @@ def session_start(
         "--recover", help="Repair unfinished (footer-less) recordings found at start instead of only naming them.")
                        ] = False,
     platform: PlatformOpt = None,
+    calibration: CalibrationOpt = None,
     allow_fault_injection: Annotated[bool, typer.Option(
         "--allow-fault-injection", help="Real hardware: accept software-side fault injection (laser mask in the "
         "driver, kill NODE). Always allowed with --sim.")] = False,
@@ -193,7 +222,8 @@ def session_start(
 
     opts = SessionOptions(
         session=session or default_session_name(), protocol=protocol or DEFAULT_PROTOCOL, sim=sim, port=port,
-        scenario=scenario, rate_hz=rate, duration_s=duration, platform=platform, connect=tuple(connect or ()),
+        scenario=scenario, rate_hz=rate, duration_s=duration, platform=platform, calibration=calibration,
+        connect=tuple(connect or ()),
         status_panel=not no_status and sys.stdout.isatty(), run_dir=run_dir, viewer=viewer, bind=bind,
         record=record, participant=participant, recover=recover,
         allow_fault_injection=allow_fault_injection, isolate=isolate)
@@ -342,6 +372,7 @@ def replay_cmd(
         "--run-dir", help="Where endpoints.json and the node logs go (default: recordings/<session>/).")] = None,
     no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bar (auto when not a TTY).")
                            ] = False,
+    calibration: CalibrationOpt = None,
 ) -> None:
     """Replay a recording through the current estimator and supervisor (open loop), recording the result."""
     import math
@@ -355,6 +386,14 @@ def replay_cmd(
         file, session=session or "r" + default_session_name()[1:], speed=parse_speed(speed), from_s=from_s,
         to_s=math.inf if to_s is None else to_s, loop=loop, record=record, viewer=viewer, bind=bind,
         run_dir=run_dir, status_panel=not no_progress and sys.stdout.isatty(), recordings_dir=RECORDINGS_DIR)
+    if calibration is not None:  # applied to the replay's estimator and supervisor over the recorded platform
+        import dataclasses
+
+        from magrehab.contracts.calibration import load_believed
+        from magrehab.contracts.config import load_platform
+
+        load_believed(load_platform(opts.platform), calibration)  # a bad file: one line, before any launch
+        opts = dataclasses.replace(opts, calibration=calibration)
     raise SystemExit(run_replay(opts))
 
 

@@ -34,7 +34,8 @@ import zenoh
 from magrehab.contracts import messages as bus
 from magrehab.contracts.awake_clock import AwakeClock
 from magrehab.contracts.bus import BusConfig, Node, endpoints
-from magrehab.contracts.config import PlatformParams
+from magrehab.contracts.calibration import load_believed
+from magrehab.contracts.config import PlatformParams, load_platform
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.keys import SessionKeys, check_name
 from magrehab.contracts.node_args import add_security_flags, security_options
@@ -382,6 +383,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    "(default tcp/127.0.0.1:0)")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint(s) of other nodes")
     p.add_argument("--platform", type=Path, default=None, help="platform parameter file")
+    p.add_argument("--calibration", type=Path, default=None,
+                   help="overrides of platform-file keys (magrehab calibrate --out): what the driver believes")
     add_security_flags(p)
     p.add_argument("--name", default="driver", help="this node's name (liveliness token)")
     p.add_argument("--supervisor", default="supervisor", help="node name of the only command authority")
@@ -398,7 +401,7 @@ def run(argv: list[str]) -> int:
     keys = SessionKeys(args.session)
     name = check_name(args.name, "--name")
     supervisor = check_name(args.supervisor, "--supervisor")
-    params: PlatformParams = args.params()
+    params: PlatformParams = load_believed(load_platform(args.platform), args.calibration)
     baud = args.baud if args.baud is not None else params.firmware.baud
     if baud <= 0:
         raise UserInputError(f"--baud: expected a positive integer, got {baud}")

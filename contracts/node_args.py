@@ -100,6 +100,20 @@ class NodeArgs:
         return load_believed(load_platform(self.platform), self.calibration)
 
 
+def number_flag(parse: Callable[[str], Any], what: str, ok: Callable[[Any], bool], expected: str
+                ) -> Callable[[str], Any]:
+    """An argparse ``type``: ``parse(text)`` if ``ok`` accepts it, else "expected {what}" / "expected {expected}"."""
+    def flag(text: str) -> Any:
+        try:
+            v = parse(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return v
+    return flag
+
+
 def check_endpoints(values: Sequence[str], flag: str) -> tuple[str, ...]:
     """Normalise and validate endpoint flags (``proto/address``), UserInputError naming the bad one."""
     eps = endpoints(values)

@@ -42,9 +42,14 @@ class NodeShape:
         """Called with (node, alive) for every token of the session, those present first."""
         self.counters: dict[str, int] = {}
         """The node's own counters for its ``node_status`` (contracts/node_status.py)."""
+        self.malformed: Callable[[str], int] = lambda _topic: 0
+        """Payloads of an input topic the runtime dropped as undecodable (set by the runtime)."""
 
     def start(self) -> None:
         """After the outputs are declared and the inputs subscribed."""
+
+    def ready(self) -> None:
+        """After ``start``, as the node begins handling messages (say so to a launcher that waits for it)."""
 
     def stop(self) -> None:
         """Before the node leaves the bus."""
@@ -83,6 +88,7 @@ def drive_node(node: Any, shape: NodeShape, ready: Callable[[], None] | None = N
     for topic, type_ in shape.outputs.items():
         node.publisher(getattr(keys, topic), type_)
     shape.emit = lambda topic, msg: node.publish(getattr(keys, topic), msg)
+    shape.malformed = lambda topic: node.dropped_malformed.get(getattr(keys, topic), 0)
     for topic, inp in shape.inputs.items():
         node.subscribe(getattr(keys, topic), inp.type_, inp.handler, bundled=inp.bundled)
     if shape.on_liveliness is not None:
@@ -92,6 +98,7 @@ def drive_node(node: Any, shape: NodeShape, ready: Callable[[], None] | None = N
     report_status_every(node)
     shape.start()
     try:
+        shape.ready()
         if ready is not None:
             ready()
         node.run()

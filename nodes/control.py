@@ -53,8 +53,8 @@ from magrehab.contracts.node_status import STATUS_KIND, status_data
 from magrehab.contracts.paths import DEFAULT_PROTOCOL
 from magrehab.drivers import protocol as proto
 from magrehab.drivers.driver_core import DEFAULT_COMMAND_STALE_S, DriverCore, DriverLimits, ReconnectBackoff
+from magrehab.drivers.serial_link import LINK_ERRORS, WRITE_TIMEOUT_S, try_write
 from magrehab.estimation.estimator import DualEstimator
-from magrehab.nodes.driver import LINK_ERRORS, WRITE_TIMEOUT_S, try_write
 from magrehab.nodes.estimator import estimate_message, estimator_input
 from magrehab.nodes.scheduler import PROTOCOL_DONE, apply_control, setpoint_message
 from magrehab.nodes.supervisor import (

@@ -17,6 +17,8 @@ Pure: the caller passes its monotonic reading in (one caller at a time).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 
 class AwakeClock:
     """``now(host_s)`` → awake seconds (never decreasing); ``stalls`` / ``stalled_s`` count what was left out."""
@@ -42,3 +44,14 @@ class AwakeClock:
                 self.longest_stall_s = max(self.longest_stall_s, gap)
         self._last_host_s = host_s
         return host_s - self.stalled_s
+
+
+@dataclass(frozen=True)
+class Clocks:
+    """The host's two readings when a node hands an input to its core: the core keeps any ``AwakeClock`` and
+    feeds it ``host_s`` only where it needs awake time, so it reads the clocks as often as the input needs."""
+
+    host_s: float
+    """Monotonic host seconds (``time.monotonic()``)."""
+    wall_ns: int
+    """Host wall clock (``time.time_ns()``): message stamps, receive and write times."""

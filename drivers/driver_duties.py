@@ -1,7 +1,7 @@
 """What the serial driver node does around ``DriverCore``, pure: each input in, a ``Duty`` out.
 
 The node (nodes/driver.py) only moves things: it calls one method per port or bus input, under one lock, with
-the input's ``Clocks``, then carries the duty out — frames to the port, samples and device events to its
+the input's host ``Clocks``, then carries the duty out — frames to the port, samples and device events to its
 publish queue, link status and notices to the bus. Which events go out, when the link
 counts as down (drivers/link_watch.py), how rejections are paced, which injections a real device refuses, and
 whose liveliness matters are decided here, so they are testable without a port or a bus.
@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from magrehab.contracts import messages as bus
+from magrehab.contracts.awake_clock import AwakeClock, Clocks
 from magrehab.drivers import driver_notices as notices
 from magrehab.drivers import protocol as proto
 from magrehab.drivers.driver_core import DriverCore
@@ -20,18 +21,9 @@ from magrehab.drivers.driver_notices import Notice, RejectPacer
 from magrehab.drivers.link_watch import LinkWatch
 
 UNPLUG_TEXT = "injected unplug"
-
-
-@dataclass(frozen=True)
-class Clocks:
-    """When an input is handled: every method takes them last."""
-
-    awake_s: float
-    """The core's staleness clock (contracts/awake_clock.py: host stalls left out)."""
-    host_s: float
-    """Monotonic host seconds: outages, reconnect delays, rejection pacing."""
-    wall_ns: int
-    """Host wall clock: receive stamps and command write times (closed-loop latency)."""
+AWAKE_MAX_GAP_S = 0.040
+"""Between two readings of the awake clock (the tick reads it every 10 ms, the reader per frame), more than
+this is a host stall (contracts/awake_clock.py)."""
 
 
 @dataclass
@@ -62,6 +54,15 @@ class DriverDuties:
         """Command payloads the bus runtime could not decode (they count as rejected commands)."""
         self.link = LinkWatch(core.port)
         self.pacer = RejectPacer()
+        self.clock = AwakeClock(AWAKE_MAX_GAP_S)
+        self.counters: dict[str, int] = {}
+        """For the node's ``node_status``: host stalls."""
+
+    def _awake(self, t: Clocks) -> float:
+        """Awake time for the core's staleness, read only by the inputs that need it (as each always did)."""
+        now = self.clock.now(t.host_s)
+        self.counters["host_stalls"] = self.clock.stalls
+        return now
 
     def status(self) -> bus.LinkStatus:
         return self.core.link_status(extra_rejected=self.rejected_on_bus())
@@ -86,7 +87,7 @@ class DriverDuties:
     def received(self, data: bytes, t: Clocks) -> Duty:
         core = self.core
         mismatch_before = core.counts_mismatch
-        messages, frames = core.feed(data, t.wall_ns, t.awake_s)
+        messages, frames = core.feed(data, t.wall_ns, self._awake(t))
         said = [notices.travel_stop(core.last_x1_m) for _ in frames]
         if core.counts_mismatch and not mismatch_before:
             said.append(notices.config_mismatch(core.params.encoder.counts_per_rev))
@@ -94,7 +95,7 @@ class DriverDuties:
 
     def shutdown(self, t: Clocks) -> Duty:
         """The last frame before the port closes: a STOP."""
-        return Duty(frames=[self.core.shutdown_stop(t.awake_s)])
+        return Duty(frames=[self.core.shutdown_stop(self._awake(t))])
 
     def closed(self, _t: Clocks) -> Duty:
         self.core.on_disconnected()
@@ -105,7 +106,7 @@ class DriverDuties:
         """The supervisor's command: its frame (the command, or the STOP that answers a rejected one) if the port
         is up; a written, accepted one starts the closed-loop latency clock of its source sample."""
         core = self.core
-        verdict = core.on_command(cmd, t.awake_s)
+        verdict = core.on_command(cmd, self._awake(t))
         duty = Duty(frames=[verdict.frame] if core.connected else [])
         if verdict.accepted and core.connected:
             duty.then = lambda written, after: self._written(cmd.source_seq, written, after)
@@ -138,14 +139,14 @@ class DriverDuties:
         """Only the supervisor's token matters: gone → STOP now."""
         if node != self.supervisor:
             return Duty()
-        stop = self.core.on_supervisor_liveliness(alive, t.awake_s)
+        stop = self.core.on_supervisor_liveliness(alive, self._awake(t))
         return Duty(frames=[] if stop is None else [stop], notices=[notices.supervisor_token(alive, stop is not None)])
 
     def tick(self, t: Clocks) -> Duty:
         """~100 Hz: the staleness STOP and the STOP heartbeats (driver_core.py)."""
         core = self.core
         before = core.stale_stops
-        stop = core.tick(t.awake_s)
+        stop = core.tick(self._awake(t))
         said = [notices.stale_stop(core.limits.command_stale_s)] if core.stale_stops > before else []
         return Duty(frames=[] if stop is None else [stop], notices=said)
 

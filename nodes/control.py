@@ -57,16 +57,11 @@ from magrehab.drivers.serial_link import LINK_ERRORS, WRITE_TIMEOUT_S, try_write
 from magrehab.estimation.estimator import DualEstimator
 from magrehab.nodes.estimator import estimate_message, estimator_input
 from magrehab.nodes.scheduler import PROTOCOL_DONE, apply_control, setpoint_message
-from magrehab.nodes.supervisor import (
-    INPUT_STALE_S,
-    OPERATOR_ACTIONS,
-    STATE_PERIOD_S,
-    supervisor_input,
-    transition_event,
-)
 from magrehab.scheduler.protocol_file import load_protocol
 from magrehab.scheduler.trajectory import TrajectoryScheduler
 from magrehab.supervisor.supervisor_core import SetpointInput, SupervisorCore
+from magrehab.supervisor.supervisor_duties import INPUT_STALE_S, OPERATOR_ACTIONS, STATE_PERIOD_S
+from magrehab.supervisor.supervisor_messages import supervisor_input, transition_event
 from magrehab.supervisor.supervisor_policy import stops_at_once
 from magrehab.supervisor.watchdog import SafetyLimits
 
@@ -502,7 +497,7 @@ class ControlLoop:
         if self._published == len(history):
             return
         for tr in history[self._published:]:
-            self.outbox.put(self.keys.events, transition_event(tr))
+            self.outbox.put(self.keys.events, transition_event(tr, time.time_ns()))
         self._published = len(history)
         self._publish_state()
 

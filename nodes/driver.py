@@ -19,21 +19,19 @@ import time
 from collections.abc import Callable
 
 from magrehab.contracts import messages as bus
-from magrehab.contracts.awake_clock import AwakeClock
+from magrehab.contracts.awake_clock import Clocks
 from magrehab.contracts.keys import check_name
 from magrehab.contracts.node_args import NodeArgs, node_main, number_flag
 from magrehab.contracts.node_shape import Input, NodeShape, run_node
 from magrehab.contracts.publish_queue import PublishQueue
 from magrehab.drivers import protocol as proto
 from magrehab.drivers.driver_core import DEFAULT_COMMAND_STALE_S, DriverCore, DriverLimits
-from magrehab.drivers.driver_duties import Clocks, DriverDuties, Duty
+from magrehab.drivers.driver_duties import DriverDuties, Duty
 from magrehab.drivers.serial_link import PortLink, serve_port
 
 log = logging.getLogger("magrehab.driver")
 
 TICK_PERIOD_S = 0.010
-AWAKE_MAX_GAP_S = 0.040
-"""A gap between two awake-clock readings (the tick's: every 10 ms) longer than this is a host stall."""
 STATUS_PERIOD_S = 1.0
 READER_JOIN_S = 2.0
 SOURCE = "driver"
@@ -46,7 +44,7 @@ class SerialDriverNode(NodeShape):
         super().__init__()
         self.name, self.duties, self.link, self.ready_line = name, duties, link, ready_line
         duties.rejected_on_bus = lambda: self.malformed("command")
-        self.clock = AwakeClock(AWAKE_MAX_GAP_S)
+        self.counters = duties.counters
         self._lock, self._stop = threading.Lock(), threading.Event()
         self._queue = PublishQueue(lambda topic, msg: self.emit(topic, msg), name="sample-publisher")
         on = self._on
@@ -62,13 +60,11 @@ class SerialDriverNode(NodeShape):
         self.timers += [(TICK_PERIOD_S, on(duties.tick)), (STATUS_PERIOD_S, on(duties.report))]
 
     def _on(self, decide: Callable[..., Duty]) -> Callable[..., Duty]:
-        """A handler: ``decide(*inputs, clocks)`` under the lock (the awake clock is read there), then its duty."""
+        """A handler: ``decide(*inputs, clocks)`` under the lock (the host clock is read there), then its duty."""
         def handle(*inputs: object) -> Duty:
             wall_ns = time.time_ns()
             with self._lock:
-                host_s = time.monotonic()
-                duty = decide(*inputs, Clocks(self.clock.now(host_s), host_s, wall_ns))
-                self.counters["host_stalls"] = self.clock.stalls
+                duty = decide(*inputs, Clocks(time.monotonic(), wall_ns))
             self._do(duty)
             return duty
         return handle

@@ -7,12 +7,13 @@ import threading
 
 import pytest
 from magrehab.contracts import messages as bus
+from magrehab.contracts.awake_clock import Clocks
 from magrehab.contracts.config import load_platform
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.publish_queue import PublishQueue
 from magrehab.drivers import protocol as proto
 from magrehab.drivers.driver_core import DriverCore
-from magrehab.drivers.driver_duties import Clocks, DriverDuties
+from magrehab.drivers.driver_duties import DriverDuties
 from magrehab.drivers.driver_notices import RejectPacer
 from magrehab.drivers.link_watch import LinkWatch
 from magrehab.drivers.serial_link import PortLink, serve_port
@@ -21,7 +22,7 @@ PARAMS = load_platform()
 
 
 def at(s: float, wall_ns: int = 0) -> Clocks:
-    return Clocks(awake_s=s, host_s=s, wall_ns=wall_ns)
+    return Clocks(host_s=s, wall_ns=wall_ns)
 
 
 def dev_sample(seq: int, x1_counts: int = 9545, flags: int = proto.FLAG_SIMULATED) -> bytes:
@@ -161,10 +162,17 @@ def test_only_the_supervisors_token_matters_and_its_loss_stops_the_motor() -> No
 def test_a_stale_command_is_one_stale_stop_notice() -> None:
     d = live()
     d.command(cmd(1, 0.05), at(0.0))
-    assert d.tick(at(0.05)).frames == []
-    stale = d.tick(at(0.2))
-    assert [f.enable for f in stale.frames] == [False] and [n.kind for n in stale.notices] == ["stale_stop"]
-    assert d.tick(at(0.21)).notices == []  # heartbeats after it are not news
+    ticks = [d.tick(at(0.01 * i)) for i in range(1, 21)]  # the node's 100 Hz tick
+    said = [(i, n.kind) for i, duty in enumerate(ticks, 1) for n in duty.notices]
+    assert said == [(11, "stale_stop")]  # 110 ms > 100 ms, once: the STOP heartbeats after it are not news
+    assert [f.enable for f in ticks[10].frames] == [False] and not any(t.frames for t in ticks[:10])
+
+
+def test_a_host_stall_does_not_make_the_command_stale() -> None:
+    d = live()
+    d.command(cmd(1, 0.05), at(0.0))
+    assert d.tick(at(0.5)).notices == []  # the whole host froze: 40 ms of it count (contracts/awake_clock.py)
+    assert d.counters["host_stalls"] == 1
 
 
 def test_received_bytes_become_messages_and_a_travel_stop_is_said() -> None:

@@ -2,9 +2,9 @@
 
 The node (nodes/driver.py) only moves things: it calls one method per port or bus input, under one lock, with
 the input's host ``Clocks``, then carries the duty out — frames to the port, samples and device events to its
-publish queue, link status and notices to the bus. Which events go out, when the link
-counts as down (drivers/link_watch.py), how rejections are paced, which injections a real device refuses, and
-whose liveliness matters are decided here, so they are testable without a port or a bus.
+publish queue, link status and notices to the bus. Which events go out, when the link counts as down
+(drivers/link_watch.py), how rejections are paced, which injections a real device refuses, whose liveliness
+matters and which inputs read awake time are decided here, so they are testable without a port or a bus.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ this is a host stall (contracts/awake_clock.py)."""
 @dataclass
 class Duty:
     """What the node does, in this order: write ``frames``, queue ``messages``, publish ``notices`` and ``status``,
-    then, with the writes' outcome and the wall clock, ``then`` (under the lock) and its duty."""
+    then call ``then`` (under the lock again) with whether every frame was written, and do its duty."""
 
     frames: list[proto.Message] = field(default_factory=list)
     messages: list[bus.Sample | bus.DeviceEvent] = field(default_factory=list)
@@ -59,7 +59,7 @@ class DriverDuties:
         """For the node's ``node_status``: host stalls."""
 
     def _awake(self, t: Clocks) -> float:
-        """Awake time for the core's staleness, read only by the inputs that need it (as each always did)."""
+        """Awake time for the core's staleness (contracts/awake_clock.py), read by the inputs that decide with it."""
         now = self.clock.now(t.host_s)
         self.counters["host_stalls"] = self.clock.stalls
         return now
@@ -108,10 +108,11 @@ class DriverDuties:
         core = self.core
         verdict = core.on_command(cmd, self._awake(t))
         duty = Duty(frames=[verdict.frame] if core.connected else [])
-        if verdict.accepted and core.connected:
+        if not verdict.accepted:
+            said = self.pacer.rejected(cmd, verdict.reason, t.host_s)
+            duty.notices += [] if said is None else [said]
+        elif core.connected:
             duty.then = lambda written, after: self._written(cmd.source_seq, written, after)
-        elif (said := self.pacer.rejected(cmd, verdict.reason, t.host_s)) is not None:
-            duty.notices.append(said)
         return duty
 
     def _written(self, source_seq: int, written: bool, t: Clocks) -> Duty:

@@ -76,7 +76,9 @@ def test_a_lost_port_stops_forwarding_and_reports_disconnected() -> None:
     assert d.command(cmd(1, 0.05), at(0.01)).frames
     duty = d.link_failed("port loop:// lost: x", True, at(0.02))
     assert duty.status is not None and not duty.status.connected and d.core.state == "stopped"
-    assert d.command(cmd(2, 0.05), at(0.03)).frames == []  # nothing to write to
+    unsent = d.command(cmd(2, 0.05), at(0.03))
+    assert unsent.frames == [] and unsent.then is None and unsent.notices == []  # nothing to write to, not a fault
+    assert d.pacer.pending == 0
 
 
 # ---- commands -------------------------------------------------------------------------------------------

@@ -21,6 +21,10 @@ from magrehab.drivers.driver_notices import Notice, RejectPacer
 from magrehab.drivers.link_watch import LinkWatch
 
 UNPLUG_TEXT = "injected unplug"
+TICK_PERIOD_S = 0.010
+"""How often the node calls ``tick``: the staleness STOP and the STOP heartbeats are at most this late."""
+STATUS_PERIOD_S = 1.0
+"""How often the node calls ``report`` (the ``LinkStatus``)."""
 AWAKE_MAX_GAP_S = 0.040
 """Between two readings of the awake clock (the tick reads it every 10 ms, the reader per frame), more than
 this is a host stall (contracts/awake_clock.py)."""

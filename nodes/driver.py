@@ -3,9 +3,9 @@
 ``python -m magrehab.nodes.driver --session S --port PATH_OR_URL [--supervisor NAME] [--command-stale S]
 [--baud N] [--allow-inject] [--name NAME] [common node flags]``
 
-A thin shell: ``DriverDuties`` (drivers/driver_duties.py) decides, ``PortLink`` (drivers/serial_link.py) is the
-port. The reader thread owns the port and queues samples for a publisher thread, so reading at 1 kHz never waits
-on the bus; the handler thread (``Node.run``) takes the bus inputs and timers. One lock serialises the duties.
+A shell: ``DriverDuties`` (drivers/driver_duties.py) decides, ``PortLink`` (drivers/serial_link.py) is the port.
+A reader thread owns the port and queues samples for a publisher thread (reading at 1 kHz never waits on the
+bus); the handler thread (``Node.run``) takes the bus inputs and timers. One lock serialises the duties.
 """
 
 from __future__ import annotations
@@ -26,13 +26,11 @@ from magrehab.contracts.node_shape import Input, NodeShape, run_node
 from magrehab.contracts.publish_queue import PublishQueue
 from magrehab.drivers import protocol as proto
 from magrehab.drivers.driver_core import DEFAULT_COMMAND_STALE_S, DriverCore, DriverLimits
-from magrehab.drivers.driver_duties import DriverDuties, Duty
+from magrehab.drivers.driver_duties import STATUS_PERIOD_S, TICK_PERIOD_S, DriverDuties, Duty
 from magrehab.drivers.serial_link import PortLink, serve_port
 
 log = logging.getLogger("magrehab.driver")
 
-TICK_PERIOD_S = 0.010
-STATUS_PERIOD_S = 1.0
 READER_JOIN_S = 2.0
 SOURCE = "driver"
 

@@ -19,11 +19,10 @@ transport between them is a function call (ROS 2 component composition; docs/con
   and publishes a ``node_status`` for each, so the launcher, ``session status`` and observers see the session
   they see from the isolated deployment.
 * **Independent stops**: a watchdog thread writes a STOP frame itself when the loop has not completed a cycle
-  for ``--loop-deadline`` of awake time (contracts/awake_clock.py), and the loop reports it when it runs again
-  (``loop_deadline_missed``; like the isolated driver's stale stop it does not latch: the next command moves
-  again, unless the supervisor decided otherwise); device staleness (no sample for ``--input-stale``) is
-  measured by the loop; below these the firmware's command timeout and end stops; above them the launcher,
-  which ends the session if this process dies.
+  for ``--loop-deadline`` of awake time (contracts/awake_clock.py) and publishes ``loop_deadline_missed``; the
+  loop, before its next command, latches the ``loop_deadline`` fault (an operator reset clears it); device
+  staleness (no sample for ``--input-stale``) is measured by the loop; below these the firmware's command
+  timeout and end stops; above them the launcher, which ends the session if this process dies.
 """
 
 from __future__ import annotations
@@ -66,7 +65,7 @@ from magrehab.nodes.supervisor import (
 )
 from magrehab.scheduler.protocol_file import load_protocol
 from magrehab.scheduler.trajectory import TrajectoryScheduler
-from magrehab.supervisor.supervisor_core import SetpointInput, SupervisorCore
+from magrehab.supervisor.supervisor_core import LOOP_DEADLINE, SetpointInput, SupervisorCore
 from magrehab.supervisor.supervisor_policy import stops_at_once
 from magrehab.supervisor.watchdog import SafetyLimits
 
@@ -306,10 +305,8 @@ class ControlLoop:
                 gc.collect(0)
                 self.gc_collections += 1
             if self.watchdog_stops != self._watchdog_seen:
-                self._watchdog_seen = self.watchdog_stops
-                self._event("control", "loop_deadline_missed", "warning", f"the control loop missed its "
-                            f"{self.loop_deadline_s * 1000:.0f} ms deadline: the watchdog stopped the motor",
-                            {"watchdog_stops": self.watchdog_stops})
+                self._latch_deadline_missed()
+                self._stop_now()
             self.beat += 1
             outbox.wake()
         self._shutdown()
@@ -371,7 +368,11 @@ class ControlLoop:
 
     def _command(self, source_seq: int, device_time_us: int, velocity_mps: float, enable: bool,
                  now_s: float) -> None:
-        """The supervisor's command through the driver's checks to the port (and onto the bus)."""
+        """The supervisor's command through the driver's checks to the port (and onto the bus); after a missed
+        deadline not yet latched (the loop stalled anywhere, even between decision and write) a stop instead."""
+        if self.watchdog_stops != self._watchdog_seen:
+            self._latch_deadline_missed()
+            velocity_mps, enable = 0.0, False
         self._cmd_seq += 1
         self.commands += 1
         cmd = bus.Command(seq=self._cmd_seq, source_seq=source_seq, device_time_us=device_time_us,
@@ -483,6 +484,14 @@ class ControlLoop:
         self.barriers_applied += 1
         self._fault("link", text)
 
+    def _latch_deadline_missed(self) -> None:
+        """The watchdog stopped the motor while this thread was stuck: a fault, latched until an operator reset."""
+        self._watchdog_seen = self.watchdog_stops
+        self.supervisor.set_fault(LOOP_DEADLINE, f"the control loop completed no cycle for "
+                                  f"{self.loop_deadline_s * 1000:.0f} ms: the watchdog stopped the motor")
+        self._publish_transitions()
+        self._publish_state()
+
     def _fault(self, key: str, reason: str) -> None:
         self.supervisor.set_fault(key, reason)
         self._stop_now()
@@ -542,8 +551,9 @@ class ControlLoop:
 class LoopWatchdog:
     """A thread of its own: when the loop completes no cycle for ``deadline_s`` of awake time, STOP to the port.
 
-    It writes the frame itself (the loop may be stuck anywhere), once per missed deadline, and counts it in
-    ``loop.watchdog_stops``; the loop publishes ``loop_deadline_missed`` when it runs again. It needs the GIL like any
+    It writes the frame itself (the loop may be stuck anywhere), once per missed deadline, counts it in
+    ``loop.watchdog_stops`` and publishes ``loop_deadline_missed``; the loop latches the fault when it runs
+    again. It needs the GIL like any
     Python thread: a loop stuck in C code holding it stalls this too, and the firmware's command timeout is the
     stop below (docs/control-loop.md)."""
 
@@ -566,10 +576,24 @@ class LoopWatchdog:
             beat = loop.beat
             if beat != last_beat:
                 last_beat, since, fired = beat, now, False
-            elif not fired and now - since > self.deadline_s and loop.port.is_open:
-                loop.port.write(frame)
+            elif not fired and now - since > self.deadline_s:
+                if loop.port.is_open:
+                    loop.port.write(frame)
                 fired = True
                 loop.watchdog_stops += 1
+                self._report(now - since)
+
+    def _report(self, stuck_s: float) -> None:
+        """Onto the bus now, from this thread (a deque append is atomic): recorded even if the loop never returns."""
+        outbox = getattr(self.loop, "outbox", None)
+        if outbox is None:
+            return
+        outbox.put(self.loop.keys.events, bus.Event(
+            device_time_us=bus.NO_DEVICE_TIME_US, wall_ns=time.time_ns(), source="control",
+            kind="loop_deadline_missed", level="error", text=f"the control loop completed no cycle for "
+            f"{stuck_s * 1000:.0f} ms of awake time: the watchdog stopped the motor",
+            data={"watchdog_stops": self.loop.watchdog_stops, "stuck_ms": round(stuck_s * 1000, 1)}))
+        outbox.wake()
 
     def stop(self) -> None:
         self._stop.set()

@@ -49,7 +49,8 @@ A fault latches under a key (`SupervisorState.faults`) until its cause has clear
 `estimates_stale` (none for 150 ms of awake time), `setpoints_stale` (while running), `node_<name>` (an
 expected node's token gone), `link` (the driver lost the port), `device_end_stop`, `device_timeout_stop`
 (the firmware's latches), `estimator_health` (an estimate not finite, or σ of the offset above the critical
-offset), `recovery` (it failed), `supervisor_restarted` (a new supervisor never resumes a plan by itself).
+offset), `recovery` (it failed), `supervisor_restarted` (a new supervisor never resumes a plan by itself),
+`samples_stale`, `loop_deadline` (composed: no sample for 150 ms; the loop's watchdog fired).
 
 ## Transitions
 

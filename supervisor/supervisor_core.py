@@ -29,7 +29,10 @@ DEVICE_LATCH_FAULTS = frozenset({"device_end_stop", "device_timeout_stop"})
 SUPERVISOR_RESTARTED = "supervisor_restarted"
 """Fault key: this supervisor is not the session's first (the driver lost one before): the plan it finds is
 not one an operator started under it, so it waits for an operator reset (DESIGN §3: faults latch)."""
-RESET_CLEARS = DEVICE_LATCH_FAULTS | {"recovery", SUPERVISOR_RESTARTED}
+LOOP_DEADLINE = "loop_deadline"
+"""Fault key: the composed control loop missed its deadline and its watchdog stopped the motor (an event: the
+operator's reset clears it)."""
+RESET_CLEARS = DEVICE_LATCH_FAULTS | {"recovery", SUPERVISOR_RESTARTED, LOOP_DEADLINE}
 DEVICE_RESET_GRACE_US = 300_000
 """After an operator reset that cleared a device latch: samples sent before the firmware took the RESET (which
 reaches it over the serial port a few ms after the reset) still carry the latch flag; they are not a new fault

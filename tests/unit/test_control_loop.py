@@ -1,17 +1,28 @@
-"""The control process's pieces without a bus or a port: the publisher queue, the loop watchdog, the launcher's
-end verdict. (The loop itself runs in the integration tests: tests/integration/test_session.py and others.)"""
+"""The control process's pieces without a bus or a port: the publisher queue, the loop watchdog and the fault it
+latches, the launcher's end verdict. (The loop over a real port and bus runs in the integration tests:
+tests/integration/test_session.py and others.)"""
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
 
 from magrehab.app.session import SessionLauncher, SessionOptions
+from magrehab.contracts import messages as bus
+from magrehab.contracts.keys import SessionKeys
 from magrehab.contracts.messages import SupervisorState
+from magrehab.contracts.paths import DEFAULT_PROTOCOL
 from magrehab.drivers import protocol as proto
-from magrehab.nodes.control import LoopWatchdog, Outbox
+from magrehab.drivers.driver_core import DriverCore, DriverLimits
+from magrehab.estimation.estimator import DualEstimator
+from magrehab.nodes.control import ControlLoop, LoopWatchdog, Outbox
+from magrehab.scheduler.protocol_file import load_protocol
+from magrehab.scheduler.trajectory import TrajectoryScheduler
+from magrehab.supervisor.supervisor_core import LOOP_DEADLINE, SupervisorCore
+from magrehab.supervisor.watchdog import SafetyLimits
 
 
 class _Publisher:
@@ -96,6 +107,58 @@ def test_the_watchdog_stops_the_motor_once_when_the_loop_stops_beating_and_rearm
         _wait(lambda: loop.watchdog_stops == 2)  # ... and is stuck again
     finally:
         dog.stop()
+
+
+def _frames(port: _Port) -> list[proto.Command]:
+    return [proto.decode_packet(proto.cobs.decode(f[:-1])) for f in port.frames]  # type: ignore[misc]
+
+
+def test_a_missed_loop_deadline_stops_the_motor_and_latches_a_fault_until_an_operator_reset(params) -> None:
+    """The real loop's cores over a stand-in port: running, the loop stalls (no cycle) past its deadline; the
+    watchdog writes a STOP and publishes the miss, the loop's next command is a stop and the fault stays latched
+    (later samples do not move the motor) until the operator resets."""
+    port = _Port()
+    port.url, port.broken = "test", None  # type: ignore[attr-defined]
+    node = SimpleNamespace(keys=SessionKeys("t"), publish=lambda key, msg: None)
+    driver = DriverCore(params, "test", DriverLimits.from_params(params))
+    driver.on_connected()
+    loop = ControlLoop(node, params, port, driver, DualEstimator(params),  # type: ignore[arg-type]
+                       TrajectoryScheduler(load_protocol(DEFAULT_PROTOCOL, params), params, autostart=False),
+                       SupervisorCore(params, SafetyLimits(20.0, 0.01)), "test", loop_deadline_s=0.03)
+    driver.on_supervisor_liveliness(True, 0.0)
+    counts = math.floor(0.35 / params.encoder_m_per_count)
+
+    def sample(seq: int) -> None:
+        loop._on_bytes(proto.encode(proto.Sample(1000 + 5000 * seq, seq, counts, 385, proto.LASER_VALID, 7, 0,
+                                                 1.5, proto.FLAG_SIMULATED, 0)))
+
+    for seq in range(60):
+        sample(seq)
+    assert str(loop.supervisor.state) == "running" and _frames(port)[-1].enable  # moving
+    written = len(port.frames)
+    dog = LoopWatchdog(loop, deadline_s=0.03)
+    dog.start()
+    try:
+        _wait(lambda: loop.watchdog_stops == 1)  # no cycle completed: stuck
+    finally:
+        dog.stop()
+    stop = _frames(port)[written]
+    assert not stop.enable and stop.velocity_mps == 0.0
+    missed = [m for _, m in loop.outbox.items if isinstance(m, bus.Event) and m.kind == "loop_deadline_missed"]
+    assert len(missed) == 1 and missed[0].level == "error"
+    sample(60)  # the loop runs again
+    after = _frames(port)[written + 1:]
+    assert after and all(not c.enable and c.velocity_mps == 0.0 for c in after)
+    assert str(loop.supervisor.state) == "fault" and LOOP_DEADLINE in loop.supervisor.active_faults
+    states = [m for _, m in loop.outbox.items if isinstance(m, bus.SupervisorState)]
+    assert states[-1].state == "fault" and LOOP_DEADLINE in states[-1].faults
+    assert any(isinstance(m, bus.Event) and LOOP_DEADLINE in m.text and m.source == "supervisor"
+               for _, m in loop.outbox.items)  # the transition, with its reason
+    for seq in range(61, 100):
+        sample(seq)
+    assert all(not c.enable for c in _frames(port)[written + 1:])  # latched: nothing moves by itself
+    loop._on_control(bus.Control(action="reset", wall_ns=0))
+    assert LOOP_DEADLINE not in loop.supervisor.active_faults and str(loop.supervisor.state) != "fault"
 
 
 def _launcher(tmp_path: Path) -> SessionLauncher:

@@ -278,6 +278,10 @@ def session_status_cmd(session: SessionNameOpt = None, endpoints: EndpointsOpt =
                        watch: Annotated[bool, typer.Option("--watch", help="Print again every second.")] = False,
                        ) -> None:
     """State and reason, active faults, node liveliness, rates, link; exit 1 if the session is not running."""
+    _status(session, endpoints, watch)
+
+
+def _status(session: str | None, endpoints: Path | None, watch: bool) -> None:
     from magrehab.app.run_dir import is_running
 
     info = _running(session, endpoints)
@@ -480,12 +484,40 @@ def _supervisor_limit_args(args: list[str]) -> list[str]:
     return out
 
 
+OPERATOR_COMMANDS = ("status", "pause", "resume", "stop", "reset")
+
+
+def _operator_fast_path(argv: list[str]) -> None:
+    """``session status|pause|resume|stop|reset [--session S] [--endpoints F]`` parsed with argparse: typer builds
+    a pydantic adapter per parameter value (~0.3 s of imports), too slow for an operator's status or emergency
+    stop. Returns (typer parses) for anything else, ``--help`` and any argument this parser does not take."""
+    import argparse
+
+    if len(argv) < 2 or argv[0] != "session" or argv[1] not in OPERATOR_COMMANDS:
+        return
+    parser = argparse.ArgumentParser(add_help=False, exit_on_error=False, allow_abbrev=False)
+    parser.add_argument("--session")
+    parser.add_argument("--endpoints", type=Path)
+    if argv[1] == "status":
+        parser.add_argument("--watch", action="store_true")
+    try:
+        ns, rest = parser.parse_known_args(argv[2:])
+    except (argparse.ArgumentError, SystemExit):
+        return
+    if rest:
+        return
+    if argv[1] == "status":
+        _status(ns.session, ns.endpoints, ns.watch)
+    _operator(argv[1], ns.session, ns.endpoints)
+
+
 def main() -> None:
     """Console entry point: run the app, turning UserInputError into one line and exit code 2."""
     from typer import Abort
     from typer._click.exceptions import NoArgsIsHelpError, UsageError
 
     try:
+        _operator_fast_path(sys.argv[1:])
         code = app(standalone_mode=False)
     except NoArgsIsHelpError as e:
         typer.echo(e.ctx.get_help() if e.ctx else "")

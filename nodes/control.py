@@ -59,7 +59,6 @@ from magrehab.nodes.scheduler import PROTOCOL_DONE, apply_control, setpoint_mess
 from magrehab.nodes.supervisor import (
     INPUT_STALE_S,
     OPERATOR_ACTIONS,
-    STATE_PERIOD_S,
     supervisor_input,
     transition_event,
 )
@@ -78,6 +77,9 @@ ORIGIN = "supervisor"
 TICK_PERIOD_S = 0.010
 """Driver staleness tick (STOP heartbeats while not active) and device-staleness check."""
 LINK_STATUS_PERIOD_S = 1.0
+STATE_PERIOD_S = 0.2
+"""``SupervisorState`` this often besides every transition (the isolated supervisor: 0.5 s): ``session status``
+waits for one, and answers within ~0.5 s of joining."""
 NODE_STATUS_PERIOD_S = 1.0
 WAIT_MAX_S = 0.005
 """Longest the loop waits for bytes: it completes a cycle at least this often (the watchdog's heartbeat)."""

@@ -215,6 +215,9 @@ def session_start(
     isolate: Annotated[bool, typer.Option(
         "--isolate", help="One process per component (driver, estimator, scheduler, supervisor) instead of the one "
         "control loop (docs/control-loop.md).")] = False,
+    loop_fifo: Annotated[int | None, typer.Option(
+        "--loop-fifo", metavar="PRIO", help="Run the control loop's threads under SCHED_FIFO at this priority "
+        "(1-99; needs root, CAP_SYS_NICE or rtprio in limits.conf: else one note in its log).")] = None,
 ) -> None:
     """Start a session: launch the nodes, show their status, stop the motor and the nodes at the end."""
     from magrehab.app.session import SessionOptions, default_session_name, run_session
@@ -226,7 +229,7 @@ def session_start(
         connect=tuple(connect or ()),
         status_panel=not no_status and sys.stdout.isatty(), run_dir=run_dir, viewer=viewer, bind=bind,
         record=record, participant=participant, recover=recover,
-        allow_fault_injection=allow_fault_injection, isolate=isolate)
+        allow_fault_injection=allow_fault_injection, isolate=isolate, loop_fifo=loop_fifo)
     raise SystemExit(run_session(opts))
 
 

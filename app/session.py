@@ -120,6 +120,8 @@ class SessionOptions:
     isolate: bool = False
     """One process per component (driver, estimator, scheduler, supervisor: the multi-host shape); default: the
     four in one ``control`` process, one loop thread (nodes/control.py, docs/control-loop.md)."""
+    loop_fifo: int | None = None
+    """SCHED_FIFO priority of the control process's threads (composed only; docs/control-loop.md)."""
     credentials: Path | None = None
     """Bus credentials directory as ``session_credentials.generate`` writes it (multi-host: shared with the
     remote nodes); default: fresh random ones in ``<run dir>/credentials/``."""
@@ -172,6 +174,10 @@ def prepare(opts: SessionOptions) -> SessionOptions:
         raise UserInputError("--scenario/--rate: only with --sim")
     if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
         raise UserInputError(f"--duration: expected seconds > 0, got {opts.duration_s:g}")
+    if opts.loop_fifo is not None and not 1 <= opts.loop_fifo <= 99:
+        raise UserInputError(f"--loop-fifo: expected a priority 1-99, got {opts.loop_fifo}")
+    if opts.loop_fifo is not None and not opts.composed:
+        raise UserInputError("--loop-fifo: only for the composed control loop (not with --isolate or a remote driver)")
     params = load_platform(opts.platform)
     if opts.calibration is not None:
         from magrehab.contracts.calibration import load_believed
@@ -343,7 +349,8 @@ class SessionLauncher:
         """The control process: port, protocol and the model's derived limits (as the isolated nodes get them)."""
         limits = [a for a in self._supervisor_args() if not a.startswith("--expect=")]
         inject = ["--allow-inject"] if self.opts.allow_fault_injection and not self.opts.sim else []
-        return [f"--port={port}", f"--protocol={self.opts.protocol}", *limits, *inject]
+        fifo = [] if self.opts.loop_fifo is None else [f"--fifo={self.opts.loop_fifo}"]
+        return [f"--port={port}", f"--protocol={self.opts.protocol}", *limits, *inject, *fifo]
 
     def _start_nodes(self) -> bool:
         opts = self.opts

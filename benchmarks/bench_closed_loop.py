@@ -1,9 +1,11 @@
 """Closed-loop latency of a live session, composed and isolated, beside the host's floor and a raw Zenoh round trip.
 
 Prints one JSON line. First the host floor (benchmarks/bench_host_freeze.py's measurement, ``--floor`` s: how
-late this machine alone makes periodic deadlines). Then for each SAMPLE rate (200 Hz, 1 kHz) two whole simulated
+late this machine alone makes periodic deadlines). Then for each SAMPLE rate (200 Hz, 1 kHz) whole simulated
 sessions run (``magrehab session start --sim --rate R``, the viz node recording): the **composed** deployment
-(one control loop, the default) and the **isolated** one (``--isolate``: one process per component). Both
+(one control loop, the default) and the **isolated** one (``--isolate``: one process per component), and where
+the host permits it the composed one under SCHED_FIFO (``--loop-fifo``: the host's other processes no longer
+delay the loop; its tail at 1 kHz is theirs, docs/control-loop.md). All
 measure, for every accepted command, the time from its sample's bytes being read (``Sample.host_rx_ns``) to the
 COMMAND frame with ``source_seq`` == that sample's seq being written to the port (``LinkStatus.loop_latency_us``,
 the loop's own clock): in the composed loop a function call chain, in the isolated one driver → estimator →
@@ -202,6 +204,19 @@ def host_floor(duration_s: float) -> dict:
 
 
 DEPLOYMENTS = {"composed": (), "isolated": ("--isolate",)}
+FIFO_PRIORITY = 10
+"""``session start --loop-fifo``: the composed loop under SCHED_FIFO, measured too where this host permits it."""
+
+
+def fifo_permitted() -> bool:
+    """Whether this process may use SCHED_FIFO (then the session's control process may too); left as it was."""
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
+        os.sched_setscheduler(0, before[0], before[1])
+        return True
+    except (OSError, AttributeError):
+        return False
 
 
 def main() -> None:
@@ -215,11 +230,16 @@ def main() -> None:
         relay(int(listen), [int(c) for c in connect.split(",")], in_key, out_key)
         return
     result: dict = {"bench": "closed_loop", "duration_s": a.duration, "hops": 3, "host_floor": host_floor(a.floor)}
+    deployments = dict(DEPLOYMENTS)
+    if fifo_permitted():
+        deployments["composed_fifo"] = ("--loop-fifo", str(FIFO_PRIORITY))
+    else:
+        result["composed_fifo"] = "not measured: SCHED_FIFO not permitted here"
     with tempfile.TemporaryDirectory() as tmp:
         for rate in RATES_HZ:
             key = f"{rate:g}hz"
             entry: dict = {}
-            for deployment, extra in DEPLOYMENTS.items():
+            for deployment, extra in deployments.items():
                 out: dict = {}
                 raw: list[int] = []
                 stop = threading.Event()
@@ -247,6 +267,9 @@ def main() -> None:
                 entry["ratio_p99_isolated_to_composed"] = round(iso["p99_us"] / comp["p99_us"], 1)
                 floor_us = result["host_floor"]["implied_p99_ms"] * 1000
                 entry["composed_p99_beyond_floor_us"] = round(comp["p99_us"] - floor_us, 1)
+                fifo = entry.get("composed_fifo", {}).get("closed_loop", {})
+                if fifo.get("p99_us"):
+                    entry["composed_fifo_p99_beyond_floor_us"] = round(fifo["p99_us"] - floor_us, 1)
             result[key] = entry
     sys.stdout.write(json.dumps(result) + "\n")
 

@@ -241,6 +241,10 @@ class ControlLoop:
         self.longest_cycle_us = 0
         self.busy_us = 0
         """Time spent on received bytes (decode → command out, all samples of each read), µs in all."""
+        self.waited_us = 0
+        """Of ``busy_us``, the time this thread did not run (the host's other work, or the GIL held elsewhere)."""
+        self.most_samples_per_read = 0
+        """The largest backlog worked off at once (samples that waited in the port while the loop did not read)."""
         self._cmd_seq = 0
         self._published = 0
         self._last_est: bus.Estimate | None = None
@@ -280,12 +284,15 @@ class ControlLoop:
                     self._link_lost(f"port {port.url} lost: {e}", mono())
                     data = b""
                 if data:
-                    t0 = time.perf_counter_ns()
+                    t0, cpu0, n0 = time.perf_counter_ns(), time.thread_time_ns(), self.samples
                     self._on_bytes(data)
                     cycle_us = (time.perf_counter_ns() - t0) // 1000
                     self.busy_us += cycle_us
+                    self.waited_us += max(0, cycle_us - (time.thread_time_ns() - cpu0) // 1000)
                     if cycle_us > self.longest_cycle_us:
                         self.longest_cycle_us = cycle_us
+                    if self.samples - n0 > self.most_samples_per_read:
+                        self.most_samples_per_read = self.samples - n0
             while True:
                 try:
                     item = inbox.get_nowait()
@@ -547,6 +554,8 @@ class ControlLoop:
                 "publish_queue_max": self.outbox.maxlen, "watchdog_stops": self.watchdog_stops,
                 "longest_cycle_us": self.longest_cycle_us, "host_stalls": self.clock.stalls,
                 "busy_us_per_sample": self.busy_us // max(1, self.samples),
+                "waited_us_per_sample": self.waited_us // max(1, self.samples),
+                "most_samples_per_read": self.most_samples_per_read,
                 "gc_collections": self.gc_collections}
 
 
@@ -578,7 +587,7 @@ class LoopWatchdog:
             beat = loop.beat
             if beat != last_beat:
                 last_beat, since, fired = beat, now, False
-            elif not fired and now - since > self.deadline_s:
+            elif not fired and now - since > self.deadline_s and not loop.stop_requested:  # not while it leaves
                 if loop.port.is_open:
                     loop.port.write(frame)
                 fired = True

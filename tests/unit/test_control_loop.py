@@ -89,7 +89,7 @@ class _Port:
 
 
 def test_the_watchdog_stops_the_motor_once_when_the_loop_stops_beating_and_rearms_when_it_beats() -> None:
-    loop = SimpleNamespace(beat=0, watchdog_stops=0, port=_Port())
+    loop = SimpleNamespace(beat=0, watchdog_stops=0, port=_Port(), stop_requested=False)
     dog = LoopWatchdog(loop, deadline_s=0.03)  # type: ignore[arg-type]
     dog.start()
     try:

@@ -259,9 +259,14 @@ class ControlLoop:
         self._pending_rejects = 0
         self._last_reject_event_s = -1e9
         self.gc_collections = 0
+        self.fifo_priority: int | None = None
+        """SCHED_FIFO priority the loop thread takes for itself (``--fifo``)."""
 
     # ---- the loop thread -----------------------------------------------------------------------------
     def run(self) -> None:
+        note = thread_fifo(self.fifo_priority)
+        if note:
+            sys.stderr.write(f"magrehab-control: note: {note}\n")
         mono = time.monotonic
         now = mono()
         next_tick, next_state, next_link, next_gc = now, now + STATE_PERIOD_S, now + LINK_STATUS_PERIOD_S, \
@@ -568,8 +573,8 @@ class LoopWatchdog:
     Python thread: a loop stuck in C code holding it stalls this too, and the firmware's command timeout is the
     stop below (docs/control-loop.md)."""
 
-    def __init__(self, loop: ControlLoop, deadline_s: float) -> None:
-        self.loop, self.deadline_s = loop, deadline_s
+    def __init__(self, loop: ControlLoop, deadline_s: float, fifo_priority: int | None = None) -> None:
+        self.loop, self.deadline_s, self.fifo_priority = loop, deadline_s, fifo_priority
         self.clock = AwakeClock(WATCHDOG_MAX_GAP_S)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="loop-watchdog", daemon=True)
@@ -578,6 +583,7 @@ class LoopWatchdog:
         self._thread.start()
 
     def _run(self) -> None:
+        thread_fifo(self.fifo_priority)  # the loop's note says whether it was permitted
         loop = self.loop
         last_beat, since = loop.beat, self.clock.now(time.monotonic())
         fired = False
@@ -611,19 +617,29 @@ class LoopWatchdog:
         self._thread.join(1.0)
 
 
-def realtime_setup(cpu: int | None, fifo: int | None, nice: int | None) -> list[str]:
-    """Optional affinity / SCHED_FIFO / nice for the calling (loop) thread; a note for each one not permitted."""
+def thread_fifo(priority: int | None) -> str | None:
+    """SCHED_FIFO for the calling thread only (Linux schedules threads): the loop and its watchdog, never the
+    publisher, whose puts need Zenoh's own threads to run (a FIFO publisher starved them: queue full, drops) and
+    the simulated device's process (a FIFO loop busy with a backlog starved it: its writes to the pty blocked).
+    A note when not permitted, else None."""
+    if priority is None:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError, ValueError) as e:
+        return f"--fifo {priority}: not permitted ({e}; needs CAP_SYS_NICE or rtprio in limits.conf)"
+    return None
+
+
+def realtime_setup(cpu: int | None, nice: int | None) -> list[str]:
+    """Optional affinity / nice for the whole process; a note for each one not permitted (SCHED_FIFO:
+    ``thread_fifo``, per thread)."""
     notes = []
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})
         except (OSError, ValueError) as e:
             notes.append(f"--cpu {cpu}: not permitted ({e})")
-    if fifo is not None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
-        except (OSError, AttributeError, ValueError) as e:
-            notes.append(f"--fifo {fifo}: not permitted ({e}; needs CAP_SYS_NICE or rtprio in limits.conf)")
     if nice is not None:
         try:
             os.setpriority(os.PRIO_PROCESS, 0, nice)
@@ -686,7 +702,7 @@ def main(argv: list[str]) -> int:
     node.subscribe(k.control, bus.Control, loop.inbox.put)
     node.subscribe(k.inject, bus.Inject, loop.inbox.put)
     node.every(NODE_STATUS_PERIOD_S, lambda: publish_statuses(node, loop))
-    for note in realtime_setup(ns.cpu, ns.fifo, ns.nice):
+    for note in realtime_setup(ns.cpu, ns.nice):
         sys.stderr.write(f"magrehab-control: note: {note}\n")
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     gc.collect()
@@ -694,7 +710,8 @@ def main(argv: list[str]) -> int:
     gc.disable()
     loop.outbox.start()
     thread = threading.Thread(target=loop.run, name="control-loop", daemon=True)
-    watchdog = LoopWatchdog(loop, ns.loop_deadline)
+    loop.fifo_priority = ns.fifo
+    watchdog = LoopWatchdog(loop, ns.loop_deadline, ns.fifo)
     thread.start()
     watchdog.start()
     sys.stdout.write(f"magrehab-control: ready session {k.session} port {ns.port}\n")

@@ -12,6 +12,9 @@ events) are never republished: they are what the replay recomputes.
 Operator controls and the driver's link events change the supervisor's decisions, so they are
 **barriers**: the shell publishes one only once the supervisor has decided every sample published before
 it, and before the next sample — the same control lands between the same two estimates on every replay.
+An operator control goes after the sample its recorded answer (the supervisor's transition) was decided at,
+not after the one the recorder had seen: the composed loop runs ahead of the recorder, so that is a sample or
+more earlier than where the live supervisor acted.
 
 Pacing is by device time: item i is due ``(t_i − t_first) / speed`` wall seconds after the start
 (``speed = inf``: as fast as the pipeline allows). ``--loop`` shifts each further pass by the recording's
@@ -127,6 +130,32 @@ def _is_republished(kind: str, msg: msgspec.Struct) -> tuple[bool, bool]:
     return True, False
 
 
+OPERATOR_TRIGGERS = {"pause": ("pause",), "resume": ("resume", "recover"), "stop": ("stop",),
+                     "reset": ("reset", "recover")}
+"""The transition triggers that answer each operator action (``supervisor_core.operator``)."""
+
+
+def _answered_at_us(rec: Recording, controls: list[tuple[dict, msgspec.Struct]]) -> dict[int, int]:
+    """For each operator control (by its row's index in ``controls``) the device time of the supervisor's
+    transition that answered it: the first unclaimed one with a matching trigger the recorder logged no
+    earlier than the control. A refused control has none (it stays where the recorder saw it)."""
+    answers = []
+    for row in rec.messages("event"):
+        if row.get("source") == "supervisor" and row.get("kind") == "transition":
+            ev = message_from_row(MESSAGE_OF_KIND["event"], without_log_columns(row))
+            answers.append((int(row["log_sample"]), ev.data.get("trigger"), ev.device_time_us))  # type: ignore[attr-defined]
+    claimed: set[int] = set()
+    out: dict[int, int] = {}
+    for k, (row, msg) in enumerate(controls):
+        triggers = OPERATOR_TRIGGERS.get(msg.action, ())  # type: ignore[attr-defined]
+        for j, (logged_at, trigger, t_us) in enumerate(answers):
+            if j not in claimed and trigger in triggers and logged_at >= int(row["log_sample"]) and t_us >= 0:
+                claimed.add(j)
+                out[k] = t_us
+                break
+    return out
+
+
 def sample_window(device_times_us: Sequence[int], from_s: float, to_s: float) -> tuple[int, int]:
     """The device-time window [lo, hi] (µs) of ``--from``/``--to``; ValueError when no sample lies in it."""
     if not len(device_times_us):
@@ -161,15 +190,18 @@ def build_schedule(rec: Recording, from_s: float = 0.0, to_s: float = math.inf) 
         sp = message_from_row(MESSAGE_OF_KIND["setpoint"], without_log_columns(row))
         before.setdefault(sp.seq, []).append(ReplayItem("setpoint", sp, sp.seq, sp.device_time_us))  # type: ignore[attr-defined]
     all_seqs = [s.seq for s in samples]
+    all_times = [s.device_time_us for s in samples]
     head: list[ReplayItem] = []
     for kind in EXTRA_KINDS:
-        for row in rec.messages(kind):
-            msg = message_from_row(MESSAGE_OF_KIND[kind], without_log_columns(row))
-            keep, barrier = _is_republished(kind, msg)
-            if not keep:
-                continue
-            # After the latest sample at or before the one the viz node had seen last (logging order kept).
-            i = bisect.bisect_right(all_seqs, int(row["log_sample"])) - 1
+        rows = [(row, message_from_row(MESSAGE_OF_KIND[kind], without_log_columns(row))) for row in rec.messages(kind)]
+        kept = [(row, msg, *_is_republished(kind, msg)) for row, msg in rows]
+        kept = [k for k in kept if k[2]]
+        answered = _answered_at_us(rec, [(row, msg) for row, msg, _, _ in kept]) if kind == "control" else {}
+        for k, (row, msg, _, barrier) in enumerate(kept):
+            if k in answered:  # after the sample the live supervisor had decided when it acted on it
+                i = bisect.bisect_right(all_times, answered[k]) - 1
+            else:  # after the latest sample at or before the one the viz node had seen last (logging order kept)
+                i = bisect.bisect_right(all_seqs, int(row["log_sample"])) - 1
             if i < 0:
                 if chosen[0] is samples[0]:
                     head.append(ReplayItem(_topic(kind), msg, seqs[0], chosen[0].device_time_us, barrier))

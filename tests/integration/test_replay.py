@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -19,6 +20,7 @@ from magrehab.viz.raw_messages import message_from_row, without_log_columns
 from magrehab.viz.recordings import read_recording, verify
 from magrehab.viz.replay import build_schedule, due_s, shifted
 from magrehab.viz.replay_diff import decision_differences, decisions, estimate_differences
+from support.session_harness import LiveSession
 
 ROOT = Path(__file__).resolve().parents[2]
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
@@ -173,3 +175,45 @@ def test_replay_of_a_fresh_live_session_reproduces_its_live_estimates(tmp_path: 
     assert len(rec.estimates["seq"]) > 500
     assert estimate_differences(rec, rec2) == []
     assert verify(tmp_path / "R2.rrd")[0]
+
+
+STROKES = """name = "replay: strokes"
+repeat = 20
+start_m = 0.30
+
+[[step]]
+kind = "move"
+to_m = 0.55
+speed_mps = 0.03
+
+[[step]]
+kind = "move"
+to_m = 0.30
+speed_mps = 0.03
+"""
+
+
+@pytest.mark.integration
+def test_operator_controls_of_a_live_session_land_where_the_live_supervisor_acted(
+        tmp_path: Path, deployment: tuple[str, tuple[str, ...]]) -> None:
+    """Pause, resume and stop during a live session, in either deployment: the replay takes the same transitions
+    at the same device times. (The composed loop runs ahead of the recorder: placed where the recorder saw it,
+    a control landed a sample or more before the live supervisor had acted on it.)"""
+    live = LiveSession(tmp_path, "ctl", STROKES, extra_args=deployment[1], keep_samples=False)
+    try:
+        live.wait_for(lambda: live.state() is not None and live.state().state == "running", 30, "running")
+        for action in ("pause", "resume", "stop"):
+            time.sleep(1.0)
+            live.cli("session", action)
+        time.sleep(0.5)
+        live.stop()
+    finally:
+        live.close()
+    r = _replay(live.record, tmp_path / "R2.rrd", tmp_path)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    def operator_transitions(path: Path) -> list[tuple]:
+        return [t for t in decisions(read_recording(path))["transitions"] if t[2] in ("pause", "resume", "stop")]
+
+    recorded, replayed = operator_transitions(live.record), operator_transitions(tmp_path / "R2.rrd")
+    assert [t[2] for t in recorded] == ["pause", "resume", "stop"]
+    assert replayed == recorded  # same device time, same states (the isolated autostart's time may differ)

@@ -49,6 +49,8 @@ def test_a_200hz_session_with_status_queries_and_a_busy_process_latches_nothing(
                                capture_output=True, text=True, timeout=STATUS_TIMEOUT_S)
             statuses.append(r.returncode)
             assert r.returncode == 0, r.stdout + r.stderr
+            assert r.stdout.startswith(f"session     {live.name}") and "no SupervisorState heard" not in r.stdout, \
+                r.stdout
             time.sleep(STATUS_EVERY_S)
         states = [st for _, st in live.states]
         seqs = list(live.sample_seqs)

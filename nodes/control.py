@@ -19,11 +19,10 @@ transport between them is a function call (ROS 2 component composition; docs/con
   and publishes a ``node_status`` for each, so the launcher, ``session status`` and observers see the session
   they see from the isolated deployment.
 * **Independent stops**: a watchdog thread writes a STOP frame itself when the loop has not completed a cycle
-  for ``--loop-deadline`` of awake time (contracts/awake_clock.py), and the loop reports it when it runs again
-  (``loop_deadline_missed``; like the isolated driver's stale stop it does not latch: the next command moves
-  again, unless the supervisor decided otherwise); device staleness (no sample for ``--input-stale``) is
-  measured by the loop; below these the firmware's command timeout and end stops; above them the launcher,
-  which ends the session if this process dies.
+  for ``--loop-deadline`` of awake time (contracts/awake_clock.py) and publishes ``loop_deadline_missed``; the
+  loop, before its next command, latches the ``loop_deadline`` fault (an operator reset clears it); device
+  staleness (no sample for ``--input-stale``) is measured by the loop; below these the firmware's command
+  timeout and end stops; above them the launcher, which ends the session if this process dies.
 """
 
 from __future__ import annotations
@@ -59,8 +58,8 @@ from magrehab.nodes.estimator import estimate_message, estimator_input
 from magrehab.nodes.scheduler import PROTOCOL_DONE, apply_control, setpoint_message
 from magrehab.scheduler.protocol_file import load_protocol
 from magrehab.scheduler.trajectory import TrajectoryScheduler
-from magrehab.supervisor.supervisor_core import SetpointInput, SupervisorCore
-from magrehab.supervisor.supervisor_duties import INPUT_STALE_S, OPERATOR_ACTIONS, STATE_PERIOD_S
+from magrehab.supervisor.supervisor_core import LOOP_DEADLINE, SetpointInput, SupervisorCore
+from magrehab.supervisor.supervisor_duties import INPUT_STALE_S, OPERATOR_ACTIONS
 from magrehab.supervisor.supervisor_messages import supervisor_input, transition_event
 from magrehab.supervisor.supervisor_policy import stops_at_once
 from magrehab.supervisor.watchdog import SafetyLimits
@@ -74,6 +73,9 @@ ORIGIN = "supervisor"
 TICK_PERIOD_S = 0.010
 """Driver staleness tick (STOP heartbeats while not active) and device-staleness check."""
 LINK_STATUS_PERIOD_S = 1.0
+STATE_PERIOD_S = 0.2
+"""``SupervisorState`` this often besides every transition (the isolated supervisor: 0.5 s): ``session status``
+waits for one, and answers within ~0.5 s of joining."""
 NODE_STATUS_PERIOD_S = 1.0
 WAIT_MAX_S = 0.005
 """Longest the loop waits for bytes: it completes a cycle at least this often (the watchdog's heartbeat)."""
@@ -235,6 +237,10 @@ class ControlLoop:
         self.longest_cycle_us = 0
         self.busy_us = 0
         """Time spent on received bytes (decode → command out, all samples of each read), µs in all."""
+        self.waited_us = 0
+        """Of ``busy_us``, the time this thread did not run (the host's other work, or the GIL held elsewhere)."""
+        self.most_samples_per_read = 0
+        """The largest backlog worked off at once (samples that waited in the port while the loop did not read)."""
         self._cmd_seq = 0
         self._published = 0
         self._last_est: bus.Estimate | None = None
@@ -249,9 +255,14 @@ class ControlLoop:
         self._pending_rejects = 0
         self._last_reject_event_s = -1e9
         self.gc_collections = 0
+        self.fifo_priority: int | None = None
+        """SCHED_FIFO priority the loop thread takes for itself (``--fifo``)."""
 
     # ---- the loop thread -----------------------------------------------------------------------------
     def run(self) -> None:
+        note = thread_fifo(self.fifo_priority)
+        if note:
+            sys.stderr.write(f"magrehab-control: note: {note}\n")
         mono = time.monotonic
         now = mono()
         next_tick, next_state, next_link, next_gc = now, now + STATE_PERIOD_S, now + LINK_STATUS_PERIOD_S, \
@@ -274,12 +285,15 @@ class ControlLoop:
                     self._link_lost(f"port {port.url} lost: {e}", mono())
                     data = b""
                 if data:
-                    t0 = time.perf_counter_ns()
+                    t0, cpu0, n0 = time.perf_counter_ns(), time.thread_time_ns(), self.samples
                     self._on_bytes(data)
                     cycle_us = (time.perf_counter_ns() - t0) // 1000
                     self.busy_us += cycle_us
+                    self.waited_us += max(0, cycle_us - (time.thread_time_ns() - cpu0) // 1000)
                     if cycle_us > self.longest_cycle_us:
                         self.longest_cycle_us = cycle_us
+                    if self.samples - n0 > self.most_samples_per_read:
+                        self.most_samples_per_read = self.samples - n0
             while True:
                 try:
                     item = inbox.get_nowait()
@@ -301,10 +315,8 @@ class ControlLoop:
                 gc.collect(0)
                 self.gc_collections += 1
             if self.watchdog_stops != self._watchdog_seen:
-                self._watchdog_seen = self.watchdog_stops
-                self._event("control", "loop_deadline_missed", "warning", f"the control loop missed its "
-                            f"{self.loop_deadline_s * 1000:.0f} ms deadline: the watchdog stopped the motor",
-                            {"watchdog_stops": self.watchdog_stops})
+                self._latch_deadline_missed()
+                self._stop_now()
             self.beat += 1
             outbox.wake()
         self._shutdown()
@@ -366,7 +378,11 @@ class ControlLoop:
 
     def _command(self, source_seq: int, device_time_us: int, velocity_mps: float, enable: bool,
                  now_s: float) -> None:
-        """The supervisor's command through the driver's checks to the port (and onto the bus)."""
+        """The supervisor's command through the driver's checks to the port (and onto the bus); after a missed
+        deadline not yet latched (the loop stalled anywhere, even between decision and write) a stop instead."""
+        if self.watchdog_stops != self._watchdog_seen:
+            self._latch_deadline_missed()
+            velocity_mps, enable = 0.0, False
         self._cmd_seq += 1
         self.commands += 1
         cmd = bus.Command(seq=self._cmd_seq, source_seq=source_seq, device_time_us=device_time_us,
@@ -478,6 +494,14 @@ class ControlLoop:
         self.barriers_applied += 1
         self._fault("link", text)
 
+    def _latch_deadline_missed(self) -> None:
+        """The watchdog stopped the motor while this thread was stuck: a fault, latched until an operator reset."""
+        self._watchdog_seen = self.watchdog_stops
+        self.supervisor.set_fault(LOOP_DEADLINE, f"the control loop completed no cycle for "
+                                  f"{self.loop_deadline_s * 1000:.0f} ms: the watchdog stopped the motor")
+        self._publish_transitions()
+        self._publish_state()
+
     def _fault(self, key: str, reason: str) -> None:
         self.supervisor.set_fault(key, reason)
         self._stop_now()
@@ -531,19 +555,22 @@ class ControlLoop:
                 "publish_queue_max": self.outbox.maxlen, "watchdog_stops": self.watchdog_stops,
                 "longest_cycle_us": self.longest_cycle_us, "host_stalls": self.clock.stalls,
                 "busy_us_per_sample": self.busy_us // max(1, self.samples),
+                "waited_us_per_sample": self.waited_us // max(1, self.samples),
+                "most_samples_per_read": self.most_samples_per_read,
                 "gc_collections": self.gc_collections}
 
 
 class LoopWatchdog:
     """A thread of its own: when the loop completes no cycle for ``deadline_s`` of awake time, STOP to the port.
 
-    It writes the frame itself (the loop may be stuck anywhere), once per missed deadline, and counts it in
-    ``loop.watchdog_stops``; the loop publishes ``loop_deadline_missed`` when it runs again. It needs the GIL like any
+    It writes the frame itself (the loop may be stuck anywhere), once per missed deadline, counts it in
+    ``loop.watchdog_stops`` and publishes ``loop_deadline_missed``; the loop latches the fault when it runs
+    again. It needs the GIL like any
     Python thread: a loop stuck in C code holding it stalls this too, and the firmware's command timeout is the
     stop below (docs/control-loop.md)."""
 
-    def __init__(self, loop: ControlLoop, deadline_s: float) -> None:
-        self.loop, self.deadline_s = loop, deadline_s
+    def __init__(self, loop: ControlLoop, deadline_s: float, fifo_priority: int | None = None) -> None:
+        self.loop, self.deadline_s, self.fifo_priority = loop, deadline_s, fifo_priority
         self.clock = AwakeClock(WATCHDOG_MAX_GAP_S)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="loop-watchdog", daemon=True)
@@ -552,6 +579,7 @@ class LoopWatchdog:
         self._thread.start()
 
     def _run(self) -> None:
+        thread_fifo(self.fifo_priority)  # the loop's note says whether it was permitted
         loop = self.loop
         last_beat, since = loop.beat, self.clock.now(time.monotonic())
         fired = False
@@ -561,29 +589,53 @@ class LoopWatchdog:
             beat = loop.beat
             if beat != last_beat:
                 last_beat, since, fired = beat, now, False
-            elif not fired and now - since > self.deadline_s and loop.port.is_open:
-                loop.port.write(frame)
+            elif not fired and now - since > self.deadline_s and not loop.stop_requested:  # not while it leaves
+                if loop.port.is_open:
+                    loop.port.write(frame)
                 fired = True
                 loop.watchdog_stops += 1
+                self._report(now - since)
+
+    def _report(self, stuck_s: float) -> None:
+        """Onto the bus now, from this thread (a deque append is atomic): recorded even if the loop never returns."""
+        outbox = getattr(self.loop, "outbox", None)
+        if outbox is None:
+            return
+        outbox.put(self.loop.keys.events, bus.Event(
+            device_time_us=bus.NO_DEVICE_TIME_US, wall_ns=time.time_ns(), source="control",
+            kind="loop_deadline_missed", level="error", text=f"the control loop completed no cycle for "
+            f"{stuck_s * 1000:.0f} ms of awake time: the watchdog stopped the motor",
+            data={"watchdog_stops": self.loop.watchdog_stops, "stuck_ms": round(stuck_s * 1000, 1)}))
+        outbox.wake()
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(1.0)
 
 
-def realtime_setup(cpu: int | None, fifo: int | None, nice: int | None) -> list[str]:
-    """Optional affinity / SCHED_FIFO / nice for the calling (loop) thread; a note for each one not permitted."""
+def thread_fifo(priority: int | None) -> str | None:
+    """SCHED_FIFO for the calling thread only (Linux schedules threads): the loop and its watchdog, never the
+    publisher, whose puts need Zenoh's own threads to run (a FIFO publisher starved them: queue full, drops) and
+    the simulated device's process (a FIFO loop busy with a backlog starved it: its writes to the pty blocked).
+    A note when not permitted, else None."""
+    if priority is None:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError, ValueError) as e:
+        return f"--fifo {priority}: not permitted ({e}; needs CAP_SYS_NICE or rtprio in limits.conf)"
+    return None
+
+
+def realtime_setup(cpu: int | None, nice: int | None) -> list[str]:
+    """Optional affinity / nice for the whole process; a note for each one not permitted (SCHED_FIFO:
+    ``thread_fifo``, per thread)."""
     notes = []
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})
         except (OSError, ValueError) as e:
             notes.append(f"--cpu {cpu}: not permitted ({e})")
-    if fifo is not None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
-        except (OSError, AttributeError, ValueError) as e:
-            notes.append(f"--fifo {fifo}: not permitted ({e}; needs CAP_SYS_NICE or rtprio in limits.conf)")
     if nice is not None:
         try:
             os.setpriority(os.PRIO_PROCESS, 0, nice)
@@ -646,7 +698,7 @@ def main(argv: list[str]) -> int:
     node.subscribe(k.control, bus.Control, loop.inbox.put)
     node.subscribe(k.inject, bus.Inject, loop.inbox.put)
     node.every(NODE_STATUS_PERIOD_S, lambda: publish_statuses(node, loop))
-    for note in realtime_setup(ns.cpu, ns.fifo, ns.nice):
+    for note in realtime_setup(ns.cpu, ns.nice):
         sys.stderr.write(f"magrehab-control: note: {note}\n")
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     gc.collect()
@@ -654,7 +706,8 @@ def main(argv: list[str]) -> int:
     gc.disable()
     loop.outbox.start()
     thread = threading.Thread(target=loop.run, name="control-loop", daemon=True)
-    watchdog = LoopWatchdog(loop, ns.loop_deadline)
+    loop.fifo_priority = ns.fifo
+    watchdog = LoopWatchdog(loop, ns.loop_deadline, ns.fifo)
     thread.start()
     watchdog.start()
     sys.stdout.write(f"magrehab-control: ready session {k.session} port {ns.port}\n")

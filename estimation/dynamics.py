@@ -183,6 +183,53 @@ def rk4(acc: Accel, x1: float, v1: float, x2: float, v2: float, u: float, ext: f
             v2 + w * (a2 + 2 * b2 + 2 * c2 + d2))
 
 
+def transition_series(h: float, a: float, b: float, d: float, f: float, g: float) -> tuple[float, ...]:
+    """``I + A + A²/2 + A³/6 + A⁴/24`` (exp(A) to RK4's order), row-major 5×5, for ``A = J·h`` of the
+    estimator's five states (x1, v1, x2, v2, disturbance) in the only shape it has::
+
+        [0  h  0  0  0]      a = ∂v̇1/∂x1·h = −∂v̇1/∂x2·h (the force depends on x1 − x2 only)
+        [a  b −a  0  0]      b = ∂v̇1/∂v1·h
+        [0  0  0  h  0]      d = ∂v̇2/∂x1·h = −∂v̇2/∂x2·h
+        [d  0 −d  f  g]      f = ∂v̇2/∂v2·h,  g = ∂v̇2/∂disturbance·h
+        [0  0  0  0  0]
+
+    The matrix products expanded and their common terms shared (sympy's cse): ~100 scalar operations where
+    four 5×5 products and their sums cost a dozen numpy calls. Equal to the series to ~1e-15 relative
+    (tests/unit/test_dynamics.py), not bit for bit: the product's summation order differs from BLAS's.
+    """
+    ah, dh = a * h, d * h
+    b4 = b + 4.0
+    b12 = b * b4 + 12.0
+    p = b12 - dh
+    ah24 = ah / 24.0
+    r00 = ah24 * (ah + p)
+    bb = b * b12
+    q = ah * (b + 2.0) / 12.0 + 1.0
+    fb4 = f + b4
+    hh = h * h
+    ahh24 = a * hh / 24.0
+    b24 = b / 24.0
+    dh24 = dh / 24.0
+    s = q - (f + 4.0) * dh24
+    m12 = 12.0 - dh
+    f12 = f * (f + 4.0) + 12.0
+    fd = f12 - dh
+    fa = ah + fd
+    w = b * fb4 + fa
+    z = fb4 * ah24
+    y = d * ahh24 - 1.0
+    ff = f * f12
+    t = ff / 24.0 + 1.0 - dh * (f + 2.0) / 12.0
+    u = z + t
+    r10 = a * (b24 * p + s)
+    r30 = d * u
+    return (r00 + 1.0, h * (bb / 24.0 + q), -r00, -fb4 * ahh24, -g * ahh24,
+            r10, b24 * (bb + 24.0) + ah24 * (b * (3.0 * b + 8.0) + ah + m12) + 1.0, -r10, -w * ah24, -g * z,
+            dh24 * fa, d * fb4 * hh / 24.0, -dh24 * fd - y, h * t, g * h * fd / 24.0,
+            r30, dh24 * w, -r30, f * (ff + 24.0) / 24.0 - dh24 * (f * (3.0 * f + 8.0) + m12) - y, g * t,
+            0.0, 0.0, 0.0, 0.0, 1.0)
+
+
 class SmoothedDynamics:
     """Eqs. 6–8 with smoothed friction, the estimator's model.
 
@@ -197,17 +244,46 @@ class SmoothedDynamics:
         self.m1_kg, self.m2_kg = m1_kg, m2_kg
         friction = smooth_friction_fn(kinetic_n, static_n, stribeck_mps, top_viscous_ns_per_m)
         friction_slope = smooth_friction_slope_fn(kinetic_n, static_n, stribeck_mps, top_viscous_ns_per_m)
-        b1, inv_m1, inv_m2 = bottom_viscous_ns_per_m, 1.0 / m1_kg, 1.0 / m2_kg
+        visc1, inv_m1, inv_m2 = bottom_viscous_ns_per_m, 1.0 / m1_kg, 1.0 / m2_kg
         smooth = smoothing_mps
 
         def accelerations(x1: float, v1: float, x2: float, v2: float, u: float, ext: float, decay: float
                           ) -> tuple[float, float]:
             f = force(x1 - x2)
-            return (u - f - b1 * v1) * inv_m1, (f - friction(v2, smooth) + ext) * inv_m2 - decay * v2
+            return (u - f - visc1 * v1) * inv_m1, (f - friction(v2, smooth) + ext) * inv_m2 - decay * v2
+
+        fk, dfs, vs, kv = kinetic_n, static_n - kinetic_n, stribeck_mps, top_viscous_ns_per_m
+        exp, tanh = math.exp, math.tanh
 
         def step(x1: float, v1: float, x2: float, v2: float, u: float, ext: float, decay: float, h: float
                  ) -> tuple[float, float, float, float]:
-            return rk4(accelerations, x1, v1, x2, v2, u, ext, decay, h)
+            """``rk4(accelerations, ...)`` with the four evaluations written out: the same operations in the
+            same order, so the same bits (tests/unit/test_dynamics.py), for a third of the calls."""
+            f = force(x1 - x2)
+            r = v2 / vs
+            a1 = (u - f - visc1 * v1) * inv_m1
+            a2 = (f - ((fk + dfs * exp(-r * r)) * tanh(v2 / smooth) + kv * v2) + ext) * inv_m2 - decay * v2
+            hh = 0.5 * h
+            v1b, v2b = v1 + hh * a1, v2 + hh * a2
+            f = force((x1 + hh * v1) - (x2 + hh * v2))
+            r = v2b / vs
+            b1 = (u - f - visc1 * v1b) * inv_m1
+            b2 = (f - ((fk + dfs * exp(-r * r)) * tanh(v2b / smooth) + kv * v2b) + ext) * inv_m2 - decay * v2b
+            v1c, v2c = v1 + hh * b1, v2 + hh * b2
+            f = force((x1 + hh * v1b) - (x2 + hh * v2b))
+            r = v2c / vs
+            c1 = (u - f - visc1 * v1c) * inv_m1
+            c2 = (f - ((fk + dfs * exp(-r * r)) * tanh(v2c / smooth) + kv * v2c) + ext) * inv_m2 - decay * v2c
+            v1d, v2d = v1 + h * c1, v2 + h * c2
+            f = force((x1 + h * v1c) - (x2 + h * v2c))
+            r = v2d / vs
+            d1 = (u - f - visc1 * v1d) * inv_m1
+            d2 = (f - ((fk + dfs * exp(-r * r)) * tanh(v2d / smooth) + kv * v2d) + ext) * inv_m2 - decay * v2d
+            w = h / 6.0
+            return (x1 + w * (v1 + 2 * v1b + 2 * v1c + v1d),
+                    v1 + w * (a1 + 2 * b1 + 2 * c1 + d1),
+                    x2 + w * (v2 + 2 * v2b + 2 * v2c + v2d),
+                    v2 + w * (a2 + 2 * b2 + 2 * c2 + d2))
 
         def jacobian(x1: float, x2: float, v2: float) -> tuple[tuple[float, ...], ...]:
             """∂(ẋ1, v̇1, ẋ2, v̇2)/∂(x1, v1, x2, v2) with decay 0, analytic (row i = component i)."""
@@ -216,14 +292,24 @@ class SmoothedDynamics:
             m1, m2 = m1_kg, m2_kg
             return (
                 (0.0, 1.0, 0.0, 0.0),
-                (-k / m1, -b1 / m1, k / m1, 0.0),
+                (-k / m1, -visc1 / m1, k / m1, 0.0),
                 (0.0, 0.0, 0.0, 1.0),
                 (k / m2, 0.0, -k / m2, -c2 / m2),
             )
 
+        def transition(x1: float, x2: float, v2: float, h: float, decay: float, dist_gain: float
+                       ) -> tuple[float, ...]:
+            """The EKF's discrete transition over ``h``: ``transition_series`` of the Jacobian (with the
+            detached decay on v̇2 and ``dist_gain`` = ∂v̇2/∂disturbance) times ``h``, row-major 5×5."""
+            k = slope(x1 - x2)
+            c2 = friction_slope(v2, smooth)
+            return transition_series(h, -k / m1_kg * h, -visc1 / m1_kg * h, k / m2_kg * h,
+                                     (-c2 / m2_kg - decay) * h, dist_gain * h)
+
         self.accelerations = accelerations
         self.step = step
         self.jacobian = jacobian
+        self.transition = transition
 
 
 class StickSlipDynamics:
@@ -238,12 +324,12 @@ class StickSlipDynamics:
                  top_viscous_ns_per_m: float, bottom_viscous_ns_per_m: float, m1_kg: float, m2_kg: float,
                  stick_band_mps: float) -> None:
         friction = friction_force_fn(kinetic_n, static_n, stribeck_mps, top_viscous_ns_per_m)
-        b1, m1, m2, band, fs = bottom_viscous_ns_per_m, m1_kg, m2_kg, stick_band_mps, static_n
+        visc1, m1, m2, band, fs = bottom_viscous_ns_per_m, m1_kg, m2_kg, stick_band_mps, static_n
 
         def accelerations(x1: float, v1: float, x2: float, v2: float, motor: float, hand: float, _decay: float
                           ) -> tuple[float, float]:
             fc = force(x1 - x2)
-            a1 = (motor - fc - b1 * v1) / m1
+            a1 = (motor - fc - visc1 * v1) / m1
             applied = fc + hand
             if -band < v2 < band:
                 if -fs <= applied <= fs:
@@ -257,10 +343,50 @@ class StickSlipDynamics:
             applied = force(offset_m) + hand
             return -fs <= applied <= fs
 
+        fk, dfs, vs, kv = kinetic_n, static_n - kinetic_n, stribeck_mps, top_viscous_ns_per_m
+        exp = math.exp
+
+        def top_accel(applied: float, v2: float) -> float:
+            """``accelerations``' second half (the top magnet's), given the applied force."""
+            if -band < v2 < band:
+                if -fs <= applied <= fs:
+                    return 0.0
+                fr = fs if applied > 0 else -fs
+            elif v2 == 0.0:
+                fr = 0.0
+            else:
+                r = abs(v2) / vs
+                c = fk + dfs * exp(-r * r)
+                fr = (c if v2 > 0 else -c) + kv * v2
+            return (applied - fr) / m2
+
         def step(x1: float, v1: float, x2: float, v2: float, motor: float, hand: float, h: float
                  ) -> tuple[float, float, float, float]:
-            """RK4 with the inputs held. The caller applies the rail's limits, then ``sticks`` (Karnopp)."""
-            return rk4(accelerations, x1, v1, x2, v2, motor, hand, 0.0, h)
+            """RK4 with the inputs held. The caller applies the rail's limits, then ``sticks`` (Karnopp).
+
+            ``rk4(accelerations, ...)`` with the evaluations written out: the same operations in the same
+            order, so the same bits (tests/unit/test_dynamics.py), for half the calls."""
+            fc = force(x1 - x2)
+            a1 = (motor - fc - visc1 * v1) / m1
+            a2 = top_accel(fc + hand, v2)
+            hh = 0.5 * h
+            v1b, v2b = v1 + hh * a1, v2 + hh * a2
+            fc = force((x1 + hh * v1) - (x2 + hh * v2))
+            b1 = (motor - fc - visc1 * v1b) / m1
+            b2 = top_accel(fc + hand, v2b)
+            v1c, v2c = v1 + hh * b1, v2 + hh * b2
+            fc = force((x1 + hh * v1b) - (x2 + hh * v2b))
+            c1 = (motor - fc - visc1 * v1c) / m1
+            c2 = top_accel(fc + hand, v2c)
+            v1d, v2d = v1 + h * c1, v2 + h * c2
+            fc = force((x1 + h * v1c) - (x2 + h * v2c))
+            d1 = (motor - fc - visc1 * v1d) / m1
+            d2 = top_accel(fc + hand, v2d)
+            w = h / 6.0
+            return (x1 + w * (v1 + 2 * v1b + 2 * v1c + v1d),
+                    v1 + w * (a1 + 2 * b1 + 2 * c1 + d1),
+                    x2 + w * (v2 + 2 * v2b + 2 * v2c + v2d),
+                    v2 + w * (a2 + 2 * b2 + 2 * c2 + d2))
 
         self.accelerations = accelerations
         self.sticks = sticks

@@ -7,8 +7,10 @@ noise, no coupling into the update) while the filter believes the magnets are de
 observable and would otherwise soak up the error.
 
 filterpy's EKF is linear in ``predict()``: we override ``predict_x`` to integrate the nonlinear model with
-RK4 sub-steps and set ``F`` (the discrete transition Jacobian, the product of the sub-steps' ``I + J·h``)
-before ``predict()`` uses it (../shared/STACK.md).
+RK4 sub-steps and set ``F`` (the discrete transition Jacobian, exp(J·dt) to RK4's order) before
+``predict()`` uses it (../shared/STACK.md). The model's side of a step (RK4, ``F``, ``Q``, the scalar update)
+is arithmetic on Python floats with one numpy array built per result: at 5×5, numpy's per-call cost is
+larger than the arithmetic.
 """
 
 from __future__ import annotations
@@ -24,9 +26,6 @@ X1, V1, X2, V2, DIST = range(5)
 N_STATES = 5
 H_ENCODER = np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
 H_LASER = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
-_EYE = np.eye(N_STATES)
-_HALF_EYE = 0.5 * _EYE
-_outer = np.multiply.outer
 
 
 @dataclass(frozen=True)
@@ -85,11 +84,10 @@ class CouplingEKF(ExtendedKalmanFilter):
         # The model's equations (magrehab.estimation.dynamics): RK4 step and Jacobian, bound once.
         dyn = model.smoothed(tuning.friction_smoothing_mps)
         self._step = dyn.step
-        self._jacobian = dyn.jacobian
+        self._transition_fn = dyn.transition
+        self._max_substep_s = tuning.max_substep_s
         self._decay_per_s = 1.0 / tuning.detached_velocity_decay_s
         self._dist_gain = 1.0 / model.m2_kg
-        self._a = np.zeros((N_STATES, N_STATES))  # J·dt of the last transition
-        self.Q = self._q = np.zeros((N_STATES, N_STATES))  # rewritten in place by _process_noise
         self._force_noise_n, self._force_noise_fraction = tuning.motor_force_noise_n, tuning.motor_force_noise_fraction
         self._q_bottom = tuning.accel_noise_bottom_mps2_per_rthz**2
         self._q_top = tuning.accel_noise_top_mps2_per_rthz**2
@@ -99,56 +97,47 @@ class CouplingEKF(ExtendedKalmanFilter):
         self._cap_m2 = tuning.max_position_sigma_m**2
 
     # -- prediction ---------------------------------------------------------------------------------------
-    def _transition(self, s: list[float], dt: float) -> np.ndarray:
-        """Discrete transition Jacobian over ``dt``: exp(J·dt) to fourth order (RK4's), J at the start.
-
-        The coupling mode has ω·dt ≈ 0.7 at 200 Hz, so a second-order series would be 8 % off. ``J·dt`` is
-        written into a kept array (rows 0, 2 and 4 never change), then two 5×5 products.
-        """
-        _r0, r1, _r2, r3 = self._jacobian(s[X1], s[X2], s[V2])
-        a = self._a
-        a[0, 1] = a[2, 3] = dt
-        a[1, :3] = (r1[0] * dt, r1[1] * dt, r1[2] * dt)
-        a[3, 0] = r3[0] * dt
+    def _transition(self, x1: float, x2: float, v2: float, dt: float) -> np.ndarray:
+        """Discrete transition Jacobian over ``dt``: exp(J·dt) to fourth order (RK4's), J at the start, in
+        closed form (``dynamics.transition_series``). The coupling mode has ω·dt ≈ 0.7 at 200 Hz, so a
+        second-order series would be 8 % off."""
         if self.detached:
-            a[3, 2:] = (r3[2] * dt, (r3[3] - self._decay_per_s) * dt, 0.0)
+            flat = self._transition_fn(x1, x2, v2, dt, self._decay_per_s, 0.0)
         else:
-            a[3, 2:] = (r3[2] * dt, r3[3] * dt, self._dist_gain * dt)
-        a2 = a @ a
-        return _EYE + a + a2 @ (_HALF_EYE + a * (1.0 / 6.0) + a2 * (1.0 / 24.0))
+            flat = self._transition_fn(x1, x2, v2, dt, 0.0, self._dist_gain)
+        return np.array(flat).reshape(N_STATES, N_STATES)
 
     def predict_x(self, u: float = 0.0) -> None:
         """Integrate the model over the pending interval with RK4 sub-steps; also builds ``self.F``."""
         dt = self._dt_s
-        n = max(1, math.ceil(dt / self.tuning.max_substep_s - 1e-9))
+        n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
         h = dt / n
-        s = self.x[:, 0].tolist()
-        self.F = self._transition(s, dt)
-        x1, v1, x2, v2, dist = s
+        x1, v1, x2, v2, dist = self.x.ravel().tolist()
+        self.F = self._transition(x1, x2, v2, dt)
         force_n = self._motor_force_n
         decay = self._decay_per_s if self.detached else 0.0
         step = self._step
         for _ in range(n):
             x1, v1, x2, v2 = step(x1, v1, x2, v2, force_n, dist, decay, h)
         vmax = self._vmax
-        if v2 > vmax or v2 < -vmax:  # _bound_top_speed, on the scalar
+        if v2 > vmax or v2 < -vmax:  # the physical bound on the armrest's speed
             v2 = vmax if v2 > 0 else -vmax
-        self.x = np.array(((x1,), (v1,), (x2,), (v2,), (dist,)))
+        self.x = np.array((x1, v1, x2, v2, dist)).reshape(N_STATES, 1)
 
     def _process_noise(self, dt: float) -> np.ndarray:
-        """Q over ``dt``, written into the kept array (only its five 2×2 / 1×1 blocks are ever non-zero)."""
+        """Q over ``dt`` (only its two 2×2 blocks and the disturbance's variance are ever non-zero)."""
         u = abs(self._motor_force_n)
         force_sigma_n = self._force_noise_n + self._force_noise_fraction * u
         q_v1 = (force_sigma_n * dt / self.model.m1_kg) ** 2 + self._q_bottom * dt
         q_v2 = (self._q_top_detached if self.detached else self._q_top) * dt
-        q = self._q
+        q_dist = 0.0 if self.detached else self._q_dist * dt
         # Position noise from velocity noise over the interval (white-acceleration model, first order).
-        q[X1, :2] = (q_v1 * dt * dt / 3, q_v1 * dt / 2)
-        q[V1, :2] = (q_v1 * dt / 2, q_v1)
-        q[X2, 2:4] = (q_v2 * dt * dt / 3, q_v2 * dt / 2)
-        q[V2, 2:4] = (q_v2 * dt / 2, q_v2)
-        q[DIST, DIST] = 0.0 if self.detached else self._q_dist * dt
-        return q
+        x1v1, x2v2 = q_v1 * dt / 2, q_v2 * dt / 2
+        return np.array((q_v1 * dt * dt / 3, x1v1, 0.0, 0.0, 0.0,
+                         x1v1, q_v1, 0.0, 0.0, 0.0,
+                         0.0, 0.0, q_v2 * dt * dt / 3, x2v2, 0.0,
+                         0.0, 0.0, x2v2, q_v2, 0.0,
+                         0.0, 0.0, 0.0, 0.0, q_dist)).reshape(N_STATES, N_STATES)
 
     def propagate(self, dt_s: float, motor_force_n: float) -> None:
         """Predict over ``dt_s`` of device time with the measured motor force as the (held) input."""
@@ -179,28 +168,45 @@ class CouplingEKF(ExtendedKalmanFilter):
         """Scalar update of a position measured directly (H selects one state).
 
         Same algebra as filterpy's ``update`` (tests/unit/test_ekf.py checks it to 1e-12), without its per-call
-        overhead (deepcopy, a general matrix inverse): ~4× cheaper, which is what lets ``evaluate`` run
-        two filters at 200 Hz far faster than real time. filterpy's per-update records (``y``, ``S``, ``K``)
-        are not kept: ``innovation`` gives the innovation and its variance.
+        overhead (deepcopy, a general matrix inverse), and written out on Python floats: ``x + k·y`` and the
+        symmetrised ``P − k·Pᴴᵀ``, ``0.5·(A + Aᵀ)``, element by element, the same operations numpy's array
+        form did (so the same bits) for three numpy calls instead of fifteen. filterpy's per-update records
+        (``y``, ``S``, ``K``) are not kept: ``innovation`` gives the innovation and its variance.
         """
-        p = self.P
-        pht = p[:, index]
-        s = pht[index] + r
-        k = pht / s
-        x = self.x
-        x[:, 0] += k * (z - x[index, 0])
-        p = p - _outer(k, pht)
-        self.P = 0.5 * (p + p.T)
-        self._bound_top_speed()
-        if self.detached:
-            self.P[DIST, :DIST] = 0.0
-            self.P[:DIST, DIST] = 0.0
-
-    def _bound_top_speed(self) -> None:
+        rows = self.P.tolist()
+        (p00, p01, p02, p03, p04), (p10, p11, p12, p13, p14), (p20, p21, p22, p23, p24), \
+            (p30, p31, p32, p33, p34), (p40, p41, p42, p43, p44) = rows
+        c0, c1, c2, c3, c4 = col = [row[index] for row in rows]  # P·Hᵀ
+        s = col[index] + r
+        k0, k1, k2, k3, k4 = c0 / s, c1 / s, c2 / s, c3 / s, c4 / s
+        xs = self.x.ravel().tolist()
+        y = z - xs[index]
+        x0, x1, x2, x3, x4 = xs
+        x3 = x3 + k3 * y
         vmax = self._vmax
-        v2 = self.x[V2, 0]
-        if v2 > vmax or v2 < -vmax:
-            self.x[V2, 0] = vmax if v2 > 0 else -vmax
+        if x3 > vmax or x3 < -vmax:  # the physical bound on the armrest's speed
+            x3 = vmax if x3 > 0 else -vmax
+        self.x = np.array((x0 + k0 * y, x1 + k1 * y, x2 + k2 * y, x3, x4 + k4 * y)).reshape(N_STATES, 1)
+        e00 = 0.5 * ((p00 - k0 * c0) + (p00 - k0 * c0))
+        e01 = 0.5 * ((p01 - k0 * c1) + (p10 - k1 * c0))
+        e02 = 0.5 * ((p02 - k0 * c2) + (p20 - k2 * c0))
+        e03 = 0.5 * ((p03 - k0 * c3) + (p30 - k3 * c0))
+        e11 = 0.5 * ((p11 - k1 * c1) + (p11 - k1 * c1))
+        e12 = 0.5 * ((p12 - k1 * c2) + (p21 - k2 * c1))
+        e13 = 0.5 * ((p13 - k1 * c3) + (p31 - k3 * c1))
+        e22 = 0.5 * ((p22 - k2 * c2) + (p22 - k2 * c2))
+        e23 = 0.5 * ((p23 - k2 * c3) + (p32 - k3 * c2))
+        e33 = 0.5 * ((p33 - k3 * c3) + (p33 - k3 * c3))
+        e44 = 0.5 * ((p44 - k4 * c4) + (p44 - k4 * c4))
+        if self.detached:  # frozen disturbance: uncorrelated with the rest
+            e04 = e14 = e24 = e34 = 0.0
+        else:
+            e04 = 0.5 * ((p04 - k0 * c4) + (p40 - k4 * c0))
+            e14 = 0.5 * ((p14 - k1 * c4) + (p41 - k4 * c1))
+            e24 = 0.5 * ((p24 - k2 * c4) + (p42 - k4 * c2))
+            e34 = 0.5 * ((p34 - k3 * c4) + (p43 - k4 * c3))
+        self.P = np.array((e00, e01, e02, e03, e04, e01, e11, e12, e13, e14, e02, e12, e22, e23, e24,
+                           e03, e13, e23, e33, e34, e04, e14, e24, e34, e44)).reshape(N_STATES, N_STATES)
 
     def update_encoder(self, x1_m: float, variance_m2: float) -> None:
         self._update(X1, x1_m, variance_m2)

@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 from magrehab.drivers.sim.plant import SimulatedPlant
+from magrehab.estimation.dynamics import rk4
 from magrehab.estimation.ekf import CouplingEKF, EkfTuning
 from magrehab.estimation.model import PlatformModel
 
@@ -94,3 +95,41 @@ def test_jacobian_rows_are_the_models(model):
     c2 = model.top_friction.smooth_slope(0.02, SMOOTHING)
     assert j[1] == (-k / model.m1_kg, -model.bottom_viscous_ns_per_m / model.m1_kg, k / model.m1_kg, 0.0)
     assert j[3] == (k / model.m2_kg, 0.0, -k / model.m2_kg, -c2 / model.m2_kg)
+
+
+def test_the_written_out_rk4_steps_are_the_generic_rk4_bit_for_bit(model, params):
+    """The estimator's and the plant's ``step`` inline ``rk4(accelerations, ...)``; same operations, same bits,
+    on both branches of the force law, inside and outside the stick band, attached and with the decay."""
+    smooth = model.smoothed(SMOOTHING)
+    plant = model.stick_slip(params.friction.stick_velocity_mps)
+    band = params.friction.stick_velocity_mps
+    top_speeds = (*SPEEDS_MPS, 0.0, 1e-4, -0.5 * band, 0.9 * band, 1e-3, -3e-3)
+    for off, v2, u, ext, decay in itertools.product(OFFSETS_M, top_speeds, FORCES_N, FORCES_N, (0.0, 5.0)):
+        x1, v1, h = 0.3, -0.03, 1e-3
+        assert smooth.step(x1, v1, x1 - off, v2, u, ext, decay, 5 * h) == rk4(
+            smooth.accelerations, x1, v1, x1 - off, v2, u, ext, decay, 5 * h)
+        if decay == 0.0:
+            assert plant.step(x1, v1, x1 - off, v2, u, ext, h) == rk4(
+                plant.accelerations, x1, v1, x1 - off, v2, u, ext, 0.0, h)
+
+
+def _series(jh: np.ndarray) -> np.ndarray:
+    a2 = jh @ jh
+    return np.eye(5) + jh + a2 / 2 + a2 @ jh / 6 + a2 @ a2 / 24
+
+
+@pytest.mark.parametrize("detached", [False, True])
+def test_the_closed_form_transition_is_the_fourth_order_series(model, detached):
+    """``transition_series`` is exp(J·h) to fourth order, written out: the matrix series to rounding."""
+    smooth = model.smoothed(SMOOTHING)
+    decay, gain = (5.0, 0.0) if detached else (0.0, 1.0 / model.m2_kg)
+    for off, v2, h in itertools.product(OFFSETS_M, (*SPEEDS_MPS, 0.0, 1e-3), (1e-3, 5e-3)):
+        x1 = 0.3
+        rows = smooth.jacobian(x1, x1 - off, v2)
+        jh = np.zeros((5, 5))
+        jh[:4, :4] = rows
+        jh[3, 3] -= decay
+        jh[3, 4] = gain
+        expected = _series(jh * h)
+        ours = np.array(smooth.transition(x1, x1 - off, v2, h, decay, gain)).reshape(5, 5)
+        np.testing.assert_allclose(ours, expected, rtol=1e-12, atol=1e-14 * np.abs(expected).max())

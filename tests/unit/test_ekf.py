@@ -21,10 +21,12 @@ def _random_filter(model, rng):
     return f
 
 
+@pytest.mark.parametrize("detached", [False, True])
 @pytest.mark.parametrize(("h", "z", "r"), [(H_ENCODER, 0.30002, 1e-10), (H_LASER, 0.3011, 4e-6)])
-def test_scalar_update_equals_filterpy_update(model, h, z, r):
+def test_scalar_update_equals_filterpy_update(model, h, z, r, detached):
     rng = np.random.default_rng(3)
     ours = _random_filter(model, rng)
+    ours.detached = detached
     ref = ExtendedKalmanFilter(dim_x=5, dim_z=1)
     ref.x, ref.P = ours.x.copy(), ours.P.copy()
     ref.update(np.array([[z]]), lambda _x: h, lambda x: h @ x, R=np.array([[r]]))
@@ -32,8 +34,11 @@ def test_scalar_update_equals_filterpy_update(model, h, z, r):
         ours.update_encoder(z, r)
     else:
         ours.update_laser(z, r)
+    if detached:  # the frozen disturbance stays uncorrelated with the rest
+        ref.P[4, :4] = ref.P[:4, 4] = 0.0
     np.testing.assert_allclose(ours.x, ref.x, rtol=0, atol=1e-12)
     np.testing.assert_allclose(ours.P, ref.P, rtol=1e-9, atol=1e-15)
+    assert np.array_equal(ours.P, ours.P.T)
 
 
 def test_transition_matches_finite_difference_of_the_propagation(model):

@@ -162,7 +162,7 @@ class CouplingEKF(ExtendedKalmanFilter):
     # -- updates --------------------------------------------------------------------------------------------
     def innovation(self, index: int, z: float, r: float) -> tuple[float, float]:
         """Innovation and its variance for a direct measurement of state ``index``, at the prior (gating)."""
-        return z - float(self.x[index, 0]), float(self.P[index, index]) + r
+        return z - self.x.item(index, 0), self.P.item(index, index) + r
 
     def _update(self, index: int, z: float, r: float) -> None:
         """Scalar update of a position measured directly (H selects one state).
@@ -239,10 +239,12 @@ class CouplingEKF(ExtendedKalmanFilter):
 
     @property
     def sigma(self) -> tuple[float, ...]:
+        """σ of each state; a negative variance (rounding) reads as 0, NaN stays NaN (as ``sqrt(max(v, 0))``)."""
         sqrt = math.sqrt
-        return tuple([sqrt(max(v, 0.0)) for v in self.P.diagonal().tolist()])
+        return tuple([0.0 if v < 0.0 else sqrt(v) for v in self.P.diagonal().tolist()])
 
     @property
     def offset_sigma_m(self) -> float:
-        p = self.P
-        return math.sqrt(max(0.0, float(p[X1, X1] + p[X2, X2] - 2 * p[X1, X2])))
+        item = self.P.item
+        var = item(X1, X1) + item(X2, X2) - 2 * item(X1, X2)
+        return math.sqrt(var if var > 0.0 else 0.0)

@@ -96,41 +96,49 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     cap_ticks = n_ticks if scenario.duration_s else round((duration_s + END_CAP_S) * params.firmware.physics_rate_hz)
     protocol_done = False
     ticks = 0
+    # The per-sample work, bound once (the loop runs ~50 000 times per scenario); the squared errors summed
+    # in lists, as RmseAccumulator.add would, in the same order.
+    whole_sums, coupled_sums = [0.0] * len(_ERROR_KEYS), [0.0] * len(_ERROR_KEYS)
+    n_whole = n_coupled = 0
+    tick, estimate, schedule, supervise = fw.tick, estimator.step, scheduler.step, supervisor.step
+    handle, truth_of, coupled_step = fw.handle, fw.truth, tracker.step
     while ticks < cap_ticks and not (protocol_done and ticks >= n_ticks):
         ticks += 1
-        for msg in fw.tick():
-            if isinstance(msg, Event) and msg.code == EVENT_END_STOP_HIT:
-                end_stop_hits += 1
-            if not isinstance(msg, Sample):
+        for msg in tick():
+            if type(msg) is not Sample:
+                if isinstance(msg, Event) and msg.code == EVENT_END_STOP_HIT:
+                    end_stop_hits += 1
                 continue
             samples += 1
             if record is not None:
                 record.append(msg)
             t_s = msg.device_time_us * 1e-6
             x1 = encoder_x1_m(params, msg.encoder_counts)
-            est = estimator.step(EstimatorInput(
+            est = estimate(EstimatorInput(
                 seq=msg.seq, device_time_us=msg.device_time_us, x1_m=x1,
                 laser_x2_m=laser_x2_m(params, msg.laser_range_mm), laser_status=msg.laser_status,
                 laser_seq=msg.laser_seq, motor_force_n=msg.motor_force_n))
-            sp = scheduler.step(t_s, x1)
+            sp = schedule(t_s, x1)
             protocol_done = protocol_done or sp.done
-            step = supervisor.step(supervisor_input(est, msg.flags), SetpointInput(sp.velocity_mps, sp.done))
+            step = supervise(supervisor_input(est, msg.flags), SetpointInput(sp.velocity_mps, sp.done))
             for action, from_m in step.scheduler_actions:
                 apply_action(scheduler, action, from_m)  # as the scheduler node does
             command_seq += 1
-            fw.handle(Command(command_seq, step.command.velocity_mps, step.command.enable))
-            truth = fw.truth()
+            handle(Command(command_seq, step.command.velocity_mps, step.command.enable))
+            truth = truth_of()
             assert truth is not None
-            is_coupled = tracker.step(t_s, truth.x1_m - truth.x2_m, truth.laser_blocked)
             tx1, tx2 = truth.x1_m, truth.x2_m
+            is_coupled = coupled_step(t_s, tx1 - tx2, truth.laser_blocked)
             sen, sel, fus = est.sensor, est.sensorless, est.fused
             errors = (sen.x1_m - tx1, sen.x2_m - tx2, sel.x1_m - tx1, sel.x2_m - tx2, fus.x1_m - tx1,
                       fus.x2_m - tx2, x1 - tx2)
-            for acc in (whole, coupled) if is_coupled else (whole,):
-                acc.n += 1
-                sums = acc.sums  # RmseAccumulator.add, unrolled over the keys
-                for key, err in zip(_ERROR_KEYS, errors, strict=True):
-                    sums[key] = sums.get(key, 0.0) + err * err
+            n_whole += 1
+            for i, err in enumerate(errors):
+                whole_sums[i] += err * err
+            if is_coupled:
+                n_coupled += 1
+                for i, err in enumerate(errors):
+                    coupled_sums[i] += err * err
             if prev_mode is not None and est.mode != prev_mode:
                 # The jump a switch makes: the two filters' x2 on the same sample, in the new one's σ.
                 mode_switches += 1
@@ -138,6 +146,10 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
                     jump = abs(est.sensor.x2_m - est.sensorless.x2_m) / max(est.fused.sigma[2], 1e-9)
                     max_switch_jump_sigma = max(max_switch_jump_sigma, jump)
             prev_mode = est.mode
+    for acc, n, sums in ((whole, n_whole, whole_sums), (coupled, n_coupled, coupled_sums)):
+        acc.n = n
+        if n:
+            acc.sums = dict(zip(_ERROR_KEYS, sums, strict=True))
     return {
         "name": scenario.name,
         "path": scenario.path,

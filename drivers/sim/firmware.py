@@ -205,22 +205,24 @@ class SimulatedFirmware:
         In process (tests, the evaluation) a SAMPLE carries this tick's force reading at host precision, as
         the reference model gave it; the frame on the wire (``tick_frames``) has it in float32.
         """
+        frames = self.tick_frames()
+        if not frames:  # most ticks send nothing
+            return []
         return [msgspec.structs.replace(msg, motor_force_n=self._force_reading_n) if isinstance(msg, Sample)
-                else msg for _, msg in self.tick_frames()]
+                else msg for _, msg in frames]
 
     def tick_frames(self) -> list[tuple[bytes, Message]]:
         """One physics step; (frame bytes as sent, decoded message) for everything the firmware sends."""
-        plant = self.plant
-        t_s = self.ticks / self._physics_rate_hz
-        self._hand_force_n = self.patient.hand_force_n(t_s, plant.state.x2_m, plant.state.v2_mps)
-        core = self.core
-        state = plant.step(core.drive(), self._hand_force_n)  # slewed now, as the reference model did
-        self.ticks += 1
-        now_s = self.ticks / self._physics_rate_hz
-        if self.ticks % PRUNE_PERIOD_TICKS == 0:
+        plant, core, sensors = self.plant, self.core, self.sensors
+        rate_hz = self._physics_rate_hz
+        state = plant.state
+        hand_n = self._hand_force_n = self.patient.hand_force_n(self.ticks / rate_hz, state.x2_m, state.v2_mps)
+        state = plant.step(core.drive(), hand_n)  # slewed now, as the reference model did
+        ticks = self.ticks = self.ticks + 1
+        now_s = ticks / rate_hz
+        if ticks % PRUNE_PERIOD_TICKS == 0:
             self.patient.prune(now_s)
             self._laser_blocks = [(a, b) for a, b in self._laser_blocks if b > now_s]
-        sensors = self.sensors
         laser_new = now_s >= self._next_laser_s
         if laser_new:
             sensors.laser_reading(state.x2_m, self.laser_blocked(now_s))

@@ -42,7 +42,7 @@ class SimulatedPlant:
         self._stick_band_mps = params.friction.stick_velocity_mps
         # Eqs. 6–8 with exact friction (magrehab.estimation.dynamics, the estimator's equations too).
         self._dynamics = self.model.stick_slip(self._stick_band_mps)
-        self._step = self._dynamics.step
+        self._step, self._sticks = self._dynamics.step, self._dynamics.sticks
         self._rail_length_m = params.rail.length_m
         m = params.motor
         self._kp, self._ki, self._limit = m.velocity_kp_ns_per_m, m.velocity_ki_n_per_m, m.force_limit_n
@@ -63,16 +63,17 @@ class SimulatedPlant:
 
     def step(self, velocity_setpoint_mps: float, hand_force_n: float) -> PlantState:
         """Advance one physics step: servo update, then RK4 with the motor force held."""
-        motor = self._servo(velocity_setpoint_mps)
-        self.motor_force_n = motor
+        motor = self.motor_force_n = self._servo(velocity_setpoint_mps)
         s, h = self.state, self.dt_s
         x1, v1, x2, v2 = self._step(s.x1_m, s.v1_mps, s.x2_m, s.v2_mps, motor, hand_force_n, h)
         # Hard mechanical limits of the rail (the frame): a crash stop, not a control action.
-        if x1 < 0.0 or x1 > self._rail_length_m:
-            x1, v1 = min(max(x1, 0.0), self._rail_length_m), 0.0
-        if x2 < 0.0 or x2 > self._rail_length_m:
-            x2, v2 = min(max(x2, 0.0), self._rail_length_m), 0.0
-        if -self._stick_band_mps < v2 < self._stick_band_mps and self._dynamics.sticks(x1 - x2, hand_force_n):
+        rail = self._rail_length_m
+        if x1 < 0.0 or x1 > rail:
+            x1, v1 = min(max(x1, 0.0), rail), 0.0
+        if x2 < 0.0 or x2 > rail:
+            x2, v2 = min(max(x2, 0.0), rail), 0.0
+        band = self._stick_band_mps
+        if -band < v2 < band and self._sticks(x1 - x2, hand_force_n):
             v2 = 0.0  # Karnopp: inside the band and below breakaway, the top magnet is at rest
         s.x1_m, s.v1_mps, s.x2_m, s.v2_mps = x1, v1, x2, v2
         self.time_s += h

@@ -8,7 +8,8 @@
    (every field a column, the viewer sent everything: the node before the live decimation) exactly so,
    extracted with ``git archive``: ``legacy_*`` keys and ``ratio_cpu_new_to_legacy_*`` (skipped with a note
    when git or the commit is absent), and the bus's own floor: a process subscribed to the same keys that does
-   nothing with the messages (``bus_floor_*``; what is left over it is the logging's).
+   nothing with the messages, subscribed as the viz node is (``bus_floor_*``; what is left over it is the
+   logging's).
 2. In-process, the logging cost per sample: our path (``VizMapper`` + ``RerunLogger`` into a FileSink, batches of
    100 samples) against Rerun's own batched path (``send_columns`` of prebuilt numpy columns for the same
    entities and values) and against ``rr.log`` per value, all in the same run (ratios are what to compare).
@@ -248,7 +249,9 @@ def bus_floor_node(argv: list[str]) -> None:
     node.open()
     for key, type_ in ((keys.sample, m.Sample), (keys.estimate, m.Estimate), (keys.setpoint, m.Setpoint),
                        (keys.command, m.Command), (keys.truth, m.Truth), (keys.events, m.Event)):
-        node.subscribe(key, type_, lambda _msg: None, bundled=True)
+        node.subscribe(key, type_, lambda _msg, _payload: None, bundled=True, deferred=key != keys.events,
+                       with_payload=True)
+    node.every(0.5, lambda: None)  # the viz node's wake-ups (viewer sends, file writes)
     node.run()
     node.close()
 

@@ -18,6 +18,7 @@ Why it looks like this (evidence in docs/bus.md):
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import faulthandler
 import json
@@ -175,6 +176,8 @@ class Node:
         """A node's own counters for its status report (e.g. the supervisor's ``unpaired_estimates``)."""
         self._topic_of = {v: k for k, v in keys.topics().items()}
         self._inbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._deferred: collections.deque[Any] = collections.deque()
+        """Items of ``deferred`` subscriptions: appended by Zenoh's thread without waking the handler thread."""
         self._stop = threading.Event()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._codecs: dict[str, Codec] = {}
@@ -305,13 +308,19 @@ class Node:
         self.session.put(key, payload, congestion_control=_BLOCK)
 
     # -- receiving -----------------------------------------------------------------------------------
-    def subscribe(self, key: str, type_: type[msgspec.Struct], handler: Handler, bundled: bool = False) -> None:
+    def subscribe(self, key: str, type_: type[msgspec.Struct], handler: Handler, bundled: bool = False,
+                  deferred: bool = False, with_payload: bool = False) -> None:
         """Call ``handler(msg)`` on the handler thread for each well-formed ``type_`` message on ``key``;
-        ``bundled``: also for those that come in other nodes' bundles (contracts/bundle.py)."""
-        self._handlers[key] = (Codec(type_), handler)
+        ``bundled``: also for those that come in other nodes' bundles (contracts/bundle.py).
+
+        ``deferred``: the message does not wake the handler thread; it is handled at the thread's next wake-up
+        (a timer, or any other message, before which it is handled: arrival order is kept). For a recorder of
+        thousands of messages a second: each wake-up costs more than the message (docs/performance.md).
+        ``with_payload``: ``handler(msg, payload)``, the message's bytes as received (to store, not re-encode)."""
+        self._handlers[key] = (Codec(type_), handler, with_payload)
         self.dropped_malformed.setdefault(key, 0)
         self.received.setdefault(key, 0)
-        put = self._inbox.put
+        put = self._deferred.append if deferred else self._inbox.put
 
         def on_sample(sample: zenoh.Sample, _key: str = key) -> None:  # Zenoh's thread: copy and queue only
             put((_key, sample.payload.to_bytes()))
@@ -321,7 +330,7 @@ class Node:
         if bundled and topic in BUNDLED_TOPICS:
             self._bundled[topic] = key
             for sender in BUNDLERS[topic]:
-                self._subscribe_bundles(self.keys.bundle(sender))
+                self._subscribe_bundles(self.keys.bundle(sender), deferred)
 
     def _bundle_publisher(self) -> zenoh.Publisher:
         """This node's bundle publisher, declared once (early: a fresh publisher's first put can lag)."""
@@ -332,15 +341,15 @@ class Node:
             self._publishers[self._bundle_key] = pub
         return pub
 
-    def _subscribe_bundles(self, key: str) -> None:
-        """Take the bundles put on ``key`` (once per key; never our own)."""
+    def _subscribe_bundles(self, key: str, deferred: bool = False) -> None:
+        """Take the bundles put on ``key`` (once per key; never our own; ``deferred`` as for ``subscribe``)."""
         if key == self._bundle_key or key in self._bundle_keys:
             return
         self._bundle_keys.add(key)
         self._bundle_publisher()  # a node that takes bundles answers with bundles
         self.dropped_malformed.setdefault("bundle", 0)
         self.received.setdefault("bundle", 0)
-        put = self._inbox.put
+        put = self._deferred.append if deferred else self._inbox.put
 
         def on_bundle(sample: zenoh.Sample, _key: str = key) -> None:
             put(("\0bundle", _key, sample.payload.to_bytes()))
@@ -371,13 +380,15 @@ class Node:
         n = 0
         deadline = time.monotonic() + timeout_s
         while True:
+            n += self._drain_deferred()
             wait = self._run_timers(deadline)
             try:
                 item = self._inbox.get(timeout=wait) if wait > 0 else self._inbox.get_nowait()
             except queue.Empty:
                 if time.monotonic() >= deadline:
-                    return n
+                    return n + self._drain_deferred()
                 continue
+            n += self._drain_deferred()  # what arrived before the item goes first
             if item is _STOP:
                 return n
             self._dispatch(item)
@@ -399,6 +410,15 @@ class Node:
             nxt = min(nxt, t[0])
         return max(0.0, nxt - time.monotonic())
 
+    def _drain_deferred(self) -> int:
+        """Handle the deferred items that have arrived, in arrival order."""
+        box = self._deferred
+        n = 0
+        while box:
+            self._dispatch(box.popleft())
+            n += 1
+        return n
+
     def _dispatch(self, item: tuple) -> None:
         if item[0] == "\0alive":
             _, key, alive, on_change = item
@@ -413,13 +433,16 @@ class Node:
 
     def _deliver(self, key: str, payload: bytes) -> None:
         """Decode one message of ``key`` and hand it to its handler (malformed: counted and dropped)."""
-        codec, handler = self._handlers[key]
+        codec, handler, with_payload = self._handlers[key]
         msg = codec.decode(payload)
         if msg is None:
             self.dropped_malformed[key] += 1
             return
         self.received[key] += 1
-        self._call(key, handler, msg)
+        if with_payload:
+            self._call(key, handler, msg, payload)
+        else:
+            self._call(key, handler, msg)
 
     def _dispatch_bundle(self, key: str, payload: bytes) -> None:
         """Each item as if it had come alone, in order; our outputs meanwhile go out bundled too."""

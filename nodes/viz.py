@@ -69,9 +69,6 @@ from magrehab.viz.viewer import (
 
 NODE_NAME = "viz"
 LINE_PREFIX = "magrehab-viz: "
-FLUSH_PERIOD_S = 0.05
-"""Gather messages into batches of 50 ms, decimated for the live viewer (``magrehab.viz.decimate``) and sent to
-it every ``VIEWER_PERIOD_S``; the full-rate batches go to the file every ``FILE_FLUSH_PERIOD_S``."""
 FILE_FLUSH_PERIOD_S = 0.5
 """Write and flush the file every 500 ms (the batches since the last write, full rate, as one chunk per entity):
 a killed node loses ≤ ~0.5 s; fewer, larger chunks cost less CPU, load faster and take less room (each chunk
@@ -149,7 +146,6 @@ def _parser() -> Any:
     p.add_argument("--protocol", type=Path, default=None)
     p.add_argument("--scenario", type=Path, default=None)
     p.add_argument("--sim", action="store_true", help="The session runs on the simulated platform.")
-    p.add_argument("--flush-period", type=float, default=FLUSH_PERIOD_S, help="Seconds between viewer sends.")
     p.add_argument("--viewer-period", type=float, default=VIEWER_PERIOD_S,
                    help="Seconds between sends to the live viewer (events go at once; docs/viewer.md).")
     p.add_argument("--file-flush-period", type=float, default=FILE_FLUSH_PERIOD_S,
@@ -267,8 +263,7 @@ def main(argv: list[str]) -> int:
     args = parse_node_args(_parser(), argv)
     ns = args.extra
     check_name(ns.participant, "participant")
-    for flag, value in (("--flush-period", ns.flush_period), ("--file-flush-period", ns.file_flush_period),
-                        ("--viewer-period", ns.viewer_period)):
+    for flag, value in (("--file-flush-period", ns.file_flush_period), ("--viewer-period", ns.viewer_period)):
         if not 0 < value <= 0.5:
             raise UserInputError(f"{flag} {value:g}: expected 0 < seconds ≤ 0.5 (crash safety)")
     record: Path = ns.record
@@ -320,28 +315,20 @@ def main(argv: list[str]) -> int:
     lag = _LagProbe(node, ns.viewer_period)
     live = LiveDecimator()
 
-    live_pending: list[Any] = []
-    live_sent = [0.0]
-
-    def flush(urgent: bool = False) -> None:
+    def flush() -> None:
+        """What has come since the last call: decimated to the viewer now, full rate to the file's next write."""
         batch = mapper.take()
         if "viewer" in logger.streams:
-            live_pending.append(live.take(batch))
-            now = time.monotonic()
-            if urgent or now - live_sent[0] >= ns.viewer_period - 1e-3:
-                # columns go out as sent: no flush needed
-                logger.write(concat_batches(live_pending), ("viewer",))
-                live_pending.clear()
-                live_sent[0] = now
+            logger.write(live.take(batch), ("viewer",))  # columns go out as sent: no flush needed
             lag.probe(logger.streams.get("viewer"))
         pending.append(batch)
 
     def at_once(handler: Any) -> Any:
         """Events, state changes, operator actions: to the viewer now, not at the next send."""
-        def run(msg: Any) -> None:
-            handler(msg)
+        def run(msg: Any, payload: bytes) -> None:
+            handler(msg, payload)
             if mapper.urgent:
-                flush(urgent=True)
+                flush()
         return run
 
     def flush_file() -> None:
@@ -376,10 +363,13 @@ def main(argv: list[str]) -> int:
         (keys.link_status, LinkStatus, mapper.on_link_status), (keys.control, Control, at_once(mapper.on_control)),
         (keys.inject, Inject, at_once(mapper.on_inject)),
     ]
+    deferred = {keys.sample, keys.estimate, keys.setpoint, keys.command, keys.truth, keys.link_status}
     try:
         for key, type_, handler in handlers:
-            node.subscribe(key, type_, handler, bundled=True)
-        node.every(ns.flush_period, flush)
+            # thousands of messages a second: handled at the next timer or urgent message, not one wake-up each
+            node.subscribe(key, type_, handler, bundled=True, deferred=key in deferred, with_payload=True)
+        if spec.mode != "none":
+            node.every(ns.viewer_period, flush)
         node.every(ns.file_flush_period, flush_file)
         node.every(VIEWER_CHECK_PERIOD_S, check_viewer)
         report_status_every(node)

@@ -206,15 +206,20 @@ class _Table:
 
 
 class _Group:
-    """Rows of one message kind under construction: index lists, the messages as bytes, derived scalars."""
+    """Rows of one message kind under construction: index lists, the messages as bytes, derived scalars.
 
-    __slots__ = ("_scalars", "payloads", "seq", "t_us")
+    A kind with a fixed ``layout`` ((entity, width) in order: the per-sample streams) adds each row as one flat
+    tuple of floats, made one (rows × width) array per batch: a dict per message cost more than the message."""
 
-    def __init__(self) -> None:
+    __slots__ = ("_flat", "_scalars", "layout", "payloads", "seq", "t_us")
+
+    def __init__(self, layout: tuple[tuple[str, int], ...] | None = None) -> None:
         self.seq: list[int] = []
         self.t_us: list[int] = []
         self.payloads: list[bytes] = []
         self._scalars = _Table()
+        self._flat: list[tuple[float, ...]] = []
+        self.layout = layout
 
     def add(self, seq: int, t_us: int, payload: bytes | None, scalars: dict[str, Any]) -> None:
         self.seq.append(seq)
@@ -223,12 +228,39 @@ class _Group:
             self.payloads.append(payload)
         self._scalars.add(scalars)
 
-    @property
-    def scalars(self) -> dict[str, list[Any]]:
-        return self._scalars.columns()
+    def add_flat(self, seq: int, t_us: int, payload: bytes, values: tuple[float, ...]) -> None:
+        self.seq.append(seq)
+        self.t_us.append(t_us)
+        self.payloads.append(payload)
+        self._flat.append(values)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """entity → float64 values (1-D, or rows × series)."""
+        if self.layout is None:
+            return {e: np.asarray(v, dtype=np.float64) for e, v in self._scalars.columns().items()}
+        if not self._flat:
+            return {}
+        m = np.array(self._flat, dtype=np.float64)
+        out: dict[str, np.ndarray] = {}
+        col = 0
+        for entity, width in self.layout:
+            out[entity] = m[:, col].copy() if width == 1 else np.ascontiguousarray(m[:, col:col + width])
+            col += width
+        return out
 
     def __len__(self) -> int:
         return len(self.seq)
+
+
+SAMPLE_LAYOUT = (("/position/x1/encoder", 1), ("/position/x2/laser", 1), ("/sensors/laser_valid", 1),
+                 ("/force/motor", 1))
+ESTIMATE_LAYOUT = (("/position/x1/estimate", 3), ("/position/x2/estimate", 3), ("/position/x2/sigma_band", 6),
+                   ("/offset/estimate", 5), ("/innovation/test_ratio", 4), ("/force/coupling", 1))
+SETPOINT_LAYOUT = (("/command/setpoint", 1), ("/position/x1/target", 1))
+COMMAND_LAYOUT = (("/command/command", 2),)
+TRUTH_LAYOUT = (("/position/x1/truth", 1), ("/position/x2/truth", 1), ("/offset/truth", 1), ("/force/hand_truth", 1))
+"""The per-sample kinds' plotted series, in the order ``VizMapper``'s ``on_<kind>`` fills them."""
+_NAN = math.nan
 
 
 def _missing(example: Any) -> Any:
@@ -277,16 +309,13 @@ class VizMapper:
         self.counts: dict[str, int] = {}
 
     # -- per message -----------------------------------------------------------------------------------
-    def on_sample(self, s: Sample) -> None:
+    def on_sample(self, s: Sample, payload: bytes | None = None) -> None:
+        """``payload``: the message's msgpack bytes as received (else encoded here), kept in ``/raw/sample``."""
         self.last_seq, self.last_device_time_us = s.seq, s.device_time_us
-        x2_laser = self.rail.laser_position_m + s.laser_range_m if s.laser_valid else math.nan
+        x2_laser = self.rail.laser_position_m + s.laser_range_m if s.laser_valid else _NAN
         self._x2_laser_m = x2_laser
-        self._add("sample", s.seq, s.device_time_us, _encode(s), {
-            "/position/x1/encoder": s.x1_m,
-            "/position/x2/laser": x2_laser,
-            "/sensors/laser_valid": 1.0 if s.laser_valid else 0.0,
-            "/force/motor": s.motor_force_n,
-        })
+        self._add_flat("sample", SAMPLE_LAYOUT, s.seq, s.device_time_us, payload or _encode(s),
+                       (s.x1_m, x2_laser, 1.0 if s.laser_valid else 0.0, s.motor_force_n))
         if self._next_rail_us is None or s.device_time_us >= self._next_rail_us:
             self._next_rail_us = s.device_time_us + RAIL_PERIOD_US
             self._rail.append(RailFrame(seq=s.seq, device_time_us=s.device_time_us, x1_m=s.x1_m,
@@ -295,37 +324,34 @@ class VizMapper:
                                         offset_m=self._offset_m,
                                         status=coupling_status(self._state, self._offset_m, self.limits)))
 
-    def on_estimate(self, e: Estimate) -> None:
-        filters: list[FilterState] = [e.sensor, e.sensorless, e.fused]
-        band: list[float] = []
-        for f in (e.fused, e.sensor, e.sensorless):
-            s2 = _x2_sigma(f)
-            band += [f.x2_m + s2, f.x2_m - s2]
-        ratios = tuple(_at(f.test_ratio, i) for f in filters[:2] for i in range(len(MEASUREMENTS)))
-        self._x2 = (e.fused.x2_m, _x2_sigma(e.fused))
-        self._offset_m = e.offset_m
-        self._add("estimate", e.seq, e.device_time_us, _encode(e), {
-            "/position/x1/estimate": tuple(f.x1_m for f in filters),
-            "/position/x2/estimate": tuple(f.x2_m for f in filters),
-            "/position/x2/sigma_band": tuple(band),
-            "/offset/estimate": (e.sensor.x1_m - e.sensor.x2_m, e.sensorless.x1_m - e.sensorless.x2_m, e.offset_m,
-                                 e.offset_m + e.offset_sigma_m, e.offset_m - e.offset_sigma_m),
-            "/innovation/test_ratio": ratios,
-            "/force/coupling": e.coupling_force_n,
-        })
+    def on_estimate(self, e: Estimate, payload: bytes | None = None) -> None:
+        se, sl, fu = e.sensor, e.sensorless, e.fused
+        s_se, s_sl, s_fu = _x2_sigma(se), _x2_sigma(sl), _x2_sigma(fu)
+        r_se, r_sl = se.test_ratio, sl.test_ratio
+        off, off_s = e.offset_m, e.offset_sigma_m
+        self._x2 = (fu.x2_m, s_fu)
+        self._offset_m = off
+        self._add_flat("estimate", ESTIMATE_LAYOUT, e.seq, e.device_time_us, payload or _encode(e), (
+            se.x1_m, sl.x1_m, fu.x1_m,
+            se.x2_m, sl.x2_m, fu.x2_m,
+            fu.x2_m + s_fu, fu.x2_m - s_fu, se.x2_m + s_se, se.x2_m - s_se, sl.x2_m + s_sl, sl.x2_m - s_sl,
+            se.x1_m - se.x2_m, sl.x1_m - sl.x2_m, off, off + off_s, off - off_s,
+            r_se[0] if len(r_se) > 0 else _NAN, r_se[1] if len(r_se) > 1 else _NAN,
+            r_sl[0] if len(r_sl) > 0 else _NAN, r_sl[1] if len(r_sl) > 1 else _NAN,
+            e.coupling_force_n))
 
-    def on_setpoint(self, sp: Setpoint) -> None:
+    def on_setpoint(self, sp: Setpoint, payload: bytes | None = None) -> None:
         self._target_m = sp.target_m
-        self._add("setpoint", sp.seq, sp.device_time_us, _encode(sp), {
-            "/command/setpoint": sp.velocity_mps, "/position/x1/target": sp.target_m})
+        self._add_flat("setpoint", SETPOINT_LAYOUT, sp.seq, sp.device_time_us, payload or _encode(sp),
+                       (sp.velocity_mps, sp.target_m))
 
-    def on_command(self, c: Command) -> None:
-        self._add("command", c.source_seq, c.device_time_us, _encode(c), {
-            "/command/command": (c.velocity_mps, 1.0 if c.enable else 0.0)})
+    def on_command(self, c: Command, payload: bytes | None = None) -> None:
+        self._add_flat("command", COMMAND_LAYOUT, c.source_seq, c.device_time_us, payload or _encode(c),
+                       (c.velocity_mps, 1.0 if c.enable else 0.0))
 
-    def on_supervisor_state(self, st: SupervisorState) -> None:
+    def on_supervisor_state(self, st: SupervisorState, payload: bytes | None = None) -> None:
         seq, t_us = self._stamp(st.seq, st.device_time_us)
-        self._add("supervisor_state", seq, t_us, _encode(st), {
+        self._add("supervisor_state", seq, t_us, payload or _encode(st), {
             "/safety/state": float(STATE_CODES.get(st.state, UNKNOWN_STATE_CODE))})
         if st.state != self._state:
             level = "ERROR" if st.state in ("fault", "estop") else "WARN" if st.state in ("warning", "recovering") \
@@ -334,15 +360,14 @@ class VizMapper:
                        level)
             self._state = st.state
 
-    def on_truth(self, t: Truth) -> None:
+    def on_truth(self, t: Truth, payload: bytes | None = None) -> None:
         self._x2_truth_m = t.x2_m
-        self._add("truth", t.seq, t.device_time_us, _encode(t), {
-            "/position/x1/truth": t.x1_m, "/position/x2/truth": t.x2_m, "/offset/truth": t.x1_m - t.x2_m,
-            "/force/hand_truth": t.hand_force_n})
+        self._add_flat("truth", TRUTH_LAYOUT, t.seq, t.device_time_us, payload or _encode(t),
+                       (t.x1_m, t.x2_m, t.x1_m - t.x2_m, t.hand_force_n))
 
-    def on_event(self, ev: Event) -> None:
+    def on_event(self, ev: Event, payload: bytes | None = None) -> None:
         seq, t_us = self._stamp(None, ev.device_time_us)
-        self._add("event", seq, t_us, _encode(ev), self._marker(ev))
+        self._add("event", seq, t_us, payload or _encode(ev), self._marker(ev))
         entity = "/events/status" if ev.kind in QUIET_EVENT_KINDS else "/events"
         self._text(entity, seq, t_us, f"[{ev.source}] {ev.kind}: {ev.text}", TEXT_LEVELS.get(ev.level, "INFO"))
 
@@ -357,25 +382,25 @@ class VizMapper:
         c = self.limits.critical_offset_m
         return {entity: c if math.isfinite(c) else 0.0}
 
-    def on_device_event(self, de: DeviceEvent) -> None:
+    def on_device_event(self, de: DeviceEvent, payload: bytes | None = None) -> None:
         seq, t_us = self._stamp(None, de.device_time_us)
-        self._add("device_event", seq, t_us, _encode(de), {})
+        self._add("device_event", seq, t_us, payload or _encode(de), {})
         level = "INFO" if de.kind in ("hello", "reset_done") else "WARN"
         self._text("/events", seq, t_us, f"[device] {de.kind}: {de.detail}", level)
 
-    def on_link_status(self, ls: LinkStatus) -> None:
+    def on_link_status(self, ls: LinkStatus, payload: bytes | None = None) -> None:
         seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
-        self._add("link_status", seq, t_us, _encode(ls), {"/link/rate_hz": ls.rate_hz})
+        self._add("link_status", seq, t_us, payload or _encode(ls), {"/link/rate_hz": ls.rate_hz})
 
-    def on_control(self, c: Control) -> None:
+    def on_control(self, c: Control, payload: bytes | None = None) -> None:
         seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
-        self._add("control", seq, t_us, _encode(c), {})
+        self._add("control", seq, t_us, payload or _encode(c), {})
         where = f" from {c.from_m:.3f} m" if c.from_m is not None else ""
         self._text("/events", seq, t_us, f"[{c.origin}] {c.action}{where}", "WARN" if c.action == "stop" else "INFO")
 
-    def on_inject(self, i: Inject) -> None:
+    def on_inject(self, i: Inject, payload: bytes | None = None) -> None:
         seq, t_us = self._stamp(None, NO_DEVICE_TIME_US)
-        self._add("inject", seq, t_us, _encode(i), {})
+        self._add("inject", seq, t_us, payload or _encode(i), {})
         detail = ", ".join(f"{k}={v:g}" for k, v in (("duration_s", i.duration_s), ("force_n", i.force_n))
                            if v is not None)
         self._text("/events", seq, t_us, f"[inject] {i.kind} {detail}".rstrip(), "WARN")
@@ -399,8 +424,7 @@ class VizMapper:
             t_us = np.asarray(g.t_us, dtype=np.int64)
             if g.payloads:
                 b.raw[f"/raw/{kind}"] = Columns(seq, t_us, {RAW_COLUMN: _payloads(g.payloads)})
-            for entity, vals in g.scalars.items():
-                v = np.asarray(vals, dtype=np.float64)
+            for entity, v in g.arrays().items():
                 ok = np.isfinite(v) if v.ndim == 1 else np.isfinite(v).any(axis=1)
                 if ok.all():
                     b.scalars[entity] = Columns(seq, t_us, {"value": v})
@@ -425,6 +449,13 @@ class VizMapper:
         if g is None:
             g = self._groups[kind] = _Group()
         g.add(seq, t_us, payload, scalars)
+
+    def _add_flat(self, kind: str, layout: tuple[tuple[str, int], ...], seq: int, t_us: int, payload: bytes,
+                  values: tuple[float, ...]) -> None:
+        g = self._groups.get(kind)
+        if g is None:
+            g = self._groups[kind] = _Group(layout)
+        g.add_flat(seq, t_us, payload, values)
 
     def _text(self, entity: str, seq: int, t_us: int, text: str, level: str) -> None:
         self.urgent = self.urgent or entity != "/events/status"
@@ -546,12 +577,9 @@ def _concat_columns(parts: list[Columns]) -> Columns:
     return Columns(np.concatenate([c.seq for c in parts]), np.concatenate([c.device_time_us for c in parts]), values)
 
 
-def _at(values: list[float], i: int) -> float:
-    return float(values[i]) if i < len(values) else math.nan
-
-
 def _x2_sigma(f: FilterState) -> float:
-    return _at(f.sigma, X2_STATE)
+    sigma = f.sigma
+    return sigma[X2_STATE] if len(sigma) > X2_STATE else _NAN
 
 
 def _opt(value: float | None) -> float:

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports
 from magrehab.contracts.keys import SessionKeys
-from magrehab.contracts.messages import Event, Sample
+from magrehab.contracts.messages import Codec, Event, Sample
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
@@ -161,5 +161,41 @@ def test_handler_exception_does_not_stop_node(mesh):
             other.publish(keys.sample, _sample(i))
         _wait(node, lambda: len(seen) == 3, 5)
         assert node.handler_errors == {keys.sample: 1}
+    finally:
+        other.close()
+
+
+def test_deferred_messages_wait_for_a_wakeup_and_keep_arrival_order(mesh):
+    """A ``deferred`` subscription does not wake the handler thread: its messages are handled at the next
+    wake-up, before the message that caused it; ``with_payload`` hands over the bytes as received."""
+    keys, ports, node, _procs = mesh
+    node.open()
+    other = Node(BusConfig(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{ports['test']}",)),
+                 keys, "other").open()
+    try:
+        seen: list[tuple[str, int]] = []
+        payloads: list[bytes] = []
+
+        def on_sample(s: Sample, payload: bytes) -> None:
+            seen.append(("sample", s.seq))
+            payloads.append(payload)
+
+        node.subscribe(keys.sample, Sample, on_sample, deferred=True, with_payload=True)
+        node.subscribe(keys.events, Event, lambda e: seen.append(("event", int(e.data["n"]))))
+        pub = other.publisher(keys.sample, Sample)
+        ev_pub = other.publisher(keys.events, Event)
+        _wait(node, lambda: pub.matching_status.matching and ev_pub.matching_status.matching, 5)
+        for i in range(5):
+            other.publish(keys.sample, _sample(i))
+        deadline = time.monotonic() + 5
+        while len(node._deferred) < 5 and time.monotonic() < deadline:  # arrived, not handled
+            time.sleep(0.01)
+        assert seen == []
+        other.publish(keys.events, Event(device_time_us=-1, wall_ns=0, source="other", kind="k", level="info",
+                                         text="", data={"n": 99}))
+        _wait(node, lambda: len(seen) == 6, 5)
+        assert seen == [("sample", i) for i in range(5)] + [("event", 99)]
+        assert all(isinstance(p, bytes) for p in payloads)
+        assert [Codec(Sample).decode(p).seq for p in payloads] == list(range(5))
     finally:
         other.close()

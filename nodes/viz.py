@@ -291,16 +291,8 @@ def main(argv: list[str]) -> int:
     logger.flush("file", FILE_FLUSH_TIMEOUT_S)
     _say(f"recording {record}")
 
-    viewer = _Viewer(spec, ns)
-    if viewer.proc is not None and not viewer.proc.wait_ready():
-        _say(f"warning: the viewer did not start ({viewer.describe()}); recording only")
-        mapper.note(f"viewer did not start ({viewer.describe()}); the recording has everything")
-        viewer.lost_reported = True
-    elif spec.mode != "none":
-        logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint, live=True), meta, name,
-                      live=True)
-    _say(f"viewer {viewer.describe()}")
-
+    # On the bus and subscribed before the viewer starts (seconds on a loaded machine): the launcher restarts a
+    # node that has not joined in time, and messages meanwhile wait in the inbox.
     node = open_node(args, NODE_NAME)
     keys = node.keys
 
@@ -338,7 +330,7 @@ def main(argv: list[str]) -> int:
         logger.flush("file", FILE_FLUSH_TIMEOUT_S)
 
     def check_viewer() -> None:
-        if spec.mode == "none":
+        if spec.mode == "none" or viewer is None:
             return
         attached = "viewer" in logger.streams
         reason = viewer.gone_reason()
@@ -363,11 +355,21 @@ def main(argv: list[str]) -> int:
         (keys.link_status, LinkStatus, mapper.on_link_status), (keys.control, Control, at_once(mapper.on_control)),
         (keys.inject, Inject, at_once(mapper.on_inject)),
     ]
+    viewer: _Viewer | None = None
     deferred = {keys.sample, keys.estimate, keys.setpoint, keys.command, keys.truth, keys.link_status}
     try:
         for key, type_, handler in handlers:
             # thousands of messages a second: handled at the next timer or urgent message, not one wake-up each
             node.subscribe(key, type_, handler, bundled=True, deferred=key in deferred, with_payload=True)
+        viewer = _Viewer(spec, ns)
+        if viewer.proc is not None and not viewer.proc.wait_ready():
+            _say(f"warning: the viewer did not start ({viewer.describe()}); recording only")
+            mapper.note(f"viewer did not start ({viewer.describe()}); the recording has everything")
+            viewer.lost_reported = True
+        elif spec.mode != "none":
+            logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint, live=True), meta,
+                          name, live=True)
+        _say(f"viewer {viewer.describe()}")
         if spec.mode != "none":
             node.every(ns.viewer_period, flush)
         node.every(ns.file_flush_period, flush_file)
@@ -385,7 +387,7 @@ def main(argv: list[str]) -> int:
             if not ns.file_footer:  # the last message of the file: how a clean stop is told from a kill
                 _log_closed(file_rec, mapper)
             file_rec.disconnect()  # with a footer: `rerun rrd verify` accepts the file
-        if viewer.proc is not None:
+        if viewer is not None and viewer.proc is not None:
             viewer.proc.stop()
         final_status_line(node)
         node.close()

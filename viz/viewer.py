@@ -20,6 +20,7 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 from urllib.parse import quote, urlparse
 
 from magrehab.contracts.errors import UserInputError
@@ -110,6 +111,21 @@ def disable_analytics(binary: Path, env: dict[str, str]) -> None:
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=10, check=False)
 
 
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> Any:
+    """A ``preexec_fn``: the child gets SIGTERM when its parent dies, even by SIGKILL (a viz node killed by the
+    launcher left its viewer serving, orphaned); None where ``prctl`` is not there."""
+    try:
+        import ctypes
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    return lambda: prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 class ViewerProcess:
     """The viewer binary as our child, in its own process group; ``grpc`` is the URL loggers connect to."""
 
@@ -123,7 +139,7 @@ class ViewerProcess:
         out = open(log_path, "ab") if log_path is not None else subprocess.DEVNULL  # noqa: SIM115
         try:
             self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=out, env=env,
-                                         start_new_session=True)
+                                         start_new_session=True, preexec_fn=_die_with_parent())
         finally:
             if out is not subprocess.DEVNULL:
                 out.close()

@@ -313,3 +313,30 @@ def test_a_footerless_recording_is_finished_only_when_it_ends_with_the_closed_ma
     assert verify(closed, footer=False)[0] and not verify(closed)[0]
     assert not verify(killed, footer=False)[0]
     assert verify(footer)[0]
+
+
+def test_a_killed_viz_node_takes_its_viewer_with_it(tmp_path: Path) -> None:
+    """The viewer binary is the viz node's child in its own process group: when the node is SIGKILLed (the
+    launcher does so to a node that does not join), the viewer must not stay behind serving."""
+    code = ("import time\n"
+            "from magrehab.contracts.bus import free_tcp_ports\n"
+            "from magrehab.viz.viewer import ViewerProcess\n"
+            "g, w = free_tcp_ports(2)\n"
+            "v = ViewerProcess.web('127.0.0.1', g, w, '256MiB', None)\n"
+            "print(v.pid, flush=True)\n"
+            "time.sleep(120)\n")
+    parent = subprocess.Popen([str(ROOT / ".venv" / "bin" / "python"), "-c", code], stdout=subprocess.PIPE,
+                              text=True, cwd=tmp_path, env=dict(os.environ, HOME=str(tmp_path)))
+    try:
+        viewer_pid = int(parent.stdout.readline())
+        assert Path(f"/proc/{viewer_pid}").exists()
+        parent.kill()
+        parent.wait(10)
+        deadline = time.monotonic() + 15
+        while Path(f"/proc/{viewer_pid}").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not Path(f"/proc/{viewer_pid}").exists()
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()

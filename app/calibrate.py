@@ -48,8 +48,10 @@ MIN_TRAVEL_M = 0.1
 """The encoder must span this much rail: the travel per revolution is a slope over x1."""
 MIN_FORCE_SPREAD_N = 1.0
 """Standard deviation of the transmitted force below this: the coupling's gain is not excited."""
-COUPLED_GATE_M = 0.01
-"""A laser reading farther than this from the encoder's x1 is a detachment or an outlier, not coupling."""
+COUPLED_GATE_M = 0.03
+"""A laser reading farther than this from the encoder's x1 is a detachment, not coupling. Outliers closer are
+left to the robust fit and its inlier cut, which are symmetric about the model: a tight gate about x1 (1 cm)
+kept more outliers on the x1 side of an offset top magnet, shrank the offsets and put Kd +5–10 % high."""
 FORCE_FRACTION = 0.8
 """Readings whose transmitted force exceeds this fraction of the file's peak are left out (near parting)."""
 SMOOTH_S = 0.1

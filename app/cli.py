@@ -386,7 +386,7 @@ def replay_cmd(
         file, session=session or "r" + default_session_name()[1:], speed=parse_speed(speed), from_s=from_s,
         to_s=math.inf if to_s is None else to_s, loop=loop, record=record, viewer=viewer, bind=bind,
         run_dir=run_dir, status_panel=not no_progress and sys.stdout.isatty(), recordings_dir=RECORDINGS_DIR)
-    if calibration is not None:  # applied to the replay's estimator and supervisor over the recorded platform
+    if calibration is not None:  # replaces the recorded calibration (the replay applies that one by default)
         import dataclasses
 
         from magrehab.contracts.calibration import load_believed

@@ -103,7 +103,7 @@ def prepare_replay(recording: Path, *, session: str, speed: float, from_s: float
     run = run_dir or recordings_dir / session
     run.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path | None] = {}
-    for name in ("platform", "protocol", "scenario"):
+    for name in ("platform", "protocol", "scenario", "calibration"):
         text = (meta.get(name) or {}).get("toml") or ""
         files[name] = None
         if text:
@@ -117,7 +117,7 @@ def prepare_replay(recording: Path, *, session: str, speed: float, from_s: float
         session=session, protocol=files["protocol"] or DEFAULT_PROTOCOL, sim=bool(meta.get("sim")),
         scenario=files["scenario"], platform=files["platform"], status_panel=status_panel, run_dir=run,
         viewer=viewer, bind=bind, record=record, participant=participant, recording=recording, speed=speed,
-        from_s=from_s, to_s=to_s, loop=loop, span_s=span_s)
+        from_s=from_s, to_s=to_s, loop=loop, span_s=span_s, calibration=files["calibration"])
 
 
 class ReplayLauncher(SessionLauncher):

@@ -100,6 +100,8 @@ def report(rec: Recording) -> dict[str, Any]:
         "recording": str(rec.path), "finished": rec.finished, "participant": meta.get("participant", ""),
         "session": meta.get("session", ""), "started_utc": meta.get("started_utc", ""),
         "protocol_path": (meta.get("protocol") or {}).get("path", ""),
+        "calibration": (meta.get("calibration") or {}).get("overrides") or {},
+        "calibration_path": (meta.get("calibration") or {}).get("path", ""),
         "distance_travelled_m": distance_travelled_m(s["x1_m"]),
         "laser_resets": None,  # the estimator's internal counter is not on the bus
     }

@@ -18,6 +18,9 @@ def render_report(r: dict, console: Console | None = None) -> None:
             f"scenario {r['name']} · {r['duration_s']:.1f} s · {r['samples']} samples")
     c.print(f"distance travelled {r['distance_travelled_m']:.3f} m · repetitions {r['repetitions']} "
             f"(from {r['repetitions_from']}) · final state {r['final_state']} · end-stop hits {r['end_stop_hits']}")
+    cal = r.get("calibration") or {}
+    c.print(f"calibration {r.get('calibration_path') or '-'}" + "".join(f" · {k} = {v:.6g}" for k, v in cal.items())
+            if cal else "calibration: none (the platform file as it is)")
     for table_key, title in (("rmse_m", "RMSE, whole session (mm)"), ("rmse_coupled_m", "RMSE while coupled (mm)")):
         if r.get(table_key) is None:
             continue

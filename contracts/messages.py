@@ -135,6 +135,11 @@ class Estimate(_Timed, frozen=True, kw_only=True, gc=False, tag="estimate"):
     """Fused x1 − x2."""
     offset_sigma_m: float
     coupling_force_n: float
+    peak_force_n: float = 0.0
+    """The coupling's peak force as the estimator has adapted it (0: not known, the model's applies); the
+    watchdog's limits follow it down, never above the model's."""
+    travel_scale: float = 1.0
+    """The encoder's travel per revolution as adapted, relative to the believed platform file's."""
 
 
 class Setpoint(_Timed, frozen=True, kw_only=True, gc=False, tag="setpoint"):

@@ -31,6 +31,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+import numpy as np
 from magrehab.estimation.model import PlatformModel, StribeckFriction
 
 
@@ -54,10 +55,13 @@ class AdaptationTuning:
     # Coupling gain (k in F = k·F_model(D)): bounds, and used only while its relative σ is below this.
     gain_bounds: tuple[float, float] = (0.6, 1.4)
     gain_max_rel_sigma: float = 0.1
+    gain_prior_readings: float = 50.0  # the prior's worth, in laser readings at 1 N of force
     # The small-offset regression only holds below this fraction of the model's peak force.
     gain_force_fraction: float = 0.5
-    # A held force counts for this much of the peak (the force balance's read-out noise is ~5 %).
-    held_force_margin: float = 0.9
+    # A held force counts for this much of the peak (the force balance's read-out noise is ~5 %), and only the
+    # least of it over this window counts (a single noisy reading is not a held force; a spasm rises in ~70 ms).
+    held_force_margin: float = 0.95
+    held_force_window_samples: int = 3
     # Friction level and hand load: bounds; "moving" is |v| above this (the Stribeck regime, not sticking).
     friction_bounds: tuple[float, float] = (0.3, 3.0)
     hand_load_bounds_kg: tuple[float, float] = (0.0, 5.0)
@@ -65,6 +69,11 @@ class AdaptationTuning:
     # Disturbance regression's memory in samples (~30 s at 200 Hz), its prior weight (samples' worth).
     disturbance_memory_samples: float = 6000.0
     friction_prior_samples: float = 400.0
+    # The hand's push is the regression's noise: up to 3 N RMS, with components down to 0.1 Hz, so correlated
+    # over ~5 s (1000 samples at 200 Hz). Counted as if each sample were independent (0.3 s, as before), a
+    # push that happened to follow the strokes drove the level to its bounds on 10 of 12 paper participants.
+    push_rms_n: float = 3.0
+    push_correlation_samples: float = 1000.0
     # The sensorless filter's model is rebuilt when a value moved by more than this (relative).
     rebuild_threshold: float = 0.01
 
@@ -94,6 +103,27 @@ class _Ls1:
         return noise_sigma / math.sqrt(self.sxx)
 
 
+class _LsN:
+    """Least squares y ≈ θ·φ with a Gaussian prior (θ0, weights ``w0``) and exponential forgetting."""
+
+    def __init__(self, theta0: tuple[float, ...], w0: tuple[float, ...], memory: float) -> None:
+        self.s = np.diag(np.asarray(w0, dtype=float))
+        self.b = self.s @ np.asarray(theta0, dtype=float)
+        self._forget = 1.0 - 1.0 / memory
+
+    def add(self, phi: tuple[float, ...], y: float) -> None:
+        v = np.asarray(phi)
+        self.s = self._forget * self.s + np.outer(v, v)
+        self.b = self._forget * self.b + v * y
+
+    @property
+    def theta(self) -> np.ndarray:
+        return np.linalg.solve(self.s, self.b)
+
+    def sigma(self, noise_sigma: float, index: int) -> float:
+        return noise_sigma * math.sqrt(float(np.linalg.inv(self.s)[index, index]))
+
+
 class ParameterAdapter:
     """Tracks travel scale, coupling gain, friction level and hand load; see the module docstring."""
 
@@ -105,11 +135,15 @@ class ParameterAdapter:
         self._travel = _Ls1(1.0, t.travel_prior_readings * 0.3**2, t.memory_readings)
         self.travel_scale = 1.0
         self._travel_adopted = False
-        # Coupling: offset ≈ c·F (c = 1/(k·K0)), F in newtons.
-        self._k0 = model.coupling.stiffness_n_per_m
-        self._gain = _Ls1(1.0 / self._k0, 50.0, t.memory_readings)
+        # Coupling: laser offset ≈ c·D_file(F) + τ·v1 + o (c = 1/k to first order; τ a lag between the laser's
+        # and the encoder's instants, o what the mount and the scale leave): the lag and the offset, left out,
+        # correlate with the force (friction and the arm's drag follow the motion) and pulled k 10-15 % low.
+        self._coupling = model.coupling
+        k0 = model.coupling.stiffness_n_per_m
+        self._gain = _LsN((1.0, 0.0, 0.0), (t.gain_prior_readings * (1.0 / k0) ** 2, 1e-4, 1.0), t.memory_readings)
         self.coupling_gain = 1.0
         self._gain_floor = 0.0
+        self._recent_force_n: list[float] = []
         # Disturbance ≈ −(f − 1)·|friction_model|·sgn(v) − Δm·a2: two one-parameter fits.
         self._friction = _Ls1(0.0, t.friction_prior_samples, t.disturbance_memory_samples)
         self.friction_scale = 1.0
@@ -119,8 +153,8 @@ class ParameterAdapter:
         self._model = model
 
     # -- observations ----------------------------------------------------------------------------------------
-    def on_laser(self, x1_raw_m: float, laser_x2_m: float, offset_m: float, force_n: float, coupled: bool,
-                 moving: bool) -> None:
+    def on_laser(self, x1_raw_m: float, laser_x2_m: float, offset_m: float, force_n: float, v1_mps: float,
+                 coupled: bool) -> None:
         """A valid laser reading with the encoder's raw x1 and the filters' offset / force balance."""
         t = self.tuning
         if not (t.enabled and coupled) or abs(x1_raw_m) < 1e-3:
@@ -135,13 +169,15 @@ class ParameterAdapter:
         if self._travel_adopted or abs(fit - 1.0) > t.adopt_sigma * self._travel.sigma(self.laser_sigma_m / 0.3):
             self._travel_adopted = True
             self.travel_scale = min(hi, max(lo, fit))
-        if moving and abs(force_n) < t.gain_force_fraction * self.nominal.peak_force_n:
+        if abs(v1_mps) > t.moving_speed_mps and abs(force_n) < t.gain_force_fraction * self.nominal.peak_force_n:
             laser_offset = self.travel_scale * x1_raw_m - laser_x2_m
-            self._gain.add(force_n, laser_offset)
-            c = self._gain.theta
+            d_file = self._coupling.offset_for_force(force_n)
+            assert d_file is not None  # |force| is below half the peak
+            self._gain.add((d_file, v1_mps, 1.0), laser_offset)
+            c = float(self._gain.theta[0])
             if c > 0:
-                k = 1.0 / (c * self._k0)
-                rel = self._gain.sigma(self.laser_sigma_m) / c
+                k = 1.0 / c
+                rel = self._gain.sigma(self.laser_sigma_m, 0) / c
                 if rel < t.gain_max_rel_sigma:
                     self.coupling_gain = min(t.gain_bounds[1], max(t.gain_bounds[0], self._gain_floor, k))
 
@@ -157,8 +193,8 @@ class ParameterAdapter:
         x = nominal_fr.magnitude(abs(v2_mps)) * (1.0 if v2_mps > 0 else -1.0)
         self._friction.add(x, -disturbance_n + (f_used - 1.0) * x)
         lo, hi = t.friction_bounds
-        if self._friction_adopted or abs(self._friction.theta) > t.adopt_sigma * self._friction.sigma(3.0):
-            # (~1 N of push noise per sample, correlated over ~0.3 s: ~3 N per independent sample's worth)
+        noise = t.push_rms_n * math.sqrt(t.push_correlation_samples)
+        if self._friction_adopted or abs(self._friction.theta) > t.adopt_sigma * self._friction.sigma(noise):
             self._friction_adopted = True
             self.friction_scale = min(hi, max(lo, 1.0 + self._friction.theta))
         if self.friction_scale != 1.0:  # the normal load: (carriage + hand) · g · μ
@@ -166,11 +202,21 @@ class ParameterAdapter:
             lo_kg, hi_kg = t.hand_load_bounds_kg
             self.hand_load_kg = min(hi_kg, max(lo_kg, self.friction_scale * self.nominal.m2_kg - carriage))
 
-    def on_force(self, force_n: float, coupled: bool) -> None:
-        """The coupling held ``force_n`` (force balance) while coupled: its peak is at least that much."""
+    def on_force(self, force_n: float) -> None:
+        """The coupling transmitted ``force_n`` (the bottom magnet's force balance): its peak is at least that.
+
+        A coupling force cannot exceed the true peak, parted or not (a parting is the force failing to rise),
+        so no "coupled" condition is needed: the least of the last few readings, times the noise margin, is a
+        lower bound on the true peak. Raising the believed peak keeps the filters on the attached branch while
+        a stronger-than-modelled coupling holds a spasm, with or without the laser.
+        """
         t = self.tuning
-        floor = t.held_force_margin * abs(force_n) / self.nominal.peak_force_n
-        if t.enabled and coupled and floor > self.coupling_gain:
+        recent = self._recent_force_n
+        recent.append(abs(force_n))
+        if len(recent) > t.held_force_window_samples:
+            del recent[0]
+        floor = t.held_force_margin * min(recent) / self.nominal.peak_force_n
+        if t.enabled and floor > self.coupling_gain:
             self.coupling_gain = min(t.gain_bounds[1], floor)
             self._gain_floor = self.coupling_gain
 

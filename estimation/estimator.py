@@ -173,7 +173,7 @@ class DualEstimator:
         st = self.sensorless.ekf.state
         coupled = not self.sensor.ekf.detached and not self.sensorless.ekf.detached
         self.adapter.on_sample(st[V2], st[DIST], coupled and abs(self._force_balance_n) < 0.7 * self.model.peak_force_n)
-        self.adapter.on_force(self._force_balance_n, coupled)
+        self.adapter.on_force(self._force_balance_n)
         m = self.adapter.model()
         if m is not self.sensorless.ekf.model:
             self.sensor.ekf.model = m
@@ -184,8 +184,7 @@ class DualEstimator:
         assert self.sensor is not None and self.sensorless is not None
         before = self.adapter.travel_scale
         st = self.sensorless.ekf.state
-        self.adapter.on_laser(s.x1_m, s.laser_x2_m, st[X1] - st[X2], self._force_balance_n, self._coupled(),
-                              abs(st[V1]) > self.tuning.adaptation.moving_speed_mps)
+        self.adapter.on_laser(s.x1_m, s.laser_x2_m, st[X1] - st[X2], self._force_balance_n, st[V1], self._coupled())
         shift = (self.adapter.travel_scale - before) * s.x1_m
         if shift:
             for f in (self.sensor, self.sensorless):  # both magnets: the offset is unchanged

@@ -53,7 +53,8 @@ def estimate_message(out: EstimatorOutput) -> Estimate:
                     sensor=filter_state(out.sensor), sensorless=filter_state(out.sensorless),
                     fused=filter_state(out.fused), laser_health=out.laser_health,  # type: ignore[arg-type]
                     offset_m=out.offset_m, offset_sigma_m=out.offset_sigma_m,
-                    coupling_force_n=out.coupling_force_n)
+                    coupling_force_n=out.coupling_force_n, peak_force_n=out.peak_force_n,
+                    travel_scale=out.travel_scale)
 
 
 class EstimatorNode(NodeShape):

@@ -89,7 +89,7 @@ def supervisor_input(est: Estimate, device_flags: int) -> SupervisorInput:
                            coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
                            sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2] if len(s.sigma) > 2 else math.nan,
                            sensor_offset_m=s.x1_m - s.x2_m, fused_offset_sigma_m=est.offset_sigma_m,
-                           device_flags=device_flags)
+                           device_flags=device_flags, peak_force_n=est.peak_force_n)
 
 
 def transition_event(tr: Transition) -> Event:

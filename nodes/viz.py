@@ -120,6 +120,15 @@ def _file_text(path: Path | None) -> str:
         raise UserInputError(f"{path}: cannot read it: {e.strerror}") from None
 
 
+def calibration_metadata(path: Path | None) -> dict[str, Any]:
+    """The calibration file's path, text and overrides (``{"section.key": value}``) as the session applied it."""
+    from magrehab.contracts.calibration import load_calibration
+
+    if path is None:
+        return {"path": "", "toml": "", "overrides": {}}
+    return {"path": str(path), "toml": _file_text(path), "overrides": load_calibration(path)}
+
+
 def session_metadata(ns: Any, session: str, recording_id: str, limits: DisplayLimits) -> dict[str, Any]:
     """Everything a replay or report needs to know about the session besides the messages."""
     platform_path = ns.platform or default_platform_path()
@@ -129,6 +138,8 @@ def session_metadata(ns: Any, session: str, recording_id: str, limits: DisplayLi
         "protocol": {"path": str(ns.protocol or ""), "toml": _file_text(ns.protocol)},
         "scenario": {"path": str(ns.scenario or ""), "toml": _file_text(ns.scenario)},
         "platform": {"path": str(platform_path), "toml": _file_text(platform_path)},
+        # The calibration magrehab believed (overrides of the platform file's keys; empty when none).
+        "calibration": calibration_metadata(getattr(ns, "calibration", None)),
         "limits": {"critical_offset_m": limits.critical_offset_m, "warning_offset_m": limits.warning_offset_m,
                    "peak_force_n": limits.peak_force_n, "prealarm_force_n": limits.prealarm_force_n},
         "software": software_version(),

@@ -35,7 +35,8 @@ LIVE_PLOTS: dict[str, tuple[tuple[str, int], ...]] = {
                      ("/position/x1/truth", 1)),
     "/position/x2": (("/position/x2/estimate", 3), ("/position/x2/sigma_band", 6), ("/position/x2/truth", 1)),
     "/offset": (("/offset/estimate", 5), ("/offset/truth", 1), ("/offset/limits", 4)),
-    "/force": (("/force/coupling", 1), ("/force/motor", 1), ("/force/hand_truth", 1), ("/force/limits", 4)),
+    "/force": (("/force/coupling", 1), ("/force/motor", 1), ("/force/hand_truth", 1), ("/force/limits", 4),
+               ("/force/peak_adapted", 2)),
     "/innovation": (("/innovation/test_ratio", 4), ("/innovation/limits", 2)),
     "/command": (("/command/command", 2), ("/command/setpoint", 1)),
 }

@@ -292,6 +292,7 @@ SERIES: dict[str, _StyleSpec] = {
     "/force/coupling": (("coupling", "coupling force", 1.5),),
     "/force/motor": (("motor", "motor force", 0.8),),
     "/force/hand_truth": (("truth", "hand force truth", 0.8),),
+    "/force/peak_adapted": (("warning", "adapted peak +", 1.0), ("warning", "adapted peak −", 1.0)),
     "/force/limits": (("critical", "peak +", 1.0), ("critical", "peak −", 1.0),
                       ("warning", "pre-alarm +", 1.0), ("warning", "pre-alarm −", 1.0)),
     "/innovation/test_ratio": (("sensor", "sensor encoder", 1.0), ("sensor", "sensor laser", 1.5),

@@ -312,6 +312,7 @@ class VizMapper:
                                  e.offset_m + e.offset_sigma_m, e.offset_m - e.offset_sigma_m),
             "/innovation/test_ratio": ratios,
             "/force/coupling": e.coupling_force_n,
+            "/force/peak_adapted": (e.peak_force_n, -e.peak_force_n),
         })
 
     def on_setpoint(self, sp: Setpoint) -> None:
@@ -478,7 +479,8 @@ def raw_fields(kind: str, msg: Any) -> dict[str, Any]:
     if kind == "estimate":
         fields: dict[str, Any] = {"seq": msg.seq, "device_time_us": msg.device_time_us, "mode": msg.mode,
                                   "laser_health": msg.laser_health, "offset_m": msg.offset_m,
-                                  "offset_sigma_m": msg.offset_sigma_m, "coupling_force_n": msg.coupling_force_n}
+                                  "offset_sigma_m": msg.offset_sigma_m, "coupling_force_n": msg.coupling_force_n,
+                                  "peak_force_n": msg.peak_force_n, "travel_scale": msg.travel_scale}
         for name, f in zip(FILTERS, (msg.sensor, msg.sensorless, msg.fused), strict=True):
             _filter_fields(fields, name, f)
         return fields

@@ -23,8 +23,11 @@ stands for the participant's normal load), ``b`` takes the arm's damping. Per-re
 inverse variance and reported only when known to 15 %: a pushing participant's push is noise here, so
 friction needs a recording with the participant relaxed (protocols/calibration.toml).
 
-Not identified: the masses. A push of a few N next to the inertia of 0.5 kg at 0.2 m/s² (0.1 N) leaves the
-masses unobservable in these sessions.
+Not identified: the masses. A push of a few N next to the inertia of 0.5 kg at 0.2 m/s² (0.1 N) hides them
+in a pushing session; in a relaxed one, the whole drive's balance ``f − b1·v1 = M·a1 + friction(v1) + b·v1``
+gave M 9–28 % low against a simulated truth (friction by eq. 3's shape or binned by speed): at the patients'
+0.2 m/s² the 0.36 N of inertia is below what the top magnet's stick-slip at the ramps leaves unexplained.
+The file's masses are kept and the text output says so.
 
 A recording that does not excite a parameter is refused in one line (UserInputError → exit 2): no laser,
 too little motion, too small a range of transmitted force.
@@ -85,9 +88,11 @@ class CalibrationResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, Any]:
+        """``--json``: exactly ``{"parameters": {"<section>.<key>": {value, uncertainty, nominal}}, "residual_rms_m"}``
+        (the platform file's keys; what was not identified is not there: the text output says why)."""
         return {"parameters": {k: {"value": e.value, "uncertainty": e.uncertainty, "nominal": e.nominal}
                                for k, e in self.parameters.items()},
-                "residual_rms_m": self.residual_rms_m, "laser_readings": self.laser_readings, **self.extra}
+                "residual_rms_m": self.residual_rms_m}
 
 
 def read_calibration_inputs(paths: list[Path]) -> list[CalibrationInput]:
@@ -300,4 +305,11 @@ def write_overrides(result: CalibrationResult, out: Path) -> None:
 def render_text(result: CalibrationResult) -> None:
     for key, e in result.parameters.items():
         print(f"{key:36s} {e.value:12.6g} ± {e.uncertainty:.3g}   (file {e.nominal:g})")
-    print(f"laser residual RMS {result.residual_rms_m * 1e3:.3f} mm over {result.laser_readings} readings")
+    print(f"laser residual RMS {result.residual_rms_m * 1e3:.3f} mm over {result.laser_readings} readings, "
+          f"laser lag {result.extra.get('laser_lag_s', 0.0) * 1e3:.1f} ms")
+    lv = result.extra.get("friction_level")
+    if lv and "friction.top_kinetic_coeff" not in result.parameters:
+        print(f"friction not identified: level {lv['value']:.2f} ± {lv['uncertainty']:.2f} × the file's "
+              "(a recording with the participant relaxed is needed: protocols/calibration.toml)")
+    print("masses not identified: at the patient acceleration limit their inertia is below the friction's "
+          "uncertainty (the file's values are kept)")

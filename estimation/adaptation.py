@@ -216,7 +216,7 @@ class ParameterAdapter:
         if len(recent) > t.held_force_window_samples:
             del recent[0]
         floor = t.held_force_margin * min(recent) / self.nominal.peak_force_n
-        if t.enabled and floor > self.coupling_gain:
+        if t.enabled and len(recent) == t.held_force_window_samples and floor > self.coupling_gain:
             self.coupling_gain = min(t.gain_bounds[1], floor)
             self._gain_floor = self.coupling_gain
 

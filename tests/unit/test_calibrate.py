@@ -97,6 +97,8 @@ def test_calibrate_identifies_kd_and_travel_and_the_calibration_fixes_estimation
                        capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout)
+    assert set(res) == {"parameters", "residual_rms_m"}
+    assert all(set(e) == {"value", "uncertainty", "nominal"} for e in res["parameters"].values())
     kd = res["parameters"]["magnet.energy_constant_n_per_m2"]
     travel = res["parameters"]["drive.travel_per_rev_m"]
     true_kd = params.magnet.energy_constant_n_per_m2 * KD_FACTOR

@@ -61,11 +61,11 @@ def test_travel_per_rev_is_learned_from_the_laser(sweep):
 
 @pytest.mark.slow
 def test_coupled_x2_beats_the_follow_baseline_outside_the_stiff_couplings(sweep):
-    # docs/detection.md, "What is not reached yet": a coupling stronger than the model (Kd × 1.3, plate × 0.9)
-    # holding a spasm under a laser block puts the filters on the detached branch.
-    stiff = {"mismatch-kd-04", "mismatch-plate-02"}
+    # docs/detection.md, "Limits": a thinner plate (× 0.9) moves the peak offset too, which a coupling gain
+    # cannot fit; holding a spasm, the sensor-based filter takes the detached branch (measured 0.92).
+    stiff = {"mismatch-plate-02"}
     for sc in sweep["scenarios"]:
         base = sc["rmse_coupled_m"]["follow_baseline"]["x2"]
-        limit = 1.5 if sc["name"] in stiff else 0.6
+        limit = 1.0 if sc["name"] in stiff else 0.6
         for f in ("sensor", "sensorless", "fused"):
             assert sc["rmse_coupled_m"][f]["x2"] <= limit * base, (sc["name"], f)

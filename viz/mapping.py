@@ -255,7 +255,8 @@ class _Group:
 SAMPLE_LAYOUT = (("/position/x1/encoder", 1), ("/position/x2/laser", 1), ("/sensors/laser_valid", 1),
                  ("/force/motor", 1))
 ESTIMATE_LAYOUT = (("/position/x1/estimate", 3), ("/position/x2/estimate", 3), ("/position/x2/sigma_band", 6),
-                   ("/offset/estimate", 5), ("/innovation/test_ratio", 4), ("/force/coupling", 1))
+                   ("/offset/estimate", 5), ("/innovation/test_ratio", 4), ("/force/coupling", 1),
+                   ("/force/peak_adapted", 2))
 SETPOINT_LAYOUT = (("/command/setpoint", 1), ("/position/x1/target", 1))
 COMMAND_LAYOUT = (("/command/command", 2),)
 TRUTH_LAYOUT = (("/position/x1/truth", 1), ("/position/x2/truth", 1), ("/offset/truth", 1), ("/force/hand_truth", 1))
@@ -338,7 +339,7 @@ class VizMapper:
             se.x1_m - se.x2_m, sl.x1_m - sl.x2_m, off, off + off_s, off - off_s,
             r_se[0] if len(r_se) > 0 else _NAN, r_se[1] if len(r_se) > 1 else _NAN,
             r_sl[0] if len(r_sl) > 0 else _NAN, r_sl[1] if len(r_sl) > 1 else _NAN,
-            e.coupling_force_n))
+            e.coupling_force_n, e.peak_force_n, -e.peak_force_n))
 
     def on_setpoint(self, sp: Setpoint, payload: bytes | None = None) -> None:
         self._target_m = sp.target_m
@@ -509,7 +510,8 @@ def raw_fields(kind: str, msg: Any) -> dict[str, Any]:
     if kind == "estimate":
         fields: dict[str, Any] = {"seq": msg.seq, "device_time_us": msg.device_time_us, "mode": msg.mode,
                                   "laser_health": msg.laser_health, "offset_m": msg.offset_m,
-                                  "offset_sigma_m": msg.offset_sigma_m, "coupling_force_n": msg.coupling_force_n}
+                                  "offset_sigma_m": msg.offset_sigma_m, "coupling_force_n": msg.coupling_force_n,
+                                  "peak_force_n": msg.peak_force_n, "travel_scale": msg.travel_scale}
         for name, f in zip(FILTERS, (msg.sensor, msg.sensorless, msg.fused), strict=True):
             _filter_fields(fields, name, f)
         return fields

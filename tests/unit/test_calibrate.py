@@ -34,14 +34,15 @@ duration_s = 120.0
 
 [participant]
 hand_load_kg = 0.6
-voluntary_force_n = 3.5   # pushing and pulling on the armrest, as protocols/calibration.toml asks
+voluntary_force_n = 3.0   # pushing and pulling gently, as protocols/calibration.toml asks (3.5 N RMS
+                          # peaks at 10 N: within 0.1 mm of parting this 0.8 × Kd coupling)
 
 [plant]
 Kd = {KD_FACTOR}
 travel_per_rev = {TRAVEL_FACTOR}
 """
 
-PASSIVE = SCENARIO.replace("voluntary_force_n = 3.5", "voluntary_force_n = 0.0").replace("seed = 15", "seed = 13")
+PASSIVE = SCENARIO.replace("voluntary_force_n = 3.0", "voluntary_force_n = 0.0").replace("seed = 15", "seed = 13")
 HAND_KG = 0.6
 
 pytestmark = pytest.mark.slow
@@ -97,6 +98,8 @@ def test_calibrate_identifies_kd_and_travel_and_the_calibration_fixes_estimation
                        capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout)
+    assert set(res) == {"parameters", "residual_rms_m"}
+    assert all(set(e) == {"value", "uncertainty", "nominal"} for e in res["parameters"].values())
     kd = res["parameters"]["magnet.energy_constant_n_per_m2"]
     travel = res["parameters"]["drive.travel_per_rev_m"]
     true_kd = params.magnet.energy_constant_n_per_m2 * KD_FACTOR

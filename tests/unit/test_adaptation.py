@@ -13,7 +13,7 @@ from magrehab.estimation.adaptation import ParameterAdapter
 from magrehab.estimation.estimator import DualEstimator, EstimatorInput
 from magrehab.estimation.model import PlatformModel
 from magrehab.nodes.estimator import estimate_message
-from magrehab.nodes.supervisor import supervisor_input
+from magrehab.supervisor.supervisor_messages import supervisor_input
 
 PARAMS = load_platform()
 MODEL = PlatformModel.from_params(PARAMS)

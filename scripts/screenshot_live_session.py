@@ -30,10 +30,12 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from urllib.parse import parse_qs, urlparse
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from magrehab.viz.blueprint import PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE, SCREENSHOT_ROW_SHARES  # noqa: E402
 from magrehab.viz.screenshot_check import check_plots  # noqa: E402
 from magrehab.viz.screenshot_web import find_chromium, screenshots  # noqa: E402
 
@@ -41,7 +43,34 @@ MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
 URL_LINE = re.compile(r"viewer web .*url (\S+)")
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 30.0
-WIDTH, HEIGHT = 1280, 800
+WIDTH, HEIGHT = 960, 600
+"""Fewer pixels for the software rasterizer (docs/viewer.md)."""
+
+
+def show_plots_only(page_url: str, record: Path, timeout_s: float = 30.0) -> bool:
+    """Make the viewer show ``magrehab.viz.blueprint.screenshot_blueprint`` (the three checked plots): sent to the
+    viewer's gRPC server as the session's recording (its id from the file's ``/meta``), the active blueprint."""
+    import rerun as rr
+    from magrehab.viz.blueprint import screenshot_blueprint
+    from magrehab.viz.logger import APP_ID
+    from magrehab.viz.recordings import read_recording
+
+    grpc = parse_qs(urlparse(page_url).query)["url"][0]
+    deadline = time.monotonic() + timeout_s
+    recording_id = ""
+    while not recording_id and time.monotonic() < deadline:
+        try:
+            recording_id = read_recording(record, kinds=()).meta.get("recording_id", "")
+        except Exception:  # not written yet
+            time.sleep(0.5)
+    if not recording_id:
+        return False
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    rec.connect_grpc(grpc)
+    rr.send_blueprint(screenshot_blueprint(), make_active=True, make_default=True, recording=rec)
+    rec.flush(timeout_sec=10)
+    rec.disconnect()
+    return True
 
 
 def _rgb(png: Path):
@@ -88,8 +117,13 @@ def on_screen_lag_s(span_s: float | None, curve_s: float, window_s: float) -> fl
     return max(0.0, span_s - curve_s)
 
 
+PLOT_NOTES = {"x1": "encoder (grey), the three filters, target (yellow), truth (black)",
+              "x2": "the filters ± σ, valid laser readings (orange dots), truth",
+              "offset": "x1 − x2 of each filter and the truth vs ± warning (amber) and critical (red) offsets"}
+
+
 def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: float,
-             screen_lag_s: float | None = None) -> None:
+             screen_lag_s: float | None = None, layout: str = "session") -> None:
     """The screenshot with the checked plot areas and a caption per panel."""
     import matplotlib
 
@@ -110,6 +144,9 @@ def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: floa
                                        ec="lime" if ok else "red"))
         ax.text(x1 - 4, y0 + 14, f"checked: {c.seconds:.1f} s of curve", ha="right", color="white", fontsize=9,
                 bbox={"facecolor": "green" if ok else "red", "alpha": 0.8, "pad": 2})
+        if layout == "plots":
+            ax.text(x0 + (x1 - x0) * 0.3, y1 - 6, PLOT_NOTES[c.name], color="black", fontsize=8,
+                    bbox={"facecolor": "yellow", "alpha": 0.85, "pad": 2})
     side = int(w * 0.6)
     notes = [(side + 10, 130, "rail to scale: end stops (red), soft limits (amber),\ninterrupters, bottom magnet "
                               "(blue), top magnet + armrest\n(green coupled / amber warning / red detached), "
@@ -117,6 +154,8 @@ def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: floa
              (side + 10, 330, "event log: supervisor transitions, injections,\noperator actions, device events"),
              (side + 10, 690, "session metadata / node status (tabs)"),
              (20, h - 50, "tabs: forces | safety state | test ratios | command")]
+    if layout == "plots":
+        notes = []
     for x, y, text in notes:
         ax.text(x, y, text, color="black", fontsize=8, bbox={"facecolor": "yellow", "alpha": 0.85, "pad": 3})
     lag = "n/a" if lag_s is None else f"{lag_s:.2f} s"
@@ -137,6 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate-hz", type=int, default=200, help="The simulated platform's sample rate.")
     p.add_argument("--annotate", type=Path, default=None, help="Also write an annotated copy here.")
     p.add_argument("--run-dir", type=Path, default=None, help="Run dir of the session (default: a temporary one).")
+    p.add_argument("--layout", choices=("plots", "session"), default="plots",
+                   help="plots: only the three checked plots (default; a software rasterizer keeps up with them); "
+                        "session: the session's whole layout.")
 
     def one_line_error(message: str) -> None:  # argparse's usage block would bury the one line that matters
         sys.stderr.write(f"screenshot_live_session: error: {message} (see --help)\n")
@@ -173,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
         if not got_url.wait(START_TIMEOUT_S):
             sys.stderr.write(f"screenshot_live_session: error: no web viewer URL from the session: {lines[-3:]}\n")
             return 2
+        if ns.layout == "plots" and not show_plots_only(url[0], record):
+            sys.stderr.write("screenshot_live_session: error: the session's recording has no /meta\n")
+            return 2
         opened = time.monotonic() - t_start
         print(f"viewer {url[0]} (session up after {opened:.1f} s); screenshot {ns.at:g} s into it", flush=True)
         taken = screenshots(url[0], [(ns.at - opened, ns.out)], width=WIDTH, height=HEIGHT,
@@ -191,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
             proc.wait()
     from magrehab.viz.blueprint import WINDOW_S
 
-    checks = check_plots(_rgb(ns.out))
+    shares = (SCREENSHOT_ROW_SHARES, 1.0) if ns.layout == "plots" else (PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE)
+    checks = check_plots(_rgb(ns.out), row_shares=shares[0], column_share=shares[1])
     lag = viewer_lag_s(record, shot_wall_ns[0]) if shot_wall_ns else None
     span = session_span_s(record, shot_wall_ns[0]) if shot_wall_ns else None
     x1_curve = next(c.seconds for c in checks if c.name == "x1")
@@ -202,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
               "recording": str(record), "session_exit": proc.returncode}
     print(json.dumps(result))
     if ns.annotate is not None:
-        annotate(ns.out, ns.annotate, checks, lag, at_s, screen_lag)
+        annotate(ns.out, ns.annotate, checks, lag, at_s, screen_lag, ns.layout)
     failed = [f"{c.name} plot shows {c.seconds:.1f} s of curve (< {ns.min_curve_s:g})" for c in checks
               if c.seconds < ns.min_curve_s]
     if lag is None or lag > ns.max_lag_s:

@@ -60,3 +60,19 @@ def session_blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(rrb.Horizontal(plots, side, column_shares=[share, 1 - share]),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
                          rrb.TimePanel(timeline=DEVICE_TIMELINE, state="collapsed"))
+
+
+SCREENSHOT_ROW_SHARES = (1.0, 1.0, 1.0)
+"""The screenshot layout: x1, x2 and offset, the whole viewport (``screenshot_blueprint``)."""
+
+
+def screenshot_blueprint() -> rrb.Blueprint:
+    """Only the three plots ``make screenshot`` checks, full width: a software rasterizer (headless Chromium, no
+    GPU) draws the full layout at under one frame per second once 20 s of curves are on it, and the viewer
+    takes in data between frames, so it fell tens of seconds behind (docs/viewer.md)."""
+    return rrb.Blueprint(rrb.Vertical(_plot("/position/x1", "x1 bottom magnet (m)"),
+                                      _plot("/position/x2", "x2 top magnet / armrest (m)"),
+                                      _plot("/offset", "offset x1 − x2 (m) vs limits"),
+                                      row_shares=list(SCREENSHOT_ROW_SHARES)),
+                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(timeline=DEVICE_TIMELINE, state="collapsed"))

@@ -54,14 +54,16 @@ class PlotCheck:
     seconds: float
 
 
-def plot_boxes(width: int, height: int) -> dict[str, tuple[int, int, int, int]]:
-    """Inner plot areas (x0, y0, x1, y1) of the x1, x2 and offset plots in a ``width`` × ``height`` screenshot."""
+def plot_boxes(width: int, height: int, row_shares: tuple[float, ...] = PLOT_ROW_SHARES,
+               column_share: float = PLOTS_COLUMN_SHARE) -> dict[str, tuple[int, int, int, int]]:
+    """Inner plot areas (x0, y0, x1, y1) of the x1, x2 and offset plots in a ``width`` × ``height`` screenshot
+    of the session layout (or of another: its plots' ``row_shares`` and the width share they take)."""
     top, bottom = TOP_BAR_PX, height - TIME_PANEL_PX
-    right = int(width * PLOTS_COLUMN_SHARE)
-    total = sum(PLOT_ROW_SHARES)
+    right = int(width * column_share)
+    total = sum(row_shares)
     out = {}
     y = float(top)
-    for i, share in enumerate(PLOT_ROW_SHARES):
+    for i, share in enumerate(row_shares):
         h = (bottom - top) * share / total
         for name, row in PLOT_ROWS.items():
             if row == i:
@@ -102,11 +104,13 @@ def ink_mask(box: np.ndarray) -> np.ndarray:
     return (np.abs(px - bg) > INK_CONTRAST).any(axis=-1)
 
 
-def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S) -> list[PlotCheck]:
-    """Seconds of curve on screen in the x1, x2 and offset plots of a viewer screenshot (``rgb``: H × W × 3, uint8)."""
+def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S, row_shares: tuple[float, ...] = PLOT_ROW_SHARES,
+                column_share: float = PLOTS_COLUMN_SHARE) -> list[PlotCheck]:
+    """Seconds of curve on screen in the x1, x2 and offset plots of a viewer screenshot (``rgb``: H × W × 3, uint8;
+    the layout as for ``plot_boxes``)."""
     h, w = rgb.shape[:2]
     out = []
-    for name, (x0, y0, x1, y1) in plot_boxes(w, h).items():
+    for name, (x0, y0, x1, y1) in plot_boxes(w, h, row_shares, column_share).items():
         box = rgb[y0:y1, x0:x1]
         legend_w = int((x1 - x0) * LEGEND_FRACTION)
         legend_h = int((y1 - y0) * 0.75)

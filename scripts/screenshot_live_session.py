@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import signal
 import subprocess
 import sys
@@ -30,24 +29,23 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from urllib.parse import parse_qs, urlparse
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from magrehab.viz.blueprint import PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE, SCREENSHOT_ROW_SHARES  # noqa: E402
 from magrehab.viz.screenshot_check import check_plots  # noqa: E402
-from magrehab.viz.screenshot_web import find_chromium, screenshots  # noqa: E402
+from magrehab.viz.screenshot_web import Browser, find_chromium  # noqa: E402
 
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
-URL_LINE = re.compile(r"viewer web .*url (\S+)")
+UP_LINE = "all nodes up"
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 30.0
 WIDTH, HEIGHT = 960, 600
 """Fewer pixels for the software rasterizer (docs/viewer.md)."""
 
 
-def show_plots_only(page_url: str, record: Path, timeout_s: float = 30.0) -> bool:
+def show_plots_only(grpc: str, record: Path, timeout_s: float = 30.0) -> bool:
     """Make the viewer show ``magrehab.viz.blueprint.screenshot_blueprint`` (the three checked plots): sent to the
     viewer's gRPC server as the session's recording (its id from the file's ``/meta``), the active blueprint."""
     import rerun as rr
@@ -55,7 +53,6 @@ def show_plots_only(page_url: str, record: Path, timeout_s: float = 30.0) -> boo
     from magrehab.viz.logger import APP_ID
     from magrehab.viz.recordings import read_recording
 
-    grpc = parse_qs(urlparse(page_url).query)["url"][0]
     deadline = time.monotonic() + timeout_s
     recording_id = ""
     while not recording_id and time.monotonic() < deadline:
@@ -176,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate-hz", type=int, default=200, help="The simulated platform's sample rate.")
     p.add_argument("--annotate", type=Path, default=None, help="Also write an annotated copy here.")
     p.add_argument("--run-dir", type=Path, default=None, help="Run dir of the session (default: a temporary one).")
+    p.add_argument("--warmup", type=float, default=30.0,
+                   help="Seconds the browser loads the viewer before the session starts (its wasm compiles slowly).")
     p.add_argument("--layout", choices=("plots", "session"), default="plots",
                    help="plots: only the three checked plots (default; a software rasterizer keeps up with them); "
                         "session: the session's whole layout.")
@@ -192,48 +191,67 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("screenshot_live_session: error: chromium not found (Debian: apt-get install -y chromium)\n")
         return 2
     run = ns.run_dir or Path(tempfile.mkdtemp(prefix="magrehab-screenshot-"))
+    run.mkdir(parents=True, exist_ok=True)
     record = run / "session.rrd"
-    cmd = [str(MAGREHAB), "session", "start", "--sim", "--viewer", "web", "--no-status", "--rate", str(ns.rate_hz),
-           "--duration", f"{ns.at + 60:g}", "--run-dir", str(run / "run"), "--record", str(record)]
-    t_start = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
-    url: list[str] = []
-    got_url = threading.Event()
+    from magrehab.contracts.bus import free_tcp_ports
+    from magrehab.viz.viewer import ViewerProcess
 
-    def pump() -> None:
-        for line in proc.stdout:
-            lines.append(line.rstrip())
-            m = URL_LINE.search(line)
-            if m and not url:
-                url.append(m.group(1))
-                got_url.set()
-
-    threading.Thread(target=pump, daemon=True).start()
+    # The web viewer first, and Chromium on its page: the viewer's ~43 MB wasm compiles before the session starts
+    # (tens of seconds here), then the session streams to it (--viewer connect=...) as to any running viewer.
+    g_port, w_port = free_tcp_ports(2)
+    viewer = ViewerProcess.web("127.0.0.1", g_port, w_port, "1GiB", run / "viewer.log")
     shot_wall_ns: list[int] = []
+    proc: subprocess.Popen | None = None
+    lines: list[str] = []
     try:
-        if not got_url.wait(START_TIMEOUT_S):
-            sys.stderr.write(f"screenshot_live_session: error: no web viewer URL from the session: {lines[-3:]}\n")
+        if not viewer.wait_ready():
+            sys.stderr.write("screenshot_live_session: error: the web viewer did not start\n")
             return 2
-        if ns.layout == "plots" and not show_plots_only(url[0], record):
-            sys.stderr.write("screenshot_live_session: error: the session's recording has no /meta\n")
-            return 2
-        opened = time.monotonic() - t_start
-        print(f"viewer {url[0]} (session up after {opened:.1f} s); screenshot {ns.at:g} s into it", flush=True)
-        taken = screenshots(url[0], [(ns.at - opened, ns.out)], width=WIDTH, height=HEIGHT,
-                            on_capture=lambda _p, _s: shot_wall_ns.append(time.time_ns()))
-        at_s = opened + taken[0][0]
+        with Browser(viewer.page, width=WIDTH, height=HEIGHT) as browser:
+            time.sleep(max(0.0, ns.warmup - (time.monotonic() - browser.opened_s)))
+            cmd = [str(MAGREHAB), "session", "start", "--sim", "--viewer", f"connect={viewer.grpc}", "--no-status",
+                   "--rate", str(ns.rate_hz), "--duration", f"{ns.at + 60:g}", "--run-dir", str(run / "run"),
+                   "--record", str(record)]
+            t_start = time.monotonic()
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            up = threading.Event()
+
+            def pump() -> None:
+                for line in proc.stdout:
+                    lines.append(line.rstrip())
+                    if UP_LINE in line:
+                        up.set()
+
+            threading.Thread(target=pump, daemon=True).start()
+            if not up.wait(START_TIMEOUT_S):
+                sys.stderr.write(f"screenshot_live_session: error: the session did not come up: {lines[-3:]}\n")
+                return 2
+            if ns.layout == "plots" and not show_plots_only(viewer.grpc, record):
+                sys.stderr.write("screenshot_live_session: error: the session's recording has no /meta\n")
+                return 2
+            print(f"viewer {viewer.page} (session up after {time.monotonic() - t_start:.1f} s); screenshot "
+                  f"{ns.at:g} s into it", flush=True)
+            early = ns.out.with_name(ns.out.stem + "-early.png")  # 10 s before: is the viewer catching up?
+            time.sleep(max(0.0, ns.at - 10 - (time.monotonic() - t_start)))
+            browser.capture(early)
+            early_wall_ns = time.time_ns()
+            time.sleep(max(0.0, ns.at - (time.monotonic() - t_start)))
+            browser.capture(ns.out)
+            shot_wall_ns.append(time.time_ns())
+            at_s = time.monotonic() - t_start
     except (TimeoutError, ConnectionError, RuntimeError, OSError) as e:
         sys.stderr.write(f"screenshot_live_session: error: {e}\n")
         return 2
     finally:
-        if proc.poll() is None:
+        if proc is not None and proc.poll() is None:
             proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        if proc is not None:
+            try:
+                proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        viewer.stop()
     from magrehab.viz.blueprint import WINDOW_S
 
     shares = (SCREENSHOT_ROW_SHARES, 1.0) if ns.layout == "plots" else (PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE)
@@ -242,10 +260,13 @@ def main(argv: list[str] | None = None) -> int:
     span = session_span_s(record, shot_wall_ns[0]) if shot_wall_ns else None
     x1_curve = next(c.seconds for c in checks if c.name == "x1")
     screen_lag = on_screen_lag_s(span, x1_curve, WINDOW_S)
+    early_x1 = check_plots(_rgb(early), row_shares=shares[0], column_share=shares[1])[0].seconds
+    early_lag = on_screen_lag_s(session_span_s(record, early_wall_ns), early_x1, WINDOW_S)
     result = {"png": str(ns.out), "seconds_into_session": round(at_s, 1), "rate_hz": ns.rate_hz,
               "curve_s": {c.name: round(c.seconds, 1) for c in checks},
               "viewer_lag_s": lag, "session_span_s": span, "on_screen_lag_s": screen_lag,
-              "recording": str(record), "session_exit": proc.returncode}
+              "on_screen_lag_10s_before_s": early_lag,
+              "recording": str(record), "session_exit": proc.returncode if proc is not None else None}
     print(json.dumps(result))
     if ns.annotate is not None:
         annotate(ns.out, ns.annotate, checks, lag, at_s, screen_lag, ns.layout)

@@ -5,12 +5,13 @@ per second per curve, and every extra point and every extra entity costs the vie
 redraw) and the viz node (one ``send_columns`` each) until the view falls behind. So:
 
 - **Min/max decimation.** Per ``LIVE_BUCKET_US`` bucket of device time each plotted series keeps its
-  minimum and its maximum, in the order they occurred (as oscilloscopes do): at most 2 points per 40 ms =
-  50 per second per series. A one-sample spike is the extreme of its bucket, so it is always drawn.
+  minimum and its maximum, in the order they occurred (as oscilloscopes do): at most 2 points per 100 ms =
+  20 per second per series (a software-rendered web viewer fell behind at 50). A one-sample spike is the
+  extreme of its bucket, so it is always drawn.
 - **One entity per plot.** The series of one plot (``LIVE_PLOTS``: x1 from the encoder, the three filters,
   the target and the truth…) go out as one multi-series entity ``<plot>/live`` on a shared grid of two rows
   per bucket (stamped at the bucket's first and last sample): ~10 sends per batch instead of ~30. Per
-  series the two rows hold its minimum and its maximum in the bucket (in that order: within 40 ms the order
+  series the two rows hold its minimum and its maximum in the bucket (in that order: within 100 ms the order
   is invisible in a 20 s window, the extremes are what matter); a series with nothing in a bucket holds its
   last value for up to ``HOLD_US`` (set-points, limit lines arrive less often), then NaN.
 - Event texts, state markers and the latest rail frame go through; ``/raw/*`` (for replay, not for eyes) and
@@ -24,8 +25,8 @@ from __future__ import annotations
 import numpy as np
 from magrehab.viz.mapping import Batch, Columns
 
-LIVE_BUCKET_US = 40_000
-"""25 buckets per second of device time × (min, max) = at most 50 points per second per plotted series."""
+LIVE_BUCKET_US = 100_000
+"""10 buckets per second of device time × (min, max) = at most 20 points per second per plotted series."""
 HOLD_US = 500_000
 """A series with no value in a bucket repeats its last one for up to 0.5 s of device time (then a gap)."""
 LIVE_SUFFIX = "/live"

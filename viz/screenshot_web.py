@@ -136,47 +136,69 @@ def screenshot(url: str, out: Path, *, wait_s: float = 10.0, width: int = 1600, 
     return out
 
 
+class Browser:
+    """Headless Chromium on one page, driven over DevTools: ``capture(path)`` saves what it shows now."""
+
+    def __init__(self, url: str, *, width: int = 1600, height: int = 1000, chromium: str | None = None) -> None:
+        exe = chromium or find_chromium()
+        if exe is None:
+            raise FileNotFoundError("chromium not found (Debian: apt-get install -y chromium)")
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self._profile = tempfile.TemporaryDirectory(prefix="magrehab-chromium-")
+        self.proc = subprocess.Popen([exe, *CHROMIUM_FLAGS, f"--remote-debugging-port={port}",
+                                      "--remote-debugging-address=127.0.0.1", f"--user-data-dir={self._profile.name}",
+                                      f"--window-size={width},{height}", "about:blank"],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     start_new_session=True)
+        try:
+            self.dt = DevTools(port)
+            self.dt.call("Page.enable")
+            self.dt.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1,
+                         mobile=False)
+            self.dt.call("Page.navigate", url=url)
+        except BaseException:
+            self.close()
+            raise
+        self.opened_s = time.monotonic()
+
+    def capture(self, out: Path) -> Path:
+        data = self.dt.call("Page.captureScreenshot", format="png")["data"]
+        out.write_bytes(base64.b64decode(data))
+        return out
+
+    def close(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGTERM)
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+        self._profile.cleanup()
+
+    def __enter__(self) -> Browser:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
 def screenshots(url: str, captures: list[tuple[float, Path]], *, width: int = 1600, height: int = 1000,
                 chromium: str | None = None, on_capture: Any = None) -> list[tuple[float, Path]]:
     """Open ``url`` once and save a PNG at each (seconds after opening, path) of ``captures`` (in order);
     ``on_capture(path, seconds)`` runs right after each (e.g. to note the session's time). Returns
     (seconds after opening actually, path) per capture."""
-    exe = chromium or find_chromium()
-    if exe is None:
-        raise FileNotFoundError("chromium not found (Debian: apt-get install -y chromium)")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    with tempfile.TemporaryDirectory(prefix="magrehab-chromium-") as profile:
-        proc = subprocess.Popen([exe, *CHROMIUM_FLAGS, f"--remote-debugging-port={port}",
-                                 "--remote-debugging-address=127.0.0.1", f"--user-data-dir={profile}",
-                                 f"--window-size={width},{height}", "about:blank"],
-                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                start_new_session=True)
-        try:
-            dt = DevTools(port)
-            dt.call("Page.enable")
-            dt.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1,
-                    mobile=False)
-            dt.call("Page.navigate", url=url)
-            t0 = time.monotonic()
-            taken = []
-            for at_s, out in captures:
-                time.sleep(max(0.0, at_s - (time.monotonic() - t0)))
-                data = dt.call("Page.captureScreenshot", format="png")["data"]
-                out.write_bytes(base64.b64decode(data))
-                taken.append((time.monotonic() - t0, out))
-                if on_capture is not None:
-                    on_capture(out, taken[-1][0])
-        finally:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+    with Browser(url, width=width, height=height, chromium=chromium) as b:
+        taken = []
+        for at_s, out in captures:
+            time.sleep(max(0.0, at_s - (time.monotonic() - b.opened_s)))
+            b.capture(out)
+            taken.append((time.monotonic() - b.opened_s, out))
+            if on_capture is not None:
+                on_capture(out, taken[-1][0])
     return taken
 
 

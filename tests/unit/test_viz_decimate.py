@@ -1,4 +1,4 @@
-"""The live viewer's stream (``magrehab.viz.decimate``): at most 2 points per 40 ms per series, spikes kept."""
+"""The live viewer's stream (``magrehab.viz.decimate``): at most 2 points per bucket per series, spikes kept."""
 
 from __future__ import annotations
 

@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from magrehab.viz.blueprint import PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE, SCREENSHOT_ROW_SHARES  # noqa: E402
-from magrehab.viz.screenshot_check import check_plots  # noqa: E402
+from magrehab.viz.screenshot_check import TIME_PANEL_PX, check_plots  # noqa: E402
 from magrehab.viz.screenshot_web import Browser, find_chromium  # noqa: E402
 
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
@@ -254,13 +254,14 @@ def main(argv: list[str] | None = None) -> int:
         viewer.stop()
     from magrehab.viz.blueprint import WINDOW_S
 
-    shares = (SCREENSHOT_ROW_SHARES, 1.0) if ns.layout == "plots" else (PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE)
-    checks = check_plots(_rgb(ns.out), row_shares=shares[0], column_share=shares[1])
+    shares = (SCREENSHOT_ROW_SHARES, 1.0, 0) if ns.layout == "plots" else (PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE,
+                                                                            TIME_PANEL_PX)
+    checks = check_plots(_rgb(ns.out), WINDOW_S, *shares)
     lag = viewer_lag_s(record, shot_wall_ns[0]) if shot_wall_ns else None
     span = session_span_s(record, shot_wall_ns[0]) if shot_wall_ns else None
     x1_curve = next(c.seconds for c in checks if c.name == "x1")
     screen_lag = on_screen_lag_s(span, x1_curve, WINDOW_S)
-    early_x1 = check_plots(_rgb(early), row_shares=shares[0], column_share=shares[1])[0].seconds
+    early_x1 = check_plots(_rgb(early), WINDOW_S, *shares)[0].seconds
     early_lag = on_screen_lag_s(session_span_s(record, early_wall_ns), early_x1, WINDOW_S)
     result = {"png": str(ns.out), "seconds_into_session": round(at_s, 1), "rate_hz": ns.rate_hz,
               "curve_s": {c.name: round(c.seconds, 1) for c in checks},

@@ -75,4 +75,4 @@ def screenshot_blueprint() -> rrb.Blueprint:
                                       _plot("/offset", "offset x1 − x2 (m) vs limits"),
                                       row_shares=list(SCREENSHOT_ROW_SHARES)),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(timeline=DEVICE_TIMELINE, state="collapsed"))
+                         rrb.TimePanel(timeline=DEVICE_TIMELINE, state="hidden"))  # its data-density bar: frame time

@@ -55,10 +55,12 @@ class PlotCheck:
 
 
 def plot_boxes(width: int, height: int, row_shares: tuple[float, ...] = PLOT_ROW_SHARES,
-               column_share: float = PLOTS_COLUMN_SHARE) -> dict[str, tuple[int, int, int, int]]:
+               column_share: float = PLOTS_COLUMN_SHARE, time_panel_px: int = TIME_PANEL_PX
+               ) -> dict[str, tuple[int, int, int, int]]:
     """Inner plot areas (x0, y0, x1, y1) of the x1, x2 and offset plots in a ``width`` × ``height`` screenshot
-    of the session layout (or of another: its plots' ``row_shares`` and the width share they take)."""
-    top, bottom = TOP_BAR_PX, height - TIME_PANEL_PX
+    of the session layout (or of another: its plots' ``row_shares``, the width share they take, the height of
+    its time panel)."""
+    top, bottom = TOP_BAR_PX, height - time_panel_px
     right = int(width * column_share)
     total = sum(row_shares)
     out = {}
@@ -105,12 +107,12 @@ def ink_mask(box: np.ndarray) -> np.ndarray:
 
 
 def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S, row_shares: tuple[float, ...] = PLOT_ROW_SHARES,
-                column_share: float = PLOTS_COLUMN_SHARE) -> list[PlotCheck]:
+                column_share: float = PLOTS_COLUMN_SHARE, time_panel_px: int = TIME_PANEL_PX) -> list[PlotCheck]:
     """Seconds of curve on screen in the x1, x2 and offset plots of a viewer screenshot (``rgb``: H × W × 3, uint8;
     the layout as for ``plot_boxes``)."""
     h, w = rgb.shape[:2]
     out = []
-    for name, (x0, y0, x1, y1) in plot_boxes(w, h, row_shares, column_share).items():
+    for name, (x0, y0, x1, y1) in plot_boxes(w, h, row_shares, column_share, time_panel_px).items():
         box = rgb[y0:y1, x0:x1]
         legend_w = int((x1 - x0) * LEGEND_FRACTION)
         legend_h = int((y1 - y0) * 0.75)

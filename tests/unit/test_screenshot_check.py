@@ -39,7 +39,7 @@ def test_no_curve_or_no_legend_is_zero_seconds() -> None:
 def test_the_screenshot_layout_has_its_three_plots_stacked_full_width() -> None:
     from magrehab.viz.blueprint import SCREENSHOT_ROW_SHARES
 
-    boxes = plot_boxes(W, H, SCREENSHOT_ROW_SHARES, 1.0)
+    boxes = plot_boxes(W, H, SCREENSHOT_ROW_SHARES, 1.0, 0)
     assert list(boxes) == ["x1", "x2", "offset"]
     assert all(x1 > W * 0.95 for _, _, x1, _ in boxes.values())
     tops = [y0 for _, y0, _, _ in boxes.values()]

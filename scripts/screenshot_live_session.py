@@ -1,8 +1,11 @@
 """A PNG of the Rerun web viewer showing a live simulated 200 Hz session, taken in headless Chromium, and checked.
 
-Steps: ``magrehab session start --sim --viewer web`` (recording to a run dir); the web viewer page from the
-launcher's ``viewer web … url`` line, opened at once; a screenshot ``--at`` seconds after the session's
-first line (default 30 s, at least 20); Ctrl-C to the launcher, as an operator would. Then the checks:
+Steps: a web viewer (the bundled binary, loopback) and headless Chromium on its page, given ``--warmup`` seconds
+(the viewer's wasm compiles slowly here); then ``magrehab session start --sim --viewer connect=<that viewer>``
+(recording to a run dir), its display switched to the three checked plots (``--layout plots``, the default:
+``magrehab.viz.blueprint.screenshot_blueprint``; ``session`` keeps the whole layout); a screenshot ``--at``
+seconds after the session's start (default 30 s, at least 20), and one 10 s earlier (``<out>-early.png``: is
+the viewer catching up or falling behind?); Ctrl-C to the launcher, as an operator would. Then the checks:
 
 - **data on screen**: the x1, x2 and offset plots each show at least ``--min-curve-s`` (10) seconds of curve,
   measured in their plot areas (``magrehab.viz.screenshot_check``: pixels of the filters' colours);

@@ -1,8 +1,11 @@
 """A PNG of the Rerun web viewer showing a live simulated 200 Hz session, taken in headless Chromium, and checked.
 
-Steps: ``magrehab session start --sim --viewer web`` (recording to a run dir); the web viewer page from the
-launcher's ``viewer web … url`` line, opened at once; a screenshot ``--at`` seconds after the session's
-first line (default 30 s, at least 20); Ctrl-C to the launcher, as an operator would. Then the checks:
+Steps: a web viewer (the bundled binary, loopback) and headless Chromium on its page, given ``--warmup`` seconds
+(the viewer's wasm compiles slowly here); then ``magrehab session start --sim --viewer connect=<that viewer>``
+(recording to a run dir), its display switched to the three checked plots (``--layout plots``, the default:
+``magrehab.viz.blueprint.screenshot_blueprint``; ``session`` keeps the whole layout); a screenshot ``--at``
+seconds after the session's start (default 30 s, at least 20), and one 10 s earlier (``<out>-early.png``: is
+the viewer catching up or falling behind?); Ctrl-C to the launcher, as an operator would. Then the checks:
 
 - **data on screen**: the x1, x2 and offset plots each show at least ``--min-curve-s`` (10) seconds of curve,
   measured in their plot areas (``magrehab.viz.screenshot_check``: pixels of the filters' colours);
@@ -22,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import signal
 import subprocess
 import sys
@@ -34,14 +36,41 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from magrehab.viz.screenshot_check import check_plots  # noqa: E402
-from magrehab.viz.screenshot_web import find_chromium, screenshots  # noqa: E402
+from magrehab.viz.blueprint import PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE, SCREENSHOT_ROW_SHARES  # noqa: E402
+from magrehab.viz.screenshot_check import TIME_PANEL_PX, check_plots  # noqa: E402
+from magrehab.viz.screenshot_web import Browser, find_chromium  # noqa: E402
 
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
-URL_LINE = re.compile(r"viewer web .*url (\S+)")
+UP_LINE = "all nodes up"
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 30.0
-WIDTH, HEIGHT = 1280, 800
+WIDTH, HEIGHT = 960, 600
+"""Fewer pixels for the software rasterizer (docs/viewer.md)."""
+
+
+def show_plots_only(grpc: str, record: Path, timeout_s: float = 30.0) -> bool:
+    """Make the viewer show ``magrehab.viz.blueprint.screenshot_blueprint`` (the three checked plots): sent to the
+    viewer's gRPC server as the session's recording (its id from the file's ``/meta``), the active blueprint."""
+    import rerun as rr
+    from magrehab.viz.blueprint import screenshot_blueprint
+    from magrehab.viz.logger import APP_ID
+    from magrehab.viz.recordings import read_recording
+
+    deadline = time.monotonic() + timeout_s
+    recording_id = ""
+    while not recording_id and time.monotonic() < deadline:
+        try:
+            recording_id = read_recording(record, kinds=()).meta.get("recording_id", "")
+        except Exception:  # not written yet
+            time.sleep(0.5)
+    if not recording_id:
+        return False
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    rec.connect_grpc(grpc)
+    rr.send_blueprint(screenshot_blueprint(), make_active=True, make_default=True, recording=rec)
+    rec.flush(timeout_sec=10)
+    rec.disconnect()
+    return True
 
 
 def _rgb(png: Path):
@@ -88,8 +117,13 @@ def on_screen_lag_s(span_s: float | None, curve_s: float, window_s: float) -> fl
     return max(0.0, span_s - curve_s)
 
 
+PLOT_NOTES = {"x1": "encoder (grey), the three filters, target (yellow), truth (black)",
+              "x2": "the filters ± σ, valid laser readings (orange dots), truth",
+              "offset": "x1 − x2 of each filter and the truth vs ± warning (amber) and critical (red) offsets"}
+
+
 def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: float,
-             screen_lag_s: float | None = None) -> None:
+             screen_lag_s: float | None = None, layout: str = "session") -> None:
     """The screenshot with the checked plot areas and a caption per panel."""
     import matplotlib
 
@@ -110,6 +144,9 @@ def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: floa
                                        ec="lime" if ok else "red"))
         ax.text(x1 - 4, y0 + 14, f"checked: {c.seconds:.1f} s of curve", ha="right", color="white", fontsize=9,
                 bbox={"facecolor": "green" if ok else "red", "alpha": 0.8, "pad": 2})
+        if layout == "plots":
+            ax.text(x0 + (x1 - x0) * 0.3, y1 - 6, PLOT_NOTES[c.name], color="black", fontsize=8,
+                    bbox={"facecolor": "yellow", "alpha": 0.85, "pad": 2})
     side = int(w * 0.6)
     notes = [(side + 10, 130, "rail to scale: end stops (red), soft limits (amber),\ninterrupters, bottom magnet "
                               "(blue), top magnet + armrest\n(green coupled / amber warning / red detached), "
@@ -117,6 +154,8 @@ def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: floa
              (side + 10, 330, "event log: supervisor transitions, injections,\noperator actions, device events"),
              (side + 10, 690, "session metadata / node status (tabs)"),
              (20, h - 50, "tabs: forces | safety state | test ratios | command")]
+    if layout == "plots":
+        notes = []
     for x, y, text in notes:
         ax.text(x, y, text, color="black", fontsize=8, bbox={"facecolor": "yellow", "alpha": 0.85, "pad": 3})
     lag = "n/a" if lag_s is None else f"{lag_s:.2f} s"
@@ -137,6 +176,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate-hz", type=int, default=200, help="The simulated platform's sample rate.")
     p.add_argument("--annotate", type=Path, default=None, help="Also write an annotated copy here.")
     p.add_argument("--run-dir", type=Path, default=None, help="Run dir of the session (default: a temporary one).")
+    p.add_argument("--warmup", type=float, default=30.0,
+                   help="Seconds the browser loads the viewer before the session starts (its wasm compiles slowly).")
+    p.add_argument("--layout", choices=("plots", "session"), default="plots",
+                   help="plots: only the three checked plots (default; a software rasterizer keeps up with them); "
+                        "session: the session's whole layout.")
 
     def one_line_error(message: str) -> None:  # argparse's usage block would bury the one line that matters
         sys.stderr.write(f"screenshot_live_session: error: {message} (see --help)\n")
@@ -150,59 +194,86 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("screenshot_live_session: error: chromium not found (Debian: apt-get install -y chromium)\n")
         return 2
     run = ns.run_dir or Path(tempfile.mkdtemp(prefix="magrehab-screenshot-"))
+    run.mkdir(parents=True, exist_ok=True)
     record = run / "session.rrd"
-    cmd = [str(MAGREHAB), "session", "start", "--sim", "--viewer", "web", "--no-status", "--rate", str(ns.rate_hz),
-           "--duration", f"{ns.at + 60:g}", "--run-dir", str(run / "run"), "--record", str(record)]
-    t_start = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
-    url: list[str] = []
-    got_url = threading.Event()
+    from magrehab.contracts.bus import free_tcp_ports
+    from magrehab.viz.viewer import ViewerProcess
 
-    def pump() -> None:
-        for line in proc.stdout:
-            lines.append(line.rstrip())
-            m = URL_LINE.search(line)
-            if m and not url:
-                url.append(m.group(1))
-                got_url.set()
-
-    threading.Thread(target=pump, daemon=True).start()
+    # The web viewer first, and Chromium on its page: the viewer's ~43 MB wasm compiles before the session starts
+    # (tens of seconds here), then the session streams to it (--viewer connect=...) as to any running viewer.
+    g_port, w_port = free_tcp_ports(2)
+    viewer = ViewerProcess.web("127.0.0.1", g_port, w_port, "1GiB", run / "viewer.log")
     shot_wall_ns: list[int] = []
+    proc: subprocess.Popen | None = None
+    lines: list[str] = []
     try:
-        if not got_url.wait(START_TIMEOUT_S):
-            sys.stderr.write(f"screenshot_live_session: error: no web viewer URL from the session: {lines[-3:]}\n")
+        if not viewer.wait_ready():
+            sys.stderr.write("screenshot_live_session: error: the web viewer did not start\n")
             return 2
-        opened = time.monotonic() - t_start
-        print(f"viewer {url[0]} (session up after {opened:.1f} s); screenshot {ns.at:g} s into it", flush=True)
-        taken = screenshots(url[0], [(ns.at - opened, ns.out)], width=WIDTH, height=HEIGHT,
-                            on_capture=lambda _p, _s: shot_wall_ns.append(time.time_ns()))
-        at_s = opened + taken[0][0]
+        with Browser(viewer.page, width=WIDTH, height=HEIGHT) as browser:
+            time.sleep(max(0.0, ns.warmup - (time.monotonic() - browser.opened_s)))
+            cmd = [str(MAGREHAB), "session", "start", "--sim", "--viewer", f"connect={viewer.grpc}", "--no-status",
+                   "--rate", str(ns.rate_hz), "--duration", f"{ns.at + 60:g}", "--run-dir", str(run / "run"),
+                   "--record", str(record)]
+            t_start = time.monotonic()
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            up = threading.Event()
+
+            def pump() -> None:
+                for line in proc.stdout:
+                    lines.append(line.rstrip())
+                    if UP_LINE in line:
+                        up.set()
+
+            threading.Thread(target=pump, daemon=True).start()
+            if not up.wait(START_TIMEOUT_S):
+                sys.stderr.write(f"screenshot_live_session: error: the session did not come up: {lines[-3:]}\n")
+                return 2
+            if ns.layout == "plots" and not show_plots_only(viewer.grpc, record):
+                sys.stderr.write("screenshot_live_session: error: the session's recording has no /meta\n")
+                return 2
+            print(f"viewer {viewer.page} (session up after {time.monotonic() - t_start:.1f} s); screenshot "
+                  f"{ns.at:g} s into it", flush=True)
+            early = ns.out.with_name(ns.out.stem + "-early.png")  # 10 s before: is the viewer catching up?
+            time.sleep(max(0.0, ns.at - 10 - (time.monotonic() - t_start)))
+            browser.capture(early)
+            early_wall_ns = time.time_ns()
+            time.sleep(max(0.0, ns.at - (time.monotonic() - t_start)))
+            browser.capture(ns.out)
+            shot_wall_ns.append(time.time_ns())
+            at_s = time.monotonic() - t_start
     except (TimeoutError, ConnectionError, RuntimeError, OSError) as e:
         sys.stderr.write(f"screenshot_live_session: error: {e}\n")
         return 2
     finally:
-        if proc.poll() is None:
+        if proc is not None and proc.poll() is None:
             proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        if proc is not None:
+            try:
+                proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        viewer.stop()
     from magrehab.viz.blueprint import WINDOW_S
 
-    checks = check_plots(_rgb(ns.out))
+    shares = (SCREENSHOT_ROW_SHARES, 1.0, 0) if ns.layout == "plots" else (PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE,
+                                                                            TIME_PANEL_PX)
+    checks = check_plots(_rgb(ns.out), WINDOW_S, *shares)
     lag = viewer_lag_s(record, shot_wall_ns[0]) if shot_wall_ns else None
     span = session_span_s(record, shot_wall_ns[0]) if shot_wall_ns else None
     x1_curve = next(c.seconds for c in checks if c.name == "x1")
     screen_lag = on_screen_lag_s(span, x1_curve, WINDOW_S)
+    early_x1 = check_plots(_rgb(early), WINDOW_S, *shares)[0].seconds
+    early_lag = on_screen_lag_s(session_span_s(record, early_wall_ns), early_x1, WINDOW_S)
     result = {"png": str(ns.out), "seconds_into_session": round(at_s, 1), "rate_hz": ns.rate_hz,
               "curve_s": {c.name: round(c.seconds, 1) for c in checks},
               "viewer_lag_s": lag, "session_span_s": span, "on_screen_lag_s": screen_lag,
-              "recording": str(record), "session_exit": proc.returncode}
+              "on_screen_lag_10s_before_s": early_lag,
+              "recording": str(record), "session_exit": proc.returncode if proc is not None else None}
     print(json.dumps(result))
     if ns.annotate is not None:
-        annotate(ns.out, ns.annotate, checks, lag, at_s, screen_lag)
+        annotate(ns.out, ns.annotate, checks, lag, at_s, screen_lag, ns.layout)
     failed = [f"{c.name} plot shows {c.seconds:.1f} s of curve (< {ns.min_curve_s:g})" for c in checks
               if c.seconds < ns.min_curve_s]
     if lag is None or lag > ns.max_lag_s:

@@ -18,7 +18,7 @@ from magrehab.contracts.paths import DEFAULT_PROTOCOL
 from magrehab.drivers import protocol as proto
 from magrehab.drivers.driver_core import DriverCore, DriverLimits
 from magrehab.estimation.estimator import DualEstimator
-from magrehab.nodes.control import ControlLoop, LoopWatchdog, Outbox
+from magrehab.nodes.control import ControlLoop, LoopWatchdog, Outbox, ThreadSched
 from magrehab.scheduler.protocol_file import load_protocol
 from magrehab.scheduler.trajectory import TrajectoryScheduler
 from magrehab.supervisor.supervisor_core import LOOP_DEADLINE, SupervisorCore
@@ -107,6 +107,18 @@ def test_the_watchdog_stops_the_motor_once_when_the_loop_stops_beating_and_rearm
         _wait(lambda: loop.watchdog_stops == 2)  # ... and is stuck again
     finally:
         dog.stop()
+
+
+def test_thread_sched_reads_the_state_and_run_time_of_a_thread() -> None:
+    """This thread: running (R) and its run time advancing; nothing for no thread or one that is gone."""
+    sched = ThreadSched()
+    tid = threading.get_native_id()
+    state, ran = sched.read(tid)
+    sum(range(2_000_000))
+    state2, ran2 = sched.read(tid)
+    assert state == state2 == "R" and 0 < ran <= ran2
+    assert sched.read(None) == ("?", 0) and sched.read(2**22 + 12345) == ("?", 0)
+    sched.close()
 
 
 def _frames(port: _Port) -> list[proto.Command]:

@@ -43,10 +43,10 @@ ANSWER_TIMEOUT_S = 2.0
 FLUSH_S = 0.2
 """Time for a last put to leave before the session closes."""
 STATUS_WINDOW_S = 2.0
-"""``status`` listens until it has a SupervisorState (published every 0.5 s) and one closed rate window of
-``STATUS_RATE_WINDOW_S`` — typically 0.2-0.5 s, so it answers in about 1 s, start-up included — or at most this
-long (a session whose supervisor says nothing)."""
-STATUS_RATE_WINDOW_S = 0.2
+"""``status`` listens until it has a SupervisorState (every 0.2 s from the control loop, 0.5 s from an isolated
+supervisor) and one closed rate window of ``STATUS_RATE_WINDOW_S`` — typically 0.1-0.2 s, so it answers in about
+0.5 s, start-up included — or at most this long (a session whose supervisor says nothing)."""
+STATUS_RATE_WINDOW_S = 0.1
 KILL_ANNOUNCE_S = 0.2
 """The injection Event goes out this long before the SIGKILL, so the launcher knows the death is expected."""
 SIM_ONLY = ("spasm", "unplug_serial")

@@ -19,8 +19,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
+from magrehab.estimation.filterpy_ekf import extended_kalman_filter
 from magrehab.estimation.model import PlatformModel
+
+ExtendedKalmanFilter = extended_kalman_filter()  # filterpy's, without its package's scipy imports
 
 X1, V1, X2, V2, DIST = range(5)
 N_STATES = 5

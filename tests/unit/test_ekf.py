@@ -76,3 +76,36 @@ def test_disturbance_is_frozen_while_detached(model):
     assert f.detached
     assert f.x[4, 0] == d0
     assert f.P[4, 4] == pytest.approx(var0)
+
+
+_FRESH_IMPORT = """
+import sys
+import numpy as np
+from magrehab.contracts.config import load_platform
+from magrehab.estimation.ekf import CouplingEKF, EkfTuning
+from magrehab.estimation.model import PlatformModel
+heavy = sorted(k for k in sys.modules if k.split('.')[0] in ('scipy', 'filterpy'))
+base = CouplingEKF.__mro__[1]
+f = CouplingEKF(PlatformModel.from_params(load_platform()), EkfTuning(), 0.3)
+g = CouplingEKF(PlatformModel.from_params(load_platform()), EkfTuning(), 0.3)
+h = np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
+f.update(np.array([[0.3002]]), lambda _x: h, lambda x: h @ x, R=np.array([[1e-8]]))  # filterpy's own update
+g.update_encoder(0.3002, 1e-8)
+print(heavy, base.__name__, base.__init__.__code__.co_filename, np.abs(f.x - g.x).max(), repr(f)[:22])
+"""
+
+
+def test_the_filter_class_is_filterpys_imported_without_scipy():
+    """The estimator's start-up skips the scipy filterpy's package imports; filterpy's own methods still work
+    (its scipy and helpers are imported on first use)."""
+    import subprocess
+
+    from tests.support import PYTHON
+
+    out = subprocess.run([str(PYTHON), "-c", _FRESH_IMPORT], capture_output=True, text=True, timeout=120,
+                         check=True).stdout.split()
+    heavy, name, source, max_diff = out[0], out[1], out[2], float(out[3])
+    assert heavy == "[]"
+    assert name == "ExtendedKalmanFilter" and source.endswith("filterpy/kalman/EKF.py")
+    assert source == ExtendedKalmanFilter.__init__.__code__.co_filename  # the installed filterpy's file
+    assert max_diff < 1e-12

@@ -5,7 +5,11 @@ over the committed sample (recordings/sample-spasm-laser.rrd, 200 Hz); its speed
 replay node's wall time from its first publish to the last sample's command (``speed_x`` of its done line;
 the viz node writes its backlog after that, before the footer: ``total_wall_s`` includes it and the process
 start-up). The ceiling, measured in the same run on the same samples: the estimator core
-(``DualEstimator``) alone in this process. ``ratio`` = replay / ceiling. Target (issue 5): replay ≥ 20×.
+(``DualEstimator``) alone in this process. ``ratio`` = replay / ceiling.
+
+End to end, start-up included: ``fixed_s`` (process start-up, imports, the viz node's backlog and teardown:
+``total_wall_s`` less the replay node's own wall time) does not grow with the recording, so a 60 s
+recording takes ``fixed_s + 60 / replay_speed_x``: ``total_speed_x_60s`` (target ≥ 50×).
 """
 
 from __future__ import annotations
@@ -61,11 +65,13 @@ def main() -> None:
     device_s = (samples[-1].device_time_us - samples[0].device_time_us) * 1e-6
     ceiling = estimator_ceiling_x(samples, device_s)
     rep = replay_run()
+    fixed_s = max(0.0, rep["total_wall_s"] - rep["wall_s"])
     out = {"bench": "replay", "recording": SAMPLE.name, "samples": len(samples), "device_s": round(device_s, 3),
            "replay_speed_x": rep["speed_x"], "replay_samples_per_s": rep["samples_per_s"],
            "replay_total_wall_s": rep["total_wall_s"], "total_speed_x": round(device_s / rep["total_wall_s"], 2),
            "estimator_core_speed_x": round(ceiling, 1), "ratio": round(rep["speed_x"] / ceiling, 3),
-           "target_x": 20, "cpu_count": os.cpu_count(), "load_1min": os.getloadavg()[0]}
+           "fixed_s": round(fixed_s, 2), "total_speed_x_60s": round(60.0 / (fixed_s + 60.0 / rep["speed_x"]), 1),
+           "target_x": 20, "target_total_x_60s": 50, "cpu_count": os.cpu_count(), "load_1min": os.getloadavg()[0]}
     print(json.dumps(out))
 
 

@@ -56,10 +56,13 @@ def summary(results: dict[str, dict]) -> dict[str, object]:
         # The highest rate measured without a sequence gap (the simulated platform tops out at its 1 kHz physics).
         "max_sustained_rate_hz": sustained,
         "replay_speed_x": results.get("bench_replay", {}).get("replay_speed_x"),
+        "replay_total_speed_x_60s": results.get("bench_replay", {}).get("total_speed_x_60s"),
+        "estimator_node_import_s": results.get("bench_startup", {}).get("estimator_node_import_s"),
         "evaluate_speed_x": results.get("bench_evaluate", {}).get("evaluate_speed_x"),
         "cpu_fraction_per_process": cpu,
         "ekf_step_us": {k: results.get("bench_estimator", {}).get(k)
-                        for k in ("ekf_step_us", "minimal_numpy_step_us", "ratio_ours_to_minimal")},
+                        for k in ("ekf_step_us", "minimal_numpy_step_us", "ratio_ours_to_minimal",
+                                  "dual_step_us_200hz", "ratio_dual_step_to_minimal")},
         # The Arduino Mega build (bench_firmware: avr-size, and its control tick under simavr vs 16000 cycles).
         "firmware": {k: results.get("bench_firmware", {}).get(k)
                      for k in ("flash_bytes", "ram_bytes", "tick_cycles_max", "budget_cycles_per_tick",

@@ -146,7 +146,8 @@ class CouplingEKF(ExtendedKalmanFilter):
         if dt_s <= 0:
             return
         was_detached = self.detached
-        self.detached = abs(float(self.x[X1, 0] - self.x[X2, 0])) > self._critical_m
+        x = self.x
+        self.detached = abs(x.item(X1, 0) - x.item(X2, 0)) > self._critical_m
         if was_detached and not self.detached:
             self._restart_disturbance()
         self._dt_s = dt_s
@@ -157,7 +158,7 @@ class CouplingEKF(ExtendedKalmanFilter):
             self.P[DIST, :DIST] = 0.0
             self.P[:DIST, DIST] = 0.0
         cap = self._cap_m2
-        if self.P[X2, X2] > cap:
+        if self.P.item(X2, X2) > cap:
             self.P[X2, :] *= math.sqrt(cap / self.P[X2, X2])
             self.P[:, X2] *= math.sqrt(cap / self.P[X2, X2])
 

@@ -4,12 +4,13 @@
 scipy.optimize, scipy.ndimage… 0.8 s on an idle machine, 3–4 s on a loaded one, before the first estimate, in
 every process that estimates (the control process, the estimator node, replay, evaluate, calibrate). The
 filter needs none of it to predict: only filterpy's own ``update`` and ``log_likelihood`` (which CouplingEKF
-does not call) use ``scipy.linalg.inv``, ``filterpy.stats.logpdf`` and ``filterpy.common``'s helpers.
+does not call) use ``scipy.linalg.inv`` and ``filterpy.stats.logpdf``.
 
-So ``filterpy/kalman/EKF.py`` is executed from the installed package with those names deferred: each imports
-the real module on first use. The class is filterpy's own code (the same file, every method unchanged);
-nothing is left in ``sys.modules`` (a later ``import filterpy`` is the plain one). Where scipy or filterpy is
-already imported, or the package is laid out differently, this is the plain import.
+So ``filterpy/kalman/EKF.py`` is executed from the installed package with those two deferred (each imports
+the real module on first use) and ``filterpy/common/helpers.py`` (numpy only) loaded beside it. The class is
+filterpy's own code (the same file, every method unchanged); nothing is left in ``sys.modules`` (a later
+``import filterpy`` is the plain one). Where scipy or filterpy is already imported, or the package is laid
+out differently, this is the plain import.
 """
 
 from __future__ import annotations
@@ -40,15 +41,13 @@ def _deferred_function(module: str, name: str) -> Callable[..., Any]:
     return call
 
 
-def _stand_ins() -> dict[str, types.ModuleType]:
-    scipy = types.ModuleType("scipy")
-    scipy.linalg = linalg = _DeferredModule("scipy.linalg")  # type: ignore[attr-defined]
-    stats = types.ModuleType("filterpy.stats")
-    stats.logpdf = _deferred_function("filterpy.stats", "logpdf")  # type: ignore[attr-defined]
-    common = types.ModuleType("filterpy.common")
-    for name in ("pretty_str", "reshape_z"):
-        setattr(common, name, _deferred_function("filterpy.common", name))
-    return {"scipy": scipy, "scipy.linalg": linalg, "filterpy.stats": stats, "filterpy.common": common}
+def _module_from_file(name: str, source: Path) -> types.ModuleType:
+    spec = importlib.util.spec_from_file_location(name, source)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {source}")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _load_without_scipy() -> type | None:
@@ -57,15 +56,19 @@ def _load_without_scipy() -> type | None:
     spec = importlib.util.find_spec("filterpy")  # locates the package without running its __init__
     if spec is None or not spec.submodule_search_locations:
         return None
-    source = Path(next(iter(spec.submodule_search_locations))) / "kalman" / "EKF.py"
-    ekf_spec = importlib.util.spec_from_file_location(EKF_MODULE, source)
-    if ekf_spec is None or ekf_spec.loader is None:
-        return None
-    stand_ins = _stand_ins()
+    package = Path(next(iter(spec.submodule_search_locations)))
+    # filterpy.common's helpers (numpy only) are used by the constructor and __repr__: loaded for real.
+    helpers = _module_from_file("filterpy.common.helpers", package / "common" / "helpers.py")
+    scipy = types.ModuleType("scipy")
+    scipy.linalg = linalg = _DeferredModule("scipy.linalg")  # type: ignore[attr-defined]
+    stats = types.ModuleType("filterpy.stats")
+    stats.logpdf = _deferred_function("filterpy.stats", "logpdf")  # type: ignore[attr-defined]
+    common = types.ModuleType("filterpy.common")
+    common.pretty_str, common.reshape_z = helpers.pretty_str, helpers.reshape_z  # type: ignore[attr-defined]
+    stand_ins = {"scipy": scipy, "scipy.linalg": linalg, "filterpy.stats": stats, "filterpy.common": common}
     sys.modules.update(stand_ins)
     try:
-        module = importlib.util.module_from_spec(ekf_spec)
-        ekf_spec.loader.exec_module(module)
+        module = _module_from_file(EKF_MODULE, package / "kalman" / "EKF.py")
     finally:
         for name, stand_in in stand_ins.items():
             if sys.modules.get(name) is stand_in:

@@ -84,10 +84,14 @@ import numpy as np
 from magrehab.contracts.config import load_platform
 from magrehab.estimation.ekf import CouplingEKF, EkfTuning
 from magrehab.estimation.model import PlatformModel
-heavy = sorted(k for k in sys.modules if k.split('.')[0] in ('scipy', 'filterpy'))
 base = CouplingEKF.__mro__[1]
 f = CouplingEKF(PlatformModel.from_params(load_platform()), EkfTuning(), 0.3)
 g = CouplingEKF(PlatformModel.from_params(load_platform()), EkfTuning(), 0.3)
+for e in (f, g):  # what the estimator does: construct, predict, update, read out
+    e.propagate(0.005, 1.0)
+    e.update_laser(0.3001, 4e-6)
+    assert e.sigma and repr(e)
+heavy = sorted(k for k in sys.modules if k.split('.')[0] in ('scipy', 'filterpy'))
 h = np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
 f.update(np.array([[0.3002]]), lambda _x: h, lambda x: h @ x, R=np.array([[1e-8]]))  # filterpy's own update
 g.update_encoder(0.3002, 1e-8)

@@ -113,3 +113,17 @@ def test_the_filter_class_is_filterpys_imported_without_scipy():
     assert name == "ExtendedKalmanFilter" and source.endswith("filterpy/kalman/EKF.py")
     assert source == ExtendedKalmanFilter.__init__.__code__.co_filename  # the installed filterpy's file
     assert max_diff < 1e-12
+
+
+@pytest.mark.xfail(strict=True, reason="known: CouplingEKF binds its model's step and Jacobian at construction, so "
+                   "the adapted model DualEstimator._adapt assigns to ekf.model never reaches the prediction")
+def test_an_adapted_model_handed_to_the_filter_is_the_one_it_predicts_with(model):
+    import dataclasses
+
+    heavier = dataclasses.replace(model, m2_kg=model.m2_kg * 2)
+    f = CouplingEKF(model, EkfTuning(), 0.3, 0.2995)
+    g = CouplingEKF(heavier, EkfTuning(), 0.3, 0.2995)
+    f.model = heavier  # what DualEstimator._adapt does when the adaptation rebuilt the model
+    for e in (f, g):
+        e.propagate(0.005, 2.0)
+    np.testing.assert_array_equal(f.x, g.x)

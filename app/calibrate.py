@@ -29,6 +29,9 @@ gave M 9–28 % low against a simulated truth (friction by eq. 3's shape or binn
 0.2 m/s² the 0.36 N of inertia is below what the top magnet's stick-slip at the ramps leaves unexplained.
 The file's masses are kept and the text output says so.
 
+Checked on seeds and mismatches it was not tuned on by ``scripts/calibration_check.py`` (Kd within ~2σ of the
+Jacobian's 3–6 %, travel within 0.02 %, coupled x2 with the calibration ≤ 0.1 mm).
+
 A recording that does not excite a parameter is refused in one line (UserInputError → exit 2): no laser,
 too little motion, too small a range of transmitted force.
 """

@@ -170,3 +170,34 @@ def test_a_relaxed_participant_shows_friction_and_alone_is_refused_for_kd(sessio
     # the pushing session alone does not know friction well enough: not reported
     alone = calibrate(read_calibration_inputs([session["rrd"]]), params)
     assert "friction.top_kinetic_coeff" not in alone.parameters
+
+
+def test_a_replay_applies_the_recorded_calibration_by_default(tmp_path):
+    """The .rrd's metadata holds the calibration the session believed; `replay` rebuilds it from there."""
+    from magrehab.app.replay_session import prepare_replay
+    from magrehab.nodes.viz import calibration_metadata
+    from magrehab.viz.logger import RerunLogger, file_sink, open_stream
+    from magrehab.viz.mapping import DisplayLimits, VizMapper, rail_geometry
+
+    params = load_platform()
+    cal = tmp_path / "cal.toml"
+    cal.write_text("[magnet]\nenergy_constant_n_per_m2 = 40.0\n")
+    sc = tmp_path / "short.toml"
+    sc.write_text('name = "short"\nseed = 3\nduration_s = 1.0\n')
+    raw: list = []
+    run_scenario(params, load_scenario(sc), load_protocol(ROOT / "protocols" / "calibration.toml", params), record=raw)
+    rail = rail_geometry(params)
+    mapper, logger = VizMapper(DisplayLimits(0.0035, 0.002, 13.8, 9.7), rail), RerunLogger(rail)
+    rrd = tmp_path / "with-cal.rrd"
+    stream = open_stream("cal-meta", file_sink(rrd))
+    logger.attach("file", stream, json.dumps({"session": "s", "calibration": calibration_metadata(cal)}), "cal-meta")
+    for m in raw:
+        mapper.on_sample(sample_to_bus(params, m, 0))
+    logger.write(mapper.take())
+    logger.flush("file", 30)
+    stream.disconnect()
+    opts = prepare_replay(rrd, session="r1", speed=1.0, from_s=0.0, to_s=float("inf"), loop=False, record=None,
+                          viewer="none", bind="127.0.0.1", run_dir=tmp_path / "run", status_panel=False,
+                          recordings_dir=tmp_path)
+    assert opts.calibration is not None
+    assert load_calibration(opts.calibration) == {"magnet.energy_constant_n_per_m2": 40.0}

@@ -75,23 +75,17 @@ class CouplingEKF(ExtendedKalmanFilter):
 
     def __init__(self, model: PlatformModel, tuning: EkfTuning, x1_m: float, x2_m: float | None = None) -> None:
         super().__init__(dim_x=N_STATES, dim_z=1)
-        self.model = model
         self.tuning = tuning
+        self.model = model
         self.x = np.array([[x1_m], [0.0], [x1_m if x2_m is None else x2_m], [0.0], [0.0]])
         self.P = np.diag([tuning.initial_position_sigma_m**2, tuning.initial_velocity_sigma_mps**2,
                           tuning.initial_position_sigma_m**2, tuning.initial_velocity_sigma_mps**2,
                           tuning.initial_disturbance_sigma_n**2])
         self._dt_s = 0.0
         self._motor_force_n = 0.0
-        self._critical_m = model.critical_offset_m
         self.detached = False
-        # The model's equations (magrehab.estimation.dynamics): RK4 step and Jacobian, bound once.
-        dyn = model.smoothed(tuning.friction_smoothing_mps)
-        self._step = dyn.step
-        self._jacobian = dyn.jacobian
         self._max_substep_s = tuning.max_substep_s
         self._decay_per_s = 1.0 / tuning.detached_velocity_decay_s
-        self._dist_gain = 1.0 / model.m2_kg
         self._force_noise_n, self._force_noise_fraction = tuning.motor_force_noise_n, tuning.motor_force_noise_fraction
         self._q_bottom = tuning.accel_noise_bottom_mps2_per_rthz**2
         self._q_top = tuning.accel_noise_top_mps2_per_rthz**2
@@ -99,6 +93,20 @@ class CouplingEKF(ExtendedKalmanFilter):
         self._q_dist = tuning.disturbance_walk_n_per_rthz**2
         self._vmax = tuning.max_top_speed_mps
         self._cap_m2 = tuning.max_position_sigma_m**2
+
+    @property
+    def model(self) -> PlatformModel:
+        return self._model
+
+    @model.setter
+    def model(self, model: PlatformModel) -> None:
+        """Bind the model's equations (magrehab.estimation.dynamics): RK4 step and Jacobian, once per model — also
+        when the online adaptation hands the filter a rebuilt one."""
+        self._model = model
+        dyn = model.smoothed(self.tuning.friction_smoothing_mps)
+        self._step, self._jacobian = dyn.step, dyn.jacobian
+        self._critical_m = model.critical_offset_m
+        self._dist_gain = 1.0 / model.m2_kg
 
     # -- prediction ---------------------------------------------------------------------------------------
     def _transition(self, x1: float, x2: float, v2: float, dt: float) -> np.ndarray:

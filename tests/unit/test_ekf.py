@@ -115,8 +115,6 @@ def test_the_filter_class_is_filterpys_imported_without_scipy():
     assert max_diff < 1e-12
 
 
-@pytest.mark.xfail(strict=True, reason="known: CouplingEKF binds its model's step and Jacobian at construction, so "
-                   "the adapted model DualEstimator._adapt assigns to ekf.model never reaches the prediction")
 def test_an_adapted_model_handed_to_the_filter_is_the_one_it_predicts_with(model):
     import dataclasses
 

@@ -387,7 +387,7 @@ def replay_cmd(
     from magrehab.app.replay_session import prepare_replay, run_replay
     from magrehab.app.session import default_session_name
     from magrehab.contracts.paths import RECORDINGS_DIR
-    from magrehab.nodes.replay import parse_speed
+    from magrehab.viz.replay_flow import parse_speed
 
     opts = prepare_replay(
         file, session=session or "r" + default_session_name()[1:], speed=parse_speed(speed), from_s=from_s,

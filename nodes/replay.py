@@ -3,27 +3,14 @@
 ``python -m magrehab.nodes.replay --session S --recording FILE [--speed X|max] [--from S] [--to S] [--loop]
 [--window N] [--drain-timeout S] [common node flags]``
 
-A thin shell around ``magrehab.viz.replay.ReplaySchedule`` (what, in which order, when). Why it behaves like this
-(docs/replay.md):
-
-* liveliness ``driver`` (the node's own token) and ``scheduler`` (a second token): the supervisor watches
-  both, and downstream cannot tell a replay from a session (DESIGN §5). Open loop: commands are watched,
-  never applied;
-* **flow control by the supervisor's commands**: at most ``--window`` samples (128) are published beyond the
-  last one the supervisor has commanded. Zenoh's BLOCK congestion control only pushes back when a socket is
-  full, and every node queues what it receives; without a window a ``--speed max`` flood would run
-  thousands of samples ahead and the supervisor's 256-sample set-point ring (``input_pairing.KEPT``)
-  would pair estimates with the wrong set-points. With it, the decisions are the same on every replay;
-* **barriers** (operator controls, the driver's link events) wait until every sample published before them
-  has been commanded, and the next sample waits until the supervisor has counted the barrier
-  (``SupervisorState.barriers_applied``), so it lands between the same two estimates every time;
-* an ``inputs_through`` Event (every sample and set-point up to seq N is out) before a barrier, at the end
-  and when the window has been full for a while: the supervisor then stops waiting for a set-point that
-  the recording does not have (its replay ``--pair-wait`` is long: the wait must never run out by the
-  clock, or one replay would pair differently from the next);
-* at the end it waits (at most ``--drain-timeout``) until the last sample's estimate and command have been
-  seen, prints ``magrehab-replay: done ...`` and stays up (tokens alive) until told to stop, so the launcher
-  can stop the supervisor first and no "driver vanished" fault enters the recording.
+A thin shell: ``magrehab.viz.replay.ReplaySchedule`` says what, in which order and when;
+``magrehab.viz.replay_flow.ReplayFlow`` how far ahead of the supervisor it may run (window, barriers,
+``inputs_through``; docs/replay.md). Liveliness ``driver`` (the node's own token) and ``scheduler`` (a second
+token): the supervisor watches both, and downstream cannot tell a replay from a session (DESIGN §5). Open
+loop: commands are watched, never applied. At the end it waits (at most ``--drain-timeout``) until the last
+sample's estimate and command have been seen, prints ``magrehab-replay: done ...`` and stays up (tokens alive)
+until told to stop, so the launcher can stop the supervisor first and no "driver vanished" fault enters the
+recording.
 
 Stdout lines: ``magrehab-replay: schedule ...``, ``start``, ``progress ...`` (5 a second), ``done ...``.
 """
@@ -33,20 +20,19 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections import deque
 from pathlib import Path
 from typing import Any
 
-from magrehab.contracts.bundle import BUNDLE_MAX_SAMPLES
 from magrehab.contracts.bus_security import REPLAY_OPEN_TOPICS
 from magrehab.contracts.errors import UserInputError
-from magrehab.contracts.messages import NO_DEVICE_TIME_US, Command, Event, SupervisorState
+from magrehab.contracts.messages import Command, SupervisorState
 from magrehab.contracts.node_args import node_main, node_parser, open_node, parse_node_args
 from magrehab.contracts.node_status import final_status_line
 from magrehab.supervisor.input_pairing import EARLIER_SETPOINT_SPAN, KEPT
 from magrehab.viz.raw_messages import MESSAGE_OF_KIND
 from magrehab.viz.recordings import read_recording
 from magrehab.viz.replay import REPLAYED_KINDS, ReplaySchedule, build_schedule, due_s
+from magrehab.viz.replay_flow import WINDOW_SAMPLES, ReplayFlow, inputs_through_event, parse_speed, schedule_line
 
 NODE_NAME = "driver"
 """The replay node's liveliness name: it publishes the samples the driver would."""
@@ -54,8 +40,6 @@ SCHEDULER_TOKEN = "scheduler"
 BUNDLE_SENDER = "replay"
 """Bundles go under the node's bus identity (the ACL accepts ``bundle/replay`` only from ``replay``)."""
 LINE_PREFIX = "magrehab-replay: "
-WINDOW_SAMPLES = 128
-"""Samples published beyond the last commanded one: well inside the supervisor's 256-sample pairing ring."""
 WINDOW_MAX = KEPT - EARLIER_SETPOINT_SPAN
 """The largest window that keeps a replay deterministic: the supervisor's ring keeps ``KEPT`` set-points and an
 unpaired estimate looks ``EARLIER_SETPOINT_SPAN`` back for an earlier one; a window beyond the difference lets
@@ -67,8 +51,6 @@ SETTLE_S = 0.5
 """After the peers' tokens are seen: time for their subscriber declarations to reach this node."""
 POLL_S = 0.002
 TOPICS = {("events" if k == "event" else k): t for k, t in MESSAGE_OF_KIND.items()}
-INPUTS_THROUGH_KIND = "inputs_through"
-"""``supervisor_node.INPUTS_THROUGH_KIND`` (not imported: a replay node stands in for a driver, DESIGN §2a)."""
 BLOCKED_HINT_S = 0.02
 """Window full this long: say ``inputs_through`` (a missing set-point may be what the supervisor waits for)."""
 PROGRESS_PERIOD_S = 0.2
@@ -77,37 +59,6 @@ PROGRESS_PERIOD_S = 0.2
 
 def _say(text: str) -> None:
     print(LINE_PREFIX + text, flush=True)
-
-
-def parse_speed(text: str) -> float:
-    """``max`` → inf, else a finite number > 0 (a multiple of real time)."""
-    if text.strip().lower() == "max":
-        return math.inf
-    try:
-        v = float(text)
-    except ValueError:
-        raise UserInputError(f"--speed {text!r}: expected a number > 0 or 'max'") from None
-    if not (math.isfinite(v) and v > 0):
-        raise UserInputError(f"--speed {text!r}: expected a number > 0 or 'max'")
-    return v
-
-
-class _Progress:
-    """What the supervisor and estimator have done so far (fed by the node's handler thread)."""
-
-    def __init__(self) -> None:
-        self.commanded_seq = -1
-        self.decided = 0
-        """Samples the supervisor has decided (a command with a new source_seq: one per estimate, in order)."""
-        self.barriers_applied = 0
-
-    def on_command(self, c: Command) -> None:
-        if c.source_seq > self.commanded_seq:
-            self.commanded_seq = c.source_seq
-            self.decided += 1
-
-    def on_state(self, s: SupervisorState) -> None:
-        self.barriers_applied = max(self.barriers_applied, s.barriers_applied)
 
 
 def _wait(node: Any, until: Any, timeout_s: float) -> bool:
@@ -124,10 +75,10 @@ def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window
     """Publish the schedule; returns the exit code (0: every sample estimated and commanded)."""
     keys = node.keys
     node.bundle_as(BUNDLE_SENDER)
-    progress = _Progress()
-    node.subscribe(keys.command, Command, progress.on_command, bundled=True)
+    flow = ReplayFlow(window)
+    node.subscribe(keys.command, Command, flow.on_command, bundled=True)
     # Not the estimates: a command per estimate says as much, and each subscription costs the pipeline CPU.
-    node.subscribe(keys.supervisor_state, SupervisorState, progress.on_state)
+    node.subscribe(keys.supervisor_state, SupervisorState, flow.on_state)
     for topic in TOPICS:  # declared now, not on first use: a fresh publisher's first put can lag (seen)
         node.publisher(getattr(keys, topic), TOPICS[topic])
     alive: set[str] = set()
@@ -136,27 +87,13 @@ def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window
         _say(f"error: peers not up: {', '.join(p for p in PEERS if p not in alive)}")
         return 1
     _wait(node, lambda: False, SETTLE_S)
-    in_flight: deque[int] = deque()
-    published = 0
-    barriers = 0
-    last_seq = -1
-    said_through = -1
 
     def say_through() -> None:
-        nonlocal said_through
-        if last_seq > said_through:
-            node.publish(keys.events, Event(device_time_us=NO_DEVICE_TIME_US, wall_ns=time.time_ns(),
-                                            source="replay", kind=INPUTS_THROUGH_KIND, level="info",
-                                            text=f"replayed inputs through seq {last_seq}", data={"seq": last_seq}))
-            said_through = last_seq
-
-    def room() -> bool:
-        while in_flight and in_flight[0] <= progress.commanded_seq:
-            in_flight.popleft()
-        return len(in_flight) < window
+        seq = flow.through_to_say()
+        if seq is not None:
+            node.publish(keys.events, inputs_through_event(seq, time.time_ns()))
 
     node.start_bundle()  # samples, set-points and truth go out BUNDLE_MAX_SAMPLES samples to a put
-    bundled = 0
     _say("start")
     t_start = time.monotonic()
     next_report = t_start + PROGRESS_PERIOD_S
@@ -165,61 +102,41 @@ def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window
             break
         if item.topic == "sample":
             due = t_start + due_s(item.device_time_us, schedule.first_time_us, speed)
-            if bundled >= BUNDLE_MAX_SAMPLES or (bundled and (time.monotonic() < due or not room())):
+            if flow.bundle_due(time.monotonic() < due):
                 node.flush_bundle()  # full, or about to wait: what is collected must be out first
-                bundled = 0
+                flow.bundled = 0
             while time.monotonic() < due and not node.stopping:
                 node.poll(min(POLL_S, max(0.0, due - time.monotonic())))
-            if not room() and not _wait(node, room, BLOCKED_HINT_S):
+            if not flow.room() and not _wait(node, flow.room, BLOCKED_HINT_S):
                 say_through()
-                _wait(node, room, math.inf)
+                _wait(node, flow.room, math.inf)
         elif item.barrier:
             node.flush_bundle()
-            bundled = 0
+            flow.bundled = 0
             say_through()
-            decided = last_seq
-            _wait(node, lambda d=decided: progress.commanded_seq >= d, drain_timeout_s)
-            barriers += 1
+            _wait(node, lambda d=flow.last_seq: flow.decided_through(d), drain_timeout_s)
+            flow.barriers += 1
             node.publish(getattr(keys, item.topic), item.message)
-            _wait(node, lambda b=barriers: progress.barriers_applied >= b, drain_timeout_s)
+            _wait(node, lambda b=flow.barriers: flow.barriers_applied >= b, drain_timeout_s)
             continue
         node.publish(getattr(keys, item.topic), item.message)
         if item.topic == "sample":
-            in_flight.append(item.seq)
-            last_seq = item.seq
-            published += 1
-            bundled += 1
-            if published % 16 == 0:
+            flow.sample_sent(item.seq)
+            if flow.published % 16 == 0:
                 node.poll(0.0)
             now = time.monotonic()
             if now >= next_report:
-                _say(f"progress samples={published} device_s={_device_span_s(schedule, published):.3f} "
-                     f"wall_s={now - t_start:.3f}")
+                _say(flow.progress_line(schedule, now - t_start))
                 next_report = now + PROGRESS_PERIOD_S
     node.flush_bundle(keep_bundling=False)
     t_published = time.monotonic()
     say_through()
-    drained = _wait(node, lambda: progress.commanded_seq >= last_seq,
-                    drain_timeout_s)
-    t_end = time.monotonic()
-    wall_s = max(t_end - t_start, 1e-9)
-    device_s = _device_span_s(schedule, published)
-    _say(f"done samples={published} decided={progress.decided} last_seq={last_seq} "
-         f"commanded_seq={progress.commanded_seq} "
-         f"publish_s={t_published - t_start:.3f} wall_s={wall_s:.3f} device_s={device_s:.3f} "
-         f"speed_x={device_s / wall_s:.2f} samples_per_s={published / wall_s:.0f} drained={drained}")
-    ok = drained and progress.decided >= published
-    if not ok:
+    drained = _wait(node, flow.drained, drain_timeout_s)
+    wall_s = max(time.monotonic() - t_start, 1e-9)
+    _say(flow.done_line(schedule, t_published - t_start, wall_s, drained))
+    if not flow.complete(drained):
         _say("warning: not every published sample was estimated and commanded in time")
-    return 0 if ok else 1
-
-
-def _device_span_s(schedule: ReplaySchedule, published: int) -> float:
-    """Device time covered by ``published`` samples (whole passes included)."""
-    if schedule.samples <= 1:
-        return 0.0
-    period_s = schedule.time_period_us * 1e-6 / schedule.samples
-    return published * period_s
+    return 0 if flow.complete(drained) else 1
 
 
 def _accepting_commands(args: Any) -> Any:
@@ -263,8 +180,7 @@ def main(argv: list[str]) -> int:
         schedule = build_schedule(rec, ns.from_s, ns.to_s)
     except ValueError as e:
         raise UserInputError(f"{ns.recording}: {e}") from None
-    _say(f"schedule samples={schedule.samples} items={len(schedule.items)} seq={schedule.first_seq}.."
-         f"{schedule.last_seq} span_s={schedule.span_s:.3f}")
+    _say(schedule_line(schedule))
     node = open_node(_accepting_commands(args), NODE_NAME)
     token = node.session.liveliness().declare_token(node.keys.alive(SCHEDULER_TOKEN))
     code = 1

@@ -9,8 +9,10 @@ keeps up. Why several streams of one recording id: the file and the live viewer 
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
-from datetime import timedelta
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from magrehab.viz.decimate import LIVE_AS_IS, LIVE_PLOTS, live_entity
 from magrehab.viz.mapping import Batch, Columns, DisplayLimits, RailFrame, RailGeometry, TextRows
+from magrehab.viz.recordings import CLOSED_ENTITY
 
 APP_ID = "magrehab"
 SAMPLE_TIMELINE = "sample"
@@ -69,8 +72,19 @@ def open_stream(recording_id: str, sink: rr.FileSink | rr.GrpcSink,
     return rec
 
 
-def file_sink(path: Path) -> rr.FileSink:
-    return rr.FileSink(str(path))
+def file_sink(path: Path, footer: bool = True) -> rr.FileSink:
+    """``footer=False``: no RRD footer, so no in-memory manifest entry per chunk until the end (flat memory in
+    long sessions; the viz node's docstring); Rerun warns once about it on stderr: expected."""
+    return rr.FileSink(str(path)) if footer else rr.FileSink(str(path), write_footer=False)
+
+
+def log_closed(rec: rr.RecordingStream, last_seq: int, counts: dict[str, int], timeout_s: float) -> None:
+    """``CLOSED_ENTITY``, flushed: everything before it in the file is the whole session."""
+    text = json.dumps({"closed_utc": datetime.now(UTC).isoformat(timespec="seconds"), "last_seq": last_seq,
+                       "counts": dict(counts)})
+    with contextlib.suppress(Exception):
+        rec.log(CLOSED_ENTITY, rr.TextDocument(text, media_type="text/plain"), static=True)
+        rec.flush(timeout_sec=timeout_s)
 
 
 def grpc_sink(url: str) -> rr.GrpcSink:

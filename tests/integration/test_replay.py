@@ -15,11 +15,11 @@ from pathlib import Path
 import pytest
 from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.messages import Control, Event, Sample, Setpoint
-from magrehab.nodes.replay import parse_speed
 from magrehab.viz.raw_messages import message_from_row, without_log_columns
 from magrehab.viz.recordings import read_recording, verify
 from magrehab.viz.replay import build_schedule, due_s, shifted
 from magrehab.viz.replay_diff import decision_differences, decisions, estimate_differences
+from magrehab.viz.replay_flow import parse_speed
 from support.session_harness import LiveSession
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -3,8 +3,8 @@
 import json
 from types import SimpleNamespace
 
-from magrehab.nodes.viz import session_metadata
 from magrehab.viz.mapping import DisplayLimits
+from magrehab.viz.session_meta import session_metadata
 
 LIMITS = DisplayLimits(0.0035, 0.002, 13.8, 11.7)
 

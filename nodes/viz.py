@@ -15,12 +15,9 @@ Run: ``python -m magrehab.nodes.viz --session S --record PATH [--viewer auto|spa
 [--bind 127.0.0.1] [--participant NAME] [--protocol FILE] [--scenario FILE] [--critical-offset-m ...]``.
 Stdout lines: ``magrehab-viz: recording PATH`` then ``magrehab-viz: viewer MODE [pid N] [url URL]``.
 
-``--no-file-footer`` (the session launcher passes it): the file is written without Rerun's RRD footer. A
-footer-writing ``FileSink`` keeps an in-memory manifest entry for every chunk until it closes; the file gets
-~30 chunks (one per entity) every ``--file-flush-period``, ~7 000 a minute whatever the sample rate, and that
-manifest grew the node by 55-93 MiB/min (docs/performance.md). Without it the node's memory is flat; a clean
-stop then ends the file with the static ``/meta/closed`` entity instead (``magrehab.viz.recordings.closed_cleanly``),
-and ``magrehab recover FILE`` adds a footer when one is wanted.
+``--no-file-footer`` (the session launcher passes it): no RRD footer, whose per-chunk manifest grows the node by
+55-93 MiB/min (docs/performance.md); a clean stop ends the file with the static ``/meta/closed`` entity instead
+(``magrehab.viz.recordings.closed_cleanly``); ``magrehab recover FILE`` adds a footer when one is wanted.
 """
 
 from __future__ import annotations
@@ -40,8 +37,8 @@ from magrehab.contracts.node_args import node_main, node_parser, open_node, pars
 from magrehab.contracts.node_status import final_status_line, report_status_every
 from magrehab.viz.batching import StreamBatcher
 from magrehab.viz.blueprint import session_blueprint
-from magrehab.viz.live_viewer import LiveViewer, close_quietly
-from magrehab.viz.logger import RerunLogger, file_sink, grpc_sink, log_closed, open_stream
+from magrehab.viz.live_viewer import LiveViewer
+from magrehab.viz.logger import RerunLogger, file_sink, grpc_sink, open_stream
 from magrehab.viz.mapping import DisplayLimits, VizMapper, rail_geometry
 from magrehab.viz.session_meta import session_metadata
 from magrehab.viz.viewer import DEFAULT_MEMORY_LIMIT, ViewerSpec, check_bind, has_display
@@ -138,21 +135,9 @@ def main(argv: list[str]) -> int:
     lag = ViewerLagProbe(node.counters, ns.viewer_period)
     batcher = StreamBatcher(mapper, logger, lag.probe)
 
-    def check_viewer() -> None:
-        if spec.mode == "none" or viewer is None:
-            return
-        attached = "viewer" in logger.streams
-        reason = viewer.gone_reason()
-        if reason is not None and attached:
-            rec = logger.detach("viewer")
-            close_quietly(rec)
-            warn("viewer_lost", f"{reason}: live view stopped; the recording continues in {record} "
-                                f"(open it with `rerun {record}`)")
-        elif reason is None and not attached and spec.mode == "connect":
-            logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint, live=True), meta, name,
+    def attach_viewer() -> None:
+        logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint, live=True), meta, name,
                       live=True)
-            warn("viewer_back", f"viewer at {viewer.url} reachable again: live from now on, earlier data "
-                                f"only in {record}")
 
     viewer: LiveViewer | None = None
     try:
@@ -165,26 +150,19 @@ def main(argv: list[str]) -> int:
             mapper.note(f"viewer did not start ({viewer.describe()}); the recording has everything")
             viewer.lost_reported = True
         elif spec.mode != "none":
-            logger.attach("viewer", open_stream(recording_id, grpc_sink(viewer.url), blueprint, live=True), meta,
-                          name, live=True)
+            attach_viewer()
         _say(f"viewer {viewer.describe()}")
         if spec.mode != "none":
             node.every(ns.viewer_period, batcher.send_live)
         node.every(ns.file_flush_period, lambda: batcher.write_file(FILE_FLUSH_TIMEOUT_S))
-        node.every(VIEWER_CHECK_PERIOD_S, check_viewer)
+        node.every(VIEWER_CHECK_PERIOD_S, lambda: viewer.watch(logger, attach_viewer, warn, record))
         report_status_every(node)
         node.run()
     finally:
         node.poll(0.0)  # what arrived before the stop request
         batcher.write_file(FILE_FLUSH_TIMEOUT_S)
-        for stream in ("viewer", "file"):
-            with contextlib.suppress(Exception):
-                logger.flush(stream, FINAL_FLUSH_TIMEOUT_S if stream == "file" else 1.0)
-        file_rec = logger.detach("file")
-        if file_rec is not None:
-            if not ns.file_footer:  # the last message of the file: how a clean stop is told from a kill
-                log_closed(file_rec, mapper.last_seq, mapper.counts, FINAL_FLUSH_TIMEOUT_S)
-            file_rec.disconnect()  # with a footer: `rerun rrd verify` accepts the file
+        # a footerless file ends with CLOSED_ENTITY: how a clean stop is told from a kill
+        logger.close(FINAL_FLUSH_TIMEOUT_S, None if ns.file_footer else (mapper.last_seq, mapper.counts))
         if viewer is not None and viewer.proc is not None:
             viewer.proc.stop()
         final_status_line(node)

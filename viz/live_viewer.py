@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import contextlib
 import threading
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from magrehab.viz.viewer import ViewerProcess, ViewerSpec, reachable
@@ -48,6 +50,22 @@ class LiveViewer:
         if self.spec.mode == "connect" and not reachable(self.url):
             return f"viewer at {self.url} unreachable"
         return None
+
+    def watch(self, logger: Any, attach: Callable[[], None], warn: Callable[[str, str], None], record: Path) -> None:
+        """Once a second: drop the stream of a viewer that went away and say so (``warn(kind, text)``); attach
+        (``attach()``) a ``connect=URL`` viewer that is reachable again. ``logger``: the ``RerunLogger``."""
+        if self.spec.mode == "none":
+            return
+        attached = "viewer" in logger.streams
+        reason = self.gone_reason()
+        if reason is not None and attached:
+            close_quietly(logger.detach("viewer"))
+            warn("viewer_lost", f"{reason}: live view stopped; the recording continues in {record} "
+                                f"(open it with `rerun {record}`)")
+        elif reason is None and not attached and self.spec.mode == "connect":
+            attach()
+            warn("viewer_back", f"viewer at {self.url} reachable again: live from now on, earlier data "
+                                f"only in {record}")
 
 
 def close_quietly(rec: Any) -> None:

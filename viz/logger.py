@@ -148,6 +148,19 @@ class RerunLogger:
                 rr.send_columns(entity, indexes=idx, columns=cols, recording=rec)
         self.rows_sent += batch.rows
 
+    def close(self, timeout_s: float, closed: tuple[int, dict[str, int]] | None = None) -> None:
+        """Flush both streams and end the file: ``closed`` (last seq, message counts) logs ``CLOSED_ENTITY`` as
+        its last message (a footerless file: how a clean stop is told from a kill); the file's sink is then
+        disconnected (with a footer: ``rerun rrd verify`` accepts the file). The viewer's is left to the caller."""
+        for stream in ("viewer", "file"):
+            with contextlib.suppress(Exception):
+                self.flush(stream, timeout_s if stream == "file" else 1.0)
+        file_rec = self.detach("file")
+        if file_rec is not None:
+            if closed is not None:
+                log_closed(file_rec, closed[0], closed[1], timeout_s)
+            file_rec.disconnect()
+
     def flush(self, name: str, timeout_s: float) -> None:
         """Push what the stream holds to its sink (for the file: into the OS, so a SIGKILL cannot lose it)."""
         rec = self.streams.get(name)

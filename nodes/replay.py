@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +30,9 @@ from magrehab.contracts.node_status import final_status_line
 from magrehab.supervisor.input_pairing import EARLIER_SETPOINT_SPAN, KEPT
 from magrehab.viz.raw_messages import MESSAGE_OF_KIND
 from magrehab.viz.recordings import read_recording
-from magrehab.viz.replay import REPLAYED_KINDS, ReplaySchedule, build_schedule, due_s
-from magrehab.viz.replay_flow import WINDOW_SAMPLES, ReplayFlow, inputs_through_event, parse_speed, schedule_line
+from magrehab.viz.replay import REPLAYED_KINDS, ReplaySchedule, build_schedule
+from magrehab.viz.replay_flow import WINDOW_SAMPLES, ReplayFlow, parse_speed, schedule_line
+from magrehab.viz.replay_pacing import ReplayPacer
 
 NODE_NAME = "driver"
 """The replay node's liveliness name: it publishes the samples the driver would."""
@@ -49,25 +49,25 @@ PEERS = ("estimator", "supervisor", "viz")
 PEERS_TIMEOUT_S = 20.0
 SETTLE_S = 0.5
 """After the peers' tokens are seen: time for their subscriber declarations to reach this node."""
-POLL_S = 0.002
 TOPICS = {("events" if k == "event" else k): t for k, t in MESSAGE_OF_KIND.items()}
-BLOCKED_HINT_S = 0.02
-"""Window full this long: say ``inputs_through`` (a missing set-point may be what the supervisor waits for)."""
-PROGRESS_PERIOD_S = 0.2
-"""A ``progress`` stdout line this often: the launcher draws the progress bar from it."""
 
 
 def _say(text: str) -> None:
     print(LINE_PREFIX + text, flush=True)
 
 
-def _wait(node: Any, until: Any, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not until():
-        if node.stopping or time.monotonic() > deadline:
-            return False
-        node.poll(POLL_S)
-    return True
+class _Port:
+    """The node as ``ReplayPacer`` sees it: topics by ``SessionKeys`` attribute name."""
+
+    def __init__(self, node: Any) -> None:
+        self.node, self.poll, self.flush_bundle = node, node.poll, node.flush_bundle
+
+    @property
+    def stopping(self) -> bool:
+        return self.node.stopping
+
+    def publish(self, topic: str, message: Any) -> None:
+        self.node.publish(getattr(self.node.keys, topic), message)
 
 
 def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window: int,
@@ -76,6 +76,7 @@ def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window
     keys = node.keys
     node.bundle_as(BUNDLE_SENDER)
     flow = ReplayFlow(window)
+    pacer = ReplayPacer(_Port(node), flow, say=_say)
     node.subscribe(keys.command, Command, flow.on_command, bundled=True)
     # Not the estimates: a command per estimate says as much, and each subscription costs the pipeline CPU.
     node.subscribe(keys.supervisor_state, SupervisorState, flow.on_state)
@@ -83,57 +84,13 @@ def replay(node: Any, schedule: ReplaySchedule, speed: float, loop: bool, window
         node.publisher(getattr(keys, topic), TOPICS[topic])
     alive: set[str] = set()
     node.watch_liveliness(lambda name, up: alive.add(name) if up else alive.discard(name))
-    if not _wait(node, lambda: all(p in alive for p in PEERS), PEERS_TIMEOUT_S):
+    if not pacer.wait(lambda: all(p in alive for p in PEERS), PEERS_TIMEOUT_S):
         _say(f"error: peers not up: {', '.join(p for p in PEERS if p not in alive)}")
         return 1
-    _wait(node, lambda: False, SETTLE_S)
-
-    def say_through() -> None:
-        seq = flow.through_to_say()
-        if seq is not None:
-            node.publish(keys.events, inputs_through_event(seq, time.time_ns()))
-
+    pacer.wait(lambda: False, SETTLE_S)
     node.start_bundle()  # samples, set-points and truth go out BUNDLE_MAX_SAMPLES samples to a put
     _say("start")
-    t_start = time.monotonic()
-    next_report = t_start + PROGRESS_PERIOD_S
-    for _k, item in schedule.passes(loop):
-        if node.stopping:
-            break
-        if item.topic == "sample":
-            due = t_start + due_s(item.device_time_us, schedule.first_time_us, speed)
-            if flow.bundle_due(time.monotonic() < due):
-                node.flush_bundle()  # full, or about to wait: what is collected must be out first
-                flow.bundled = 0
-            while time.monotonic() < due and not node.stopping:
-                node.poll(min(POLL_S, max(0.0, due - time.monotonic())))
-            if not flow.room() and not _wait(node, flow.room, BLOCKED_HINT_S):
-                say_through()
-                _wait(node, flow.room, math.inf)
-        elif item.barrier:
-            node.flush_bundle()
-            flow.bundled = 0
-            say_through()
-            _wait(node, lambda d=flow.last_seq: flow.decided_through(d), drain_timeout_s)
-            flow.barriers += 1
-            node.publish(getattr(keys, item.topic), item.message)
-            _wait(node, lambda b=flow.barriers: flow.barriers_applied >= b, drain_timeout_s)
-            continue
-        node.publish(getattr(keys, item.topic), item.message)
-        if item.topic == "sample":
-            flow.sample_sent(item.seq)
-            if flow.published % 16 == 0:
-                node.poll(0.0)
-            now = time.monotonic()
-            if now >= next_report:
-                _say(flow.progress_line(schedule, now - t_start))
-                next_report = now + PROGRESS_PERIOD_S
-    node.flush_bundle(keep_bundling=False)
-    t_published = time.monotonic()
-    say_through()
-    drained = _wait(node, flow.drained, drain_timeout_s)
-    wall_s = max(time.monotonic() - t_start, 1e-9)
-    _say(flow.done_line(schedule, t_published - t_start, wall_s, drained))
+    drained = pacer.publish(schedule, speed, loop, drain_timeout_s)
     if not flow.complete(drained):
         _say("warning: not every published sample was estimated and commanded in time")
     return 0 if flow.complete(drained) else 1

@@ -9,8 +9,10 @@ keeps up. Why several streams of one recording id: the file and the live viewer 
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
-from datetime import timedelta
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from magrehab.viz.decimate import LIVE_AS_IS, LIVE_PLOTS, live_entity
 from magrehab.viz.mapping import Batch, Columns, DisplayLimits, RailFrame, RailGeometry, TextRows
+from magrehab.viz.recordings import CLOSED_ENTITY
 
 APP_ID = "magrehab"
 SAMPLE_TIMELINE = "sample"
@@ -69,8 +72,19 @@ def open_stream(recording_id: str, sink: rr.FileSink | rr.GrpcSink,
     return rec
 
 
-def file_sink(path: Path) -> rr.FileSink:
-    return rr.FileSink(str(path))
+def file_sink(path: Path, footer: bool = True) -> rr.FileSink:
+    """``footer=False``: no RRD footer, so no in-memory manifest entry per chunk until the end (flat memory in
+    long sessions; the viz node's docstring); Rerun warns once about it on stderr: expected."""
+    return rr.FileSink(str(path)) if footer else rr.FileSink(str(path), write_footer=False)
+
+
+def log_closed(rec: rr.RecordingStream, last_seq: int, counts: dict[str, int], timeout_s: float) -> None:
+    """``CLOSED_ENTITY``, flushed: everything before it in the file is the whole session."""
+    text = json.dumps({"closed_utc": datetime.now(UTC).isoformat(timespec="seconds"), "last_seq": last_seq,
+                       "counts": dict(counts)})
+    with contextlib.suppress(Exception):
+        rec.log(CLOSED_ENTITY, rr.TextDocument(text, media_type="text/plain"), static=True)
+        rec.flush(timeout_sec=timeout_s)
 
 
 def grpc_sink(url: str) -> rr.GrpcSink:
@@ -133,6 +147,19 @@ class RerunLogger:
             for entity, idx, cols in sends:
                 rr.send_columns(entity, indexes=idx, columns=cols, recording=rec)
         self.rows_sent += batch.rows
+
+    def close(self, timeout_s: float, closed: tuple[int, dict[str, int]] | None = None) -> None:
+        """Flush both streams and end the file: ``closed`` (last seq, message counts) logs ``CLOSED_ENTITY`` as
+        its last message (a footerless file: how a clean stop is told from a kill); the file's sink is then
+        disconnected (with a footer: ``rerun rrd verify`` accepts the file). The viewer's is left to the caller."""
+        for stream in ("viewer", "file"):
+            with contextlib.suppress(Exception):
+                self.flush(stream, timeout_s if stream == "file" else 1.0)
+        file_rec = self.detach("file")
+        if file_rec is not None:
+            if closed is not None:
+                log_closed(file_rec, closed[0], closed[1], timeout_s)
+            file_rec.disconnect()
 
     def flush(self, name: str, timeout_s: float) -> None:
         """Push what the stream holds to its sink (for the file: into the OS, so a SIGKILL cannot lose it)."""

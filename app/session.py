@@ -360,13 +360,7 @@ class SessionLauncher:
         if opts.composed:
             return self._start_composed()
         if opts.sim:
-            link = self.run_dir / "device"
-            extra = [f"--link={link}"]
-            if opts.scenario is not None:
-                extra.append(f"--scenario={opts.scenario}")
-            if opts.rate_hz is not None:
-                extra.append(f"--rate={opts.rate_hz:g}")
-            sim = self._launch("sim", extra)
+            sim, link = self._launch_sim()
         self._launch("estimator", [])
         self._launch("supervisor", self._supervisor_args())
         # Before the driver: the scheduler answers every sample from the first (idle set-points until the
@@ -396,13 +390,7 @@ class SessionLauncher:
         opts = self.opts
         port = opts.port
         if opts.sim:
-            link = self.run_dir / "device"
-            extra = [f"--link={link}"]
-            if opts.scenario is not None:
-                extra.append(f"--scenario={opts.scenario}")
-            if opts.rate_hz is not None:
-                extra.append(f"--rate={opts.rate_hz:g}")
-            sim = self._launch("sim", extra)
+            sim, link = self._launch_sim()
             line = sim.wait_stdout_line(SIM_DEVICE_PREFIX, SIM_START_TIMEOUT_S)
             if line is None:
                 self.outcome.reason = "the simulator did not announce its device"
@@ -419,6 +407,17 @@ class SessionLauncher:
         self.status.started_s = self._protocol_started_s
         self._say(f"all nodes up (composed: one control loop); protocol {opts.protocol.name} started")
         return True
+
+    def _launch_sim(self) -> tuple[Any, Path]:
+        """The simulator on a pty linked at ``run_dir/device``: (its process, the link)."""
+        opts = self.opts
+        link = self.run_dir / "device"
+        extra = [f"--link={link}"]
+        if opts.scenario is not None:
+            extra.append(f"--scenario={opts.scenario}")
+        if opts.rate_hz is not None:
+            extra.append(f"--rate={opts.rate_hz:g}")
+        return self._launch("sim", extra), link
 
     def _start_viz(self) -> bool:
         """The recorder first (viewer line echoed), so it is alive before any sample flows."""

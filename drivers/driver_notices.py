@@ -59,9 +59,9 @@ def reset(sent: bool) -> Notice:
         Notice("reset_not_sent", "warning", "RESET not sent: port down")
 
 
-def inject_refused(kind: str) -> Notice:
-    return Notice("inject_refused", "warning", f"inject {kind} refused: real hardware "
-                  "(start the driver with --allow-inject to permit it)")
+def inject_refused(kind: str, permit: str = "start the driver with --allow-inject") -> Notice:
+    """``permit``: how to allow it (the composed loop's session says its own flag)."""
+    return Notice("inject_refused", "warning", f"inject {kind} refused: real hardware ({permit} to permit it)")
 
 
 def inject_outcome(kind: str, applied: bool) -> Notice:

@@ -1,9 +1,10 @@
-"""The serial port as the driver node uses it (pyserial): the I/O adapter under the node, no decisions.
+"""The serial port as the driver node and the control loop use it (pyserial): I/O adapters, no decisions.
 
 ``PortLink`` opens the port (``serial.serial_for_url``: plain paths, ``loop://``, ``socket://``), reads what is
 there, writes whole frames under a lock (never interleaved) and surfaces every failure as an exception;
-``serve_port`` is the reader thread's loop around it. What a lost or unopenable port means — events, backoff,
-the link fault — is ``drivers/link_watch.py``'s and the driver core's; the loop only asks how long to wait.
+``serve_port`` is the reader thread's loop around it; ``LoopPort`` is the control loop's (one thread, no lock).
+What a lost or unopenable port means — events, backoff, the link fault — is ``drivers/link_watch.py``'s and the
+driver core's; the loop only asks how long to wait.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ WRITE_TIMEOUT_S = 0.300
 """A write blocked this long means the device is not reading: past its own 250 ms command timeout, and past
 the host stalls of this machine (up to ~130 ms seen), which a 100 ms timeout took for a lost cable."""
 LINK_ERRORS = (serial.SerialException, OSError, ValueError)
+READ_CHUNK = 4096
+"""Most bytes ``LoopPort`` reads at once."""
 
 
 class PortLink:
@@ -79,6 +82,60 @@ class PortLink:
     def close(self) -> None:
         with self._write_lock:
             port, self._port = self._port, None
+        if port is not None:
+            with contextlib.suppress(*LINK_ERRORS):
+                port.close()
+
+
+class LoopPort:
+    """The serial port as the composed control loop uses it (nodes/control.py): open, wait-and-read (``select``,
+    at most ``wait_max_s``), write whole frames; no lock (one writer at a time in practice: the loop, or the
+    watchdog while the loop is stuck)."""
+
+    def __init__(self, url: str, baud: int, wait_max_s: float) -> None:
+        self.url, self.baud, self.wait_max_s = url, baud, wait_max_s
+        self.port: serial.SerialBase | None = None
+        self.fd: int | None = None
+        self.broken: str | None = None
+
+    @property
+    def is_open(self) -> bool:
+        return self.port is not None
+
+    def open(self) -> None:
+        self.port = serial.serial_for_url(self.url, baudrate=self.baud, timeout=self.wait_max_s,
+                                          write_timeout=WRITE_TIMEOUT_S)
+        try:
+            self.fd = self.port.fileno()
+        except (AttributeError, OSError, ValueError, serial.SerialException):
+            self.fd = None  # pyserial URL handlers: their own timed read
+        self.broken = None
+
+    def read(self, timeout_s: float) -> bytes:
+        """What arrived within ``timeout_s`` (b"" if nothing); raises on a lost port."""
+        port, fd = self.port, self.fd
+        if port is None:
+            raise serial.SerialException("port closed")
+        if self.broken:
+            raise serial.SerialException(self.broken)
+        if fd is None:
+            return port.read(port.in_waiting or 1)
+        if not select.select((fd,), (), (), timeout_s)[0]:
+            return b""
+        data = os.read(fd, READ_CHUNK)
+        if not data:
+            raise serial.SerialException("device closed the port")
+        return data
+
+    def write(self, frame: bytes) -> bool:
+        port = self.port
+        if port is None or self.broken:
+            return False
+        self.broken = try_write(port, frame)
+        return not self.broken
+
+    def close(self) -> None:
+        port, self.port, self.fd = self.port, None, None
         if port is not None:
             with contextlib.suppress(*LINK_ERRORS):
                 port.close()

@@ -18,7 +18,9 @@ from magrehab.contracts.paths import DEFAULT_PROTOCOL
 from magrehab.drivers import protocol as proto
 from magrehab.drivers.driver_core import DriverCore, DriverLimits
 from magrehab.estimation.estimator import DualEstimator
-from magrehab.nodes.control import ControlLoop, LoopWatchdog, Outbox, ThreadSched
+from magrehab.nodes.control_loop import ControlLoop
+from magrehab.nodes.loop_outbox import Outbox
+from magrehab.nodes.loop_watchdog import LoopWatchdog, ThreadSched
 from magrehab.scheduler.protocol_file import load_protocol
 from magrehab.scheduler.trajectory import TrajectoryScheduler
 from magrehab.supervisor.supervisor_core import LOOP_DEADLINE, SupervisorCore
@@ -141,12 +143,12 @@ def test_a_missed_loop_deadline_stops_the_motor_and_latches_a_fault_until_an_ope
     counts = math.floor(0.35 / params.encoder_m_per_count)
 
     def sample(seq: int) -> None:
-        loop._on_bytes(proto.encode(proto.Sample(1000 + 5000 * seq, seq, counts, 385, proto.LASER_VALID, 7, 0,
+        loop.cycle.received(proto.encode(proto.Sample(1000 + 5000 * seq, seq, counts, 385, proto.LASER_VALID, 7, 0,
                                                  1.5, proto.FLAG_SIMULATED, 0)))
 
     for seq in range(60):
         sample(seq)
-    assert str(loop.supervisor.state) == "running" and _frames(port)[-1].enable  # moving
+    assert str(loop.cycle.supervisor.state) == "running" and _frames(port)[-1].enable  # moving
     written = len(port.frames)
     dog = LoopWatchdog(loop, deadline_s=0.03)
     dog.start()
@@ -161,7 +163,7 @@ def test_a_missed_loop_deadline_stops_the_motor_and_latches_a_fault_until_an_ope
     sample(60)  # the loop runs again
     after = _frames(port)[written + 1:]
     assert after and all(not c.enable and c.velocity_mps == 0.0 for c in after)
-    assert str(loop.supervisor.state) == "fault" and LOOP_DEADLINE in loop.supervisor.active_faults
+    assert str(loop.cycle.supervisor.state) == "fault" and LOOP_DEADLINE in loop.cycle.supervisor.active_faults
     states = [m for _, m in loop.outbox.items if isinstance(m, bus.SupervisorState)]
     assert states[-1].state == "fault" and LOOP_DEADLINE in states[-1].faults
     assert any(isinstance(m, bus.Event) and LOOP_DEADLINE in m.text and m.source == "supervisor"
@@ -169,8 +171,8 @@ def test_a_missed_loop_deadline_stops_the_motor_and_latches_a_fault_until_an_ope
     for seq in range(61, 100):
         sample(seq)
     assert all(not c.enable for c in _frames(port)[written + 1:])  # latched: nothing moves by itself
-    loop._on_control(bus.Control(action="reset", wall_ns=0))
-    assert LOOP_DEADLINE not in loop.supervisor.active_faults and str(loop.supervisor.state) != "fault"
+    loop.cycle.handle(bus.Control(action="reset", wall_ns=0))
+    assert LOOP_DEADLINE not in loop.cycle.supervisor.active_faults and str(loop.cycle.supervisor.state) != "fault"
 
 
 def _launcher(tmp_path: Path) -> SessionLauncher:

@@ -1,0 +1,80 @@
+"""The composed loop's publisher queue: the loop thread appends, a side thread of its own publishes to the bus.
+
+Bounded and drop-oldest (a full queue drops the oldest message and counts it: ``publish_dropped`` in the
+``control`` node status), and lock-free for the producer: a CPython deque append is atomic, and one byte into
+a pipe wakes the publisher once per cycle.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import os
+import threading
+from typing import Any
+
+from magrehab.contracts.bus import Node
+
+OUTBOX_MAX = 4096
+"""Messages the publisher queue holds (~0.6 s of a 1 kHz session's ~6 messages per sample)."""
+
+
+class Outbox:
+    """Bounded, drop-oldest, lock-free for the producer (the loop): ``put`` never blocks, a side thread publishes."""
+
+    def __init__(self, node: Node, maxlen: int = OUTBOX_MAX) -> None:
+        self.node = node
+        self.items: collections.deque[tuple[str, Any]] = collections.deque(maxlen=maxlen)
+        self.maxlen = maxlen
+        self.dropped = 0
+        self.high_water = 0
+        self.published = 0
+        self.errors = 0
+        self._rfd, self._wfd = os.pipe()
+        os.set_blocking(self._wfd, False)
+        self._closing = False
+        self.native_id: int | None = None
+        """The publisher thread's kernel id (``LoopWatchdog``: it may hold the GIL the loop waits for)."""
+        self._thread = threading.Thread(target=self._run, name="publisher", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def put(self, key: str, msg: Any) -> None:
+        items = self.items
+        n = len(items)
+        if n >= self.maxlen:
+            self.dropped += 1  # the deque drops the oldest itself
+        elif n >= self.high_water:
+            self.high_water = n + 1
+        items.append((key, msg))
+
+    def wake(self) -> None:
+        """Once per cycle, after the cycle's puts: one byte into a pipe (no lock; full pipe = already awake)."""
+        with contextlib.suppress(BlockingIOError, OSError):
+            os.write(self._wfd, b"\0")
+
+    def _run(self) -> None:
+        self.native_id = threading.get_native_id()
+        items, publish, rfd = self.items, self.node.publish, self._rfd
+        while True:
+            with contextlib.suppress(OSError):
+                os.read(rfd, 4096)
+            while items:
+                key, msg = items.popleft()
+                try:
+                    publish(key, msg)
+                    self.published += 1
+                except Exception:  # the bus going away at shutdown must not kill the thread
+                    self.errors += 1
+            if self._closing:
+                return
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Publish what is queued, then stop the thread."""
+        self._closing = True
+        self.wake()
+        self._thread.join(timeout_s)
+        for fd in (self._rfd, self._wfd):
+            with contextlib.suppress(OSError):
+                os.close(fd)

@@ -41,7 +41,7 @@ _SUPERVISOR_OUT = ("command", "supervisor_state", "events", "control")
 NODES: tuple[NodeSpec, ...] = (
     NodeSpec("sim", "magrehab.app.cli", "`drivers/sim/firmware.py` `SimulatedFirmware` (simulation only)",
              subscribes=("inject",), publishes=("truth", "events"), lead=("sim",)),
-    NodeSpec("control", "magrehab.nodes.control", "the four below in one loop thread (docs/control-loop.md)",
+    NodeSpec("control", "magrehab.nodes.control", "`nodes/control_cycle.py` `ControlCycle` (the four below)",
              subscribes=("control", "inject"),
              publishes=("sample", "device_event", "link_status", "estimate", "setpoint", "command",
                         "supervisor_state", "control", "events")),

@@ -6,8 +6,8 @@ supervisor would send comes back to the firmware as a COMMAND — so the closed 
 deterministic and as fast as the CPU allows. The ground truth comes from the firmware core's
 simulation-only ``truth()``.
 
-RMSE is reported over the whole run and over coupled periods only: the true |x1 − x2| below the critical
-offset and more than ``COUPLED_SETTLE_S`` after it was last above (a detachment and its recapture are not
+RMSE is reported over the whole run and over coupled periods only: the true |x1 − x2| below the true plant's
+critical offset and more than ``COUPLED_SETTLE_S`` after it was last above (a detachment and its recapture are not
 what an estimator of a coupled platform is judged on). ``follow_baseline`` is the trivial "x2 = x1"
 (the encoder's position), which any estimator must beat.
 """
@@ -90,7 +90,9 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     mode_switches = 0
     command_seq = 0
     samples = 0
-    tracker = CoupledTracker(estimator.model.critical_offset_m)  # definitions shared with `magrehab report`
+    # "True" detachment: past the *true* plant's critical offset (the scenario's mismatch applied), not the
+    # believed one; definitions shared with `magrehab report`.
+    tracker = CoupledTracker(fw.plant.model.critical_offset_m)
     n_ticks = round(duration_s * params.firmware.physics_rate_hz)
     # Without a fixed duration, run until the protocol is done (its last move may settle late), within a cap.
     cap_ticks = n_ticks if scenario.duration_s else round((duration_s + END_CAP_S) * params.firmware.physics_rate_hz)

@@ -4,13 +4,15 @@ The model's peak force and critical offset are the platform file's; a real coupl
 stronger (a weaker magnet, a thicker plate). So no rule here needs the true peak; each reads a change:
 
 - armed: the transmitted force reached ``arm_fraction`` of the model's peak (below the weakest coupling's);
-- collapse: the force fell by ``collapse_drop`` from its maximum within ``collapse_window_s``, fast;
+- collapse: the force fell by ``collapse_drop`` from its maximum within ``collapse_window_s``, and its
+  steepest fall over ``steepest_window_s`` was fast (a tail being slid down, not a load let go);
 - top mass gone: the bottom magnet's force balance (motor force − m1·a1 − b1·v1, the coupling force) fell
   below ``gone_fraction`` of that maximum within ``gone_window_s``: the bottom magnet moves alone (used
   while the laser is not healthy: with it, the laser rules confirm);
 - laser run: the laser health is ``rejected``/``failed`` (≥ 2 consecutive gate-rejected readings) while
   armed or within ``laser_after_armed_s`` of it: the coupled model and the laser disagree;
-- laser offset: the healthy laser's offset is past the critical offset;
+- laser offset: the healthy laser's offset is past the critical offset and the force no longer holds (below
+  the arming level, or down by ``collapse_drop`` from its crest);
 - pre-alarm: the force reached ``prealarm_fraction`` of the limit, the adapted peak when lower than the
   model's, never higher (the model-based warning: slower motion).
 
@@ -33,38 +35,31 @@ class EvidenceTuning:
     # 0.5 leaves room for the force balance's lag, and is 7 N on this platform: above a resting arm's
     # 1–3 N RMS push plus friction (≤ 3 N).
     arm_fraction: float = 0.65
-    # Collapse: a drop of 20 % from the maximum of the last 60 ms. The slowest parting of the sweep (a spasm
-    # that only just parts, 4–5 cm/s of relative speed) loses 20 % within ~50 ms of the crossing; a spasm
-    # released by a coupling that held it (half-sine ≥ 0.25 s) loses 20 % in ≥ 0.05 s from a flat top too:
-    # so the window starts at the maximum and the drop must also be fast (``collapse_min_rate``).
+    # Collapse: a drop of 35 % from the maximum of the last 50 ms. Past the true peak the force follows the tail
+    # F = Fp/(1+u²)², u = (|D| − Dp)/L: 35 % is u ≈ 0.45, ~2 mm past the crossing (L ≈ 4.3 mm).
     collapse_drop: float = 0.35
     collapse_window_s: float = 0.050
-    # ... at a mean rate of at least this fraction of the maximum per second over the fall from it.
-    collapse_min_rate_per_s: float = 7.0
+    # ... and the steepest fall over 20 ms at least this fraction of the crest per second. The tail is steepest
+    # at u = 1/√3, at 0.97·Fp·w/L: 15/s is a relative speed w ≈ 7 cm/s there, which partings of the sweep
+    # exceed (they accelerate: the load the coupling no longer holds pushes the top magnet off; 24–66/s
+    # measured). A held load let go falls at its own pace: a 0.2–0.4 s half-sine spasm ending loses at most
+    # π/T of its amplitude per second, a relaxing limb less; measured ≤ 13/s on held spasms.
+    steepest_window_s: float = 0.020
+    steepest_min_rate_per_s: float = 15.0
     # Top mass gone: the balance below 25 % of its maximum of the last 100 ms. The parting's tail reaches 25 %
     # at u = 1 (one tail length, ~5 mm past the peak): ≤ 0.1 s at the slowest parting; a push at the
     # voluntary band's top (1.5 Hz) takes 0.14 s from its crest to 25 %.
     gone_fraction: float = 0.25
     gone_window_s: float = 0.100
-    # Only without a healthy laser: with one, a parting is confirmed by the laser within ~0.1 s, and a tensed
-    # arm letting go after a held spasm looks the same to the force alone (shipped spasm scenarios).
+    # Only without a healthy laser: with one, the laser rules confirm a parting within ~0.1 s.
     # ... and not for this long after a reset (a re-attachment, an operator reset): the resumed motion drags an
-    # arm still tense from the spasm, 10–12 N that drop to ~1 N within 0.1 s once it follows (shipped spasm
-    # scenarios); collapse, laser run and laser offset stay on.
+    # arm still tense from the spasm; collapse, laser run and laser offset stay on.
     gone_holdoff_s: float = 2.0
-    # ... and meanwhile, or while the laser is healthy (its rules confirm a weak coupling's parting), a collapse
-    # counts only from a crest of at least this fraction of the model's peak.
-    holdoff_min_crest_fraction: float = 0.8
     # Both measure the fall from a *peak*: the window's maximum must also be (within 3 %) the maximum of the
     # last 150 ms, that is a crest the force rose to, not the far edge of a slope it is already sliding down
     # (a push's steepest fall loses 25 % in 60 ms, but only after its crest, which lies farther back).
     peak_window_s: float = 0.150
     peak_tolerance: float = 0.03
-    # The collapse may be asked to last this long (the coupled mode rings at ~23 Hz after a held spasm's
-    # release and a ringing force comes back within half a period; a parted one does not). Off: one sample
-    # (5 ms) of hold already cost the 50 ms budget on a blocked-laser parting, and did not remove the sweep's
-    # false collapses (Kd × 1.3), which stay down.
-    collapse_hold_s: float = 0.0
     # A laser run counts only once the force has fallen to ``gone_fraction`` of its maximum since armed
     # (with 10 % outliers, two rejected readings in a row happen about once a minute while coupled).
     # Laser run: rejected readings count within this long after the force was armed (a parting's top magnet
@@ -76,6 +71,9 @@ class EvidenceTuning:
     # Laser offset confirmation: the healthy sensor-based offset past this × the critical offset. Not 1.0: on
     # a coupling stronger than the model the filter's offset overstates the true one by up to 1/1.3 (a held
     # spasm reads 3.8 mm for a true 3.0); a parting is 10+ mm apart within ~0.1 s, so 25 % costs ~5 ms.
+    # It also needs the force not holding (below the arming level, or down by ``collapse_drop`` from its
+    # crest): a load above the model's peak that a stronger coupling holds throws the filter over its model's
+    # peak (an offset of 10 mm for a true 2.6).
     laser_offset_factor: float = 1.25
 
 
@@ -104,8 +102,6 @@ class DetachmentEvidence:
         self._gone_after_us = 0
         self._laser_seen_apart = False
         self._armed_max_n = 0.0
-        self._collapse_since_us: int | None = None
-        self._collapse_peak_n = 0.0
         self.since_max_s = math.inf
 
     def set_limit(self, adapted_peak_n: float) -> None:
@@ -117,13 +113,7 @@ class DetachmentEvidence:
         self._holdoff_pending = True
         self._history.clear()
         self._armed_us = None
-        self._collapse_since_us = None
         self.since_max_s = math.inf
-
-    @property
-    def collapsing(self) -> bool:
-        """A collapse is under way (waiting for ``collapse_hold_s``)."""
-        return self._collapse_since_us is not None
 
     @property
     def armed(self) -> bool:
@@ -140,7 +130,10 @@ class DetachmentEvidence:
     def step(self, t_us: int, force_n: float, laser_health: str, laser_offset_m: float | None) -> Evidence:
         t = self.tuning
         f = abs(force_n)
-        past = laser_offset_m is not None and abs(laser_offset_m) > t.laser_offset_factor * self.critical_offset_m
+        holding = f >= t.arm_fraction * self.model_peak_n \
+            and f > (1.0 - t.collapse_drop) * self._window_max(t_us, t.peak_window_s)[0]
+        past = laser_offset_m is not None and not holding \
+            and abs(laser_offset_m) > t.laser_offset_factor * self.critical_offset_m
         if laser_offset_m is not None and not past:
             self._laser_seen_apart = False
         if past and not self._laser_seen_apart:  # once per parting: apart until the laser sees them together
@@ -174,20 +167,11 @@ class DetachmentEvidence:
         crest = (1.0 - t.peak_tolerance) * self._window_max(t_us, t.peak_window_s)[0]
         peak, peak_us = self._window_max(t_us, t.collapse_window_s)
         self.since_max_s = since = (t_us - peak_us) * 1e-6
-        if self._collapse_since_us is not None:
-            if f > (1.0 - t.collapse_drop) * self._collapse_peak_n:
-                self._collapse_since_us = None  # it came back: ringing, not a parting
-            elif (t_us - self._collapse_since_us) * 1e-6 >= t.collapse_hold_s:
-                return self._confirm("collapse", f"coupling force collapsed {self._collapse_peak_n:.1f} → "
-                                     f"{f:.1f} N and stayed down")
-        elif peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak \
-                and (peak - f) / peak / since >= t.collapse_min_rate_per_s \
-                and (peak >= t.holdoff_min_crest_fraction * self.model_peak_n
-                     or (t_us >= self._gone_after_us and laser_health != "ok")):
-            self._collapse_since_us, self._collapse_peak_n = t_us, peak
-            if t.collapse_hold_s <= 0:
+        if peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak:
+            rate = self._steepest_fall_n_per_s(peak_us, t.steepest_window_s) / peak
+            if rate >= t.steepest_min_rate_per_s:
                 return self._confirm("collapse", f"coupling force collapsed {peak:.1f} → {f:.1f} N in "
-                                     f"{since * 1000:.0f} ms")
+                                     f"{since * 1000:.0f} ms (steepest {rate:.0f}/s)")
         peak, peak_us = self._window_max(t_us, t.gone_window_s)
         if peak >= max(arm_n, crest) and f <= t.gone_fraction * peak and t_us >= self._gone_after_us \
                 and laser_health != "ok":
@@ -198,8 +182,19 @@ class DetachmentEvidence:
                                  f"force of {arm_n:.1f} N or more")
         return Evidence(None, prealarm, True, "")
 
+    def _steepest_fall_n_per_s(self, since_us: int, window_s: float) -> float:
+        """The force's largest fall over ``window_s`` after ``since_us``, per second of the window."""
+        w_us = int(window_s * 1e6)
+        pts = [(tu, f) for tu, f in self._history if tu >= since_us]
+        best = 0.0
+        for i, (ti, fi) in enumerate(pts):
+            for tj, fj in pts[i + 1:]:
+                if tj - ti > w_us:
+                    break
+                best = max(best, fi - fj)
+        return best / window_s
+
     def _confirm(self, kind: str, reason: str) -> Evidence:
         self._armed_us = None
-        self._collapse_since_us = None
         self._rearm = True
         return Evidence(kind, False, False, reason)

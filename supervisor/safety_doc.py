@@ -70,12 +70,12 @@ coupling's peak known (docs/detection.md has the table, the derivations and the 
   never higher) (→ `warning`: the motor slows), cleared below
   {prealarm_clear_fraction:.0%} once disarmed;
 - confirmed when, armed, the force **collapses** by {collapse_drop:.0%} from its maximum within
-  {collapse_window_ms:.0f} ms (at ≥ {collapse_min_rate_per_s:.0f}× the maximum per second), or falls below
-  {gone_fraction:.0%} of it within {gone_window_ms:.0f} ms (the bottom magnet moving without the top one), or the
+  {collapse_window_ms:.0f} ms (steepest {steepest_window_ms:.0f} ms fall ≥ {steepest_min_rate_per_s:.0f}× it per s),
+  or falls below {gone_fraction:.0%} of it within {gone_window_ms:.0f} ms (the bottom magnet moving alone), or the
   laser's innovations are rejected (≥ 2 readings in a row) within {laser_after_armed_ms:.0f} ms of being armed,
   the force down to {gone_fraction:.0%} of its maximum since;
 - or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
-  offset.
+  offset and the force no longer holds (disarmed, or down {collapse_drop:.0%} from its crest).
 
 Detection runs in every state (`idle`, `paused`, `done`, `fault` and `estop` included): a detachment there
 is reported as an event; where the state allows it the supervisor goes to `recovering`, and a latched state
@@ -110,7 +110,8 @@ def render() -> str:
     w, r, a = WatchdogTuning(), RecoveryTuning(), ArbiterTuning()
     e = w.evidence
     values = {**dataclasses.asdict(e), **dataclasses.asdict(r),
-              "collapse_window_ms": e.collapse_window_s * 1000, "gone_window_ms": e.gone_window_s * 1000,
+              "collapse_window_ms": e.collapse_window_s * 1000,
+              "steepest_window_ms": e.steepest_window_s * 1000, "gone_window_ms": e.gone_window_s * 1000,
               "laser_after_armed_ms": e.laser_after_armed_s * 1000,
               "max_position_sigma_mm": r.max_position_sigma_m * 1000,
               "warning_factor": a.warning_speed_factor}

@@ -209,6 +209,10 @@ class SupervisorCore:
             if self._fire(Trigger.DETACHED, t_us, why):
                 self.recovery.start(t_us)
                 self._actions.append(("pause", None))
+        elif verdict == "detached" and self.state != State.RECOVERING and "recovery" in self.active_faults:
+            # A failed recovery's fault latched: the magnets are already believed apart, and the armrest swinging
+            # back over the bottom magnet is the same detachment, not a new one. Remembered, not reported again.
+            self.detached_while_still = why
         elif verdict == "detached" and self.state != State.RECOVERING \
                 and self._fire(Trigger.DETACHED, t_us, f"{why} (while {self.state}: no motion commanded)"):
             # Nothing moves: reported (an event, the state kept) and remembered for the next resume/reset.

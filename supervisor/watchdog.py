@@ -86,7 +86,7 @@ class DetachmentWatchdog:
         if not self.warning and ev.prealarm:
             self.warning = True
             return "prealarm", f"coupling force {f:.1f} N ≥ {self.prealarm_n:.1f} N (pre-alarm)"
-        if self.warning and math.isfinite(f) and f < self.clear_n and not self.evidence.collapsing:  # a push
+        if self.warning and math.isfinite(f) and f < self.clear_n:  # a push
             self.warning = False
             return "prealarm_clear", f"coupling force back to {f:.1f} N"
         return None, ""

@@ -8,7 +8,8 @@ Three parts, all deterministic from the scenario's seed:
 - spasms: smooth half-sine force pulses (scenario-driven or injected at run time). A spasm is a reflex
   contraction about the arm's current posture, so from its onset until the arm has settled the limb's
   passive stiffness pulls the armrest back towards where the spasm began: the armrest travels a bounded
-  distance (~10 cm for 20–30 N, DESIGN.md §6) instead of flying to the end of the rail.
+  distance (~10 cm for 20–30 N, DESIGN.md §6) instead of flying to the end of the rail; then it relaxes
+  over ``SPASM_RELAX_S``.
 The hand's *weight* is not a force here: it adds mass and normal load, which SimulatedPlant already takes as
 ``hand_load_kg``.
 """
@@ -39,6 +40,11 @@ SPASM_ARM_DAMPING_NS_PER_M = 20.0
 
 SPASM_SETTLE_S = 1.5
 """How long after a spasm's pulse the limb keeps pulling back to its posture before relaxing again."""
+
+SPASM_RELAX_S = 0.3
+"""Assumed: the tensed limb's pull-back then fades (raised cosine) over this long, not in one tick: skeletal
+muscle takes ~0.1 s to halve its force after a sustained contraction (half-relaxation times 50–150 ms) and a
+few tenths of a second to let go fully. A 10 N step release in 1 ms is not something a limb does."""
 
 # A separate stream of the scenario's seed, so adding a sensor does not change the patient's forces.
 PATIENT_SEED_STREAM = 1
@@ -96,9 +102,11 @@ class PatientModel:
                 self._tense_until_s = max(self._tense_until_s, s.at_s + s.duration_s + SPASM_SETTLE_S)
                 force += s.force_n * math.sin(math.pi * (t_s - s.at_s) / s.duration_s)
         if self._posture_m is not None:
-            if t_s < self._tense_until_s:
-                force -= (SPASM_ARM_STIFFNESS_N_PER_M * (x2_m - self._posture_m)
-                          + SPASM_ARM_DAMPING_NS_PER_M * v2_mps)
+            relaxed_s = t_s - self._tense_until_s
+            if relaxed_s < SPASM_RELAX_S:
+                tension = 1.0 if relaxed_s <= 0 else 0.5 * (1.0 + math.cos(math.pi * relaxed_s / SPASM_RELAX_S))
+                force -= tension * (SPASM_ARM_STIFFNESS_N_PER_M * (x2_m - self._posture_m)
+                                    + SPASM_ARM_DAMPING_NS_PER_M * v2_mps)
             else:
                 self._posture_m = None
         return force

@@ -1,5 +1,6 @@
 """The mismatch sweep (scenarios/mismatch, docs/detection.md): the detector and the adaptation on platforms
-that are not the platform file. Deterministic in-process evaluate runs (~2–3 min of CPU in all)."""
+that are not the platform file, on the committed sweep and on one the thresholds were never looked at with
+(``UNSEEN_SEED``). Deterministic in-process evaluate runs (~2 min of CPU each)."""
 
 import json
 import subprocess
@@ -12,6 +13,15 @@ from magrehab.contracts.paths import SCENARIOS_DIR
 from magrehab.drivers.sim.scenario_gen import MISMATCH_FAMILIES, write_mismatch_family
 
 EXE = str(Path(sys.executable).parent / "magrehab")
+# A sweep written fresh by the generator: not the committed one (1414), nor one the detector was tuned on.
+UNSEEN_SEED = 5150
+
+
+def _evaluate(path: Path) -> dict:
+    r = subprocess.run([EXE, "evaluate", str(path), "--jobs", "2", "--json"], capture_output=True, text=True,
+                       timeout=1800)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
 
 
 def test_the_committed_sweep_is_what_the_generator_writes(tmp_path):
@@ -25,10 +35,24 @@ def test_the_committed_sweep_is_what_the_generator_writes(tmp_path):
 
 @pytest.fixture(scope="module")
 def sweep():
-    r = subprocess.run([EXE, "evaluate", str(SCENARIOS_DIR / "mismatch"), "--jobs", "2", "--json"],
-                       capture_output=True, text=True, timeout=1800)
-    assert r.returncode == 0, r.stderr
-    return json.loads(r.stdout)
+    return _evaluate(SCENARIOS_DIR / "mismatch")
+
+
+@pytest.fixture(scope="module")
+def unseen_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("unseen-mismatch")
+    for p in write_mismatch_family(out, seed=UNSEEN_SEED, prefix="unseen"):
+        p.write_text(p.read_text().replace("../../protocols/", str(SCENARIOS_DIR.parent / "protocols") + "/"))
+    return _evaluate(out)
+
+
+def _detection_bar(result: dict) -> list:
+    """What misses the bar: a true detachment (past the true plant's critical offset) not confirmed within
+    50 ms unless the laser was blocked and a fault latched, and every false detachment."""
+    fams = result["summary"]["families"]
+    assert sum(f["detachments"] for f in fams.values()) >= 15
+    return [(name, {k: f[k] for k in ("late", "missed", "false_detachments", "worst_latency_s")})
+            for name, f in fams.items() if f["late"] or f["missed"] or f["false_detachments"]]
 
 
 @pytest.mark.slow

@@ -9,8 +9,9 @@ stronger (a weaker magnet, a thicker plate). So no rule here needs the true peak
 - top mass gone: the bottom magnet's force balance (motor force − m1·a1 − b1·v1, the coupling force) fell
   below ``gone_fraction`` of that maximum within ``gone_window_s``: the bottom magnet moves alone (used
   while the laser is not healthy: with it, the laser rules confirm);
-- laser run: the laser health is ``rejected``/``failed`` (≥ 2 consecutive gate-rejected readings) while
-  armed or within ``laser_after_armed_s`` of it: the coupled model and the laser disagree;
+- laser run: the laser health is ``failed`` (gate-rejected readings for ≥ 0.15 s, no accepted one between)
+  while armed or within ``laser_after_armed_s`` of it, the force down to ``gone_fraction``: the coupled
+  model and the laser disagree for good;
 - laser offset: the healthy laser's offset is past the critical offset and the force no longer holds (below
   the arming level, or down by ``collapse_drop`` from its crest);
 - pre-alarm: the force reached ``prealarm_fraction`` of the limit, the adapted peak when lower than the
@@ -60,8 +61,10 @@ class EvidenceTuning:
     # (a push's steepest fall loses 25 % in 60 ms, but only after its crest, which lies farther back).
     peak_window_s: float = 0.150
     peak_tolerance: float = 0.03
-    # A laser run counts only once the force has fallen to ``gone_fraction`` of its maximum since armed
-    # (with 10 % outliers, two rejected readings in a row happen about once a minute while coupled).
+    # A laser run counts only once the laser has *failed* (not after the first two rejections: with 3–10 %
+    # outliers a rejected pair comes every 4–40 s, and one at a push easing off from the arming level was a
+    # false detachment in a nominal session), and the force has fallen to ``gone_fraction`` of its maximum of
+    # the last ``gone_window_s``.
     # Laser run: rejected readings count within this long after the force was armed (a parting's top magnet
     # is 2–3 cm away ~0.1 s after the crossing, where the gate rejects it).
     laser_after_armed_s: float = 0.25
@@ -101,7 +104,6 @@ class DetachmentEvidence:
         self._holdoff_pending = False
         self._gone_after_us = 0
         self._laser_seen_apart = False
-        self._armed_max_n = 0.0
         self.since_max_s = math.inf
 
     def set_limit(self, adapted_peak_n: float) -> None:
@@ -150,10 +152,7 @@ class DetachmentEvidence:
         if self._rearm:  # after a confirmation: only a new rise to the arming level arms again
             self._rearm = f >= arm_n
         elif f >= arm_n:
-            if self._armed_us is None:
-                self._armed_max_n = 0.0
             self._armed_us = t_us
-        self._armed_max_n = max(self._armed_max_n, f)
         self._history.append((t_us, f))
         horizon_us = t_us - int(max(t.collapse_window_s, t.gone_window_s, t.peak_window_s) * 1e6)
         while self._history[0][0] < horizon_us:
@@ -177,7 +176,7 @@ class DetachmentEvidence:
                 and laser_health != "ok":
             return self._confirm("top_mass_gone", f"bottom magnet moving alone: coupling force {peak:.1f} → "
                                  f"{f:.1f} N in {(t_us - peak_us) * 1e-3:.0f} ms")
-        if laser_health in ("rejected", "failed") and f <= t.gone_fraction * self._armed_max_n:
+        if laser_health == "failed" and f <= t.gone_fraction * peak:
             return self._confirm("laser_run", f"laser rejected within {below_s * 1000:.0f} ms of a coupling "
                                  f"force of {arm_n:.1f} N or more")
         return Evidence(None, prealarm, True, "")

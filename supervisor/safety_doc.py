@@ -72,8 +72,8 @@ coupling's peak known (docs/detection.md has the table, the derivations and the 
 - confirmed when, armed, the force **collapses** by {collapse_drop:.0%} from its maximum within
   {collapse_window_ms:.0f} ms (steepest {steepest_window_ms:.0f} ms fall ≥ {steepest_min_rate_per_s:.0f}× it per s),
   or falls below {gone_fraction:.0%} of it within {gone_window_ms:.0f} ms (the bottom magnet moving alone), or the
-  laser's innovations are rejected (≥ 2 readings in a row) within {laser_after_armed_ms:.0f} ms of being armed,
-  the force down to {gone_fraction:.0%} of its maximum since;
+  laser has failed (readings rejected for ≥ 0.15 s) within {laser_after_armed_ms:.0f} ms of being armed, the force
+  down to {gone_fraction:.0%} of its recent maximum;
 - or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
   offset and the force no longer holds (disarmed, or down {collapse_drop:.0%} from its crest).
 

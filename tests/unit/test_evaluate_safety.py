@@ -61,9 +61,6 @@ def test_unseen_spasm_scenarios(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="KNOWN REGRESSION, not done: the mismatch-robust detector "
-                   "(supervisor/detachment_evidence.py) confirms false detachments in nominal sessions; strict, "
-                   "so the fix that removes them turns this marker into a failure to delete")
 def test_no_false_detachment_in_48_nominal_four_minute_sessions():
     result = _evaluate(SCENARIOS_DIR / "nominal-48")
     assert len(result["scenarios"]) == 48

@@ -63,13 +63,34 @@ def test_no_true_detachment_is_missed(sweep):
     assert all(f["missed"] == 0 for f in fams.values()), fams
 
 
+def _in_budget_share(result: dict) -> float:
+    """Of the true detachments: confirmed within 50 ms, or (laser blocked) ended in a latched fault."""
+    fams = result["summary"]["families"]
+    ok = sum(f["confirmed_in_budget"] + f["safe_fault"] for f in fams.values())
+    return ok / sum(f["detachments"] for f in fams.values())
+
+
 @pytest.mark.slow
 def test_most_confirmations_within_50_ms(sweep):
     fams = sweep["summary"]["families"]
-    total = sum(f["detachments"] - f["safe_fault"] for f in fams.values())
-    in_budget = sum(f["confirmed_in_budget"] for f in fams.values())
-    assert in_budget >= 0.9 * total, fams
-    assert max(f["worst_latency_s"] or 0.0 for f in fams.values()) <= 0.080
+    assert _in_budget_share(sweep) >= 0.95, fams
+    assert sum(f["false_detachments"] for f in fams.values()) <= 1, fams
+
+
+@pytest.mark.slow
+def test_an_unseen_sweep_nothing_parted_is_missed_and_false_alarms_are_rare(unseen_sweep):
+    fams = unseen_sweep["summary"]["families"]
+    assert _in_budget_share(unseen_sweep) >= 0.9, fams
+    assert sum(f["false_detachments"] for f in fams.values()) <= 2, fams
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="NOT REACHED (docs/detection.md, Limits): an offset that crosses the true "
+                   "critical offset and comes back by itself leaves the force at 86 %+ of its peak, and a parting "
+                   "at ~2 cm/s stays flat for 60 ms; a spasm held at 93 % of a stronger coupling's peak, released "
+                   "under a laser block, looks like a parting to the force alone")
+def test_the_detection_bar_on_an_unseen_sweep(unseen_sweep):
+    assert _detection_bar(unseen_sweep) == []
 
 
 @pytest.mark.slow

@@ -50,7 +50,9 @@ def _acceptable(path: Path) -> tuple[bool, str]:
     ok = (len(det) == 1 and det[0]["detected_s"] is not None and det[0]["reattached_s"] is not None and late
           and r["false_detachments"] == 0 and finished
           and any(w["sensorless_fraction"] > 0.9 for w in r["laser_blocked_windows"]))
-    return ok, f"detachments {det}, faults {faults}, laser windows {r['laser_blocked_windows']}"
+    return ok, (f"detachments {det}, faults {faults}, false detachments {r['false_detachments']}, "
+                f"protocol finished and supervisor started with the recording {finished}, "
+                f"laser windows {r['laser_blocked_windows']}")
 
 
 def main() -> int:

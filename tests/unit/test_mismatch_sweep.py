@@ -104,13 +104,14 @@ def test_travel_per_rev_is_learned_from_the_laser(sweep):
             assert abs(sc["adaptation"]["travel_scale"] - 1.0) > 0.01, sc["name"]
 
 
+def _coupled_x2_ratios(result: dict) -> list[tuple[float, str, str]]:
+    """Coupled x2 RMSE over that of x2 = x1 (the follow baseline), per scenario and filter."""
+    return [(sc["rmse_coupled_m"][f]["x2"] / sc["rmse_coupled_m"]["follow_baseline"]["x2"], sc["name"], f)
+            for sc in result["scenarios"] for f in ("sensor", "sensorless", "fused")]
+
+
 @pytest.mark.slow
-def test_coupled_x2_beats_the_follow_baseline_outside_the_stiff_couplings(sweep):
-    # docs/detection.md, "Limits": a thinner plate (× 0.9) moves the peak offset too, which a coupling gain
-    # cannot fit; holding a spasm, the sensor-based filter takes the detached branch (measured 0.92).
-    stiff = {"mismatch-plate-02"}
-    for sc in sweep["scenarios"]:
-        base = sc["rmse_coupled_m"]["follow_baseline"]["x2"]
-        limit = 1.0 if sc["name"] in stiff else 0.6
-        for f in ("sensor", "sensorless", "fused"):
-            assert sc["rmse_coupled_m"][f]["x2"] <= limit * base, (sc["name"], f)
+def test_coupled_x2_is_within_six_tenths_of_the_follow_baseline_everywhere(sweep, unseen_sweep):
+    for result in (sweep, unseen_sweep):
+        worst = max(_coupled_x2_ratios(result))
+        assert worst[0] <= 0.6, worst

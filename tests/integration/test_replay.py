@@ -20,7 +20,7 @@ from magrehab.viz.recordings import read_recording, verify
 from magrehab.viz.replay import build_schedule, due_s, shifted
 from magrehab.viz.replay_diff import decision_differences, decisions, estimate_differences
 from magrehab.viz.replay_flow import parse_speed
-from support.session_harness import LiveSession
+from support.session_harness import SLOW_STROKES, LiveSession
 
 ROOT = Path(__file__).resolve().parents[2]
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
@@ -177,20 +177,6 @@ def test_replay_of_a_fresh_live_session_reproduces_its_live_estimates(tmp_path: 
     assert verify(tmp_path / "R2.rrd")[0]
 
 
-STROKES = """name = "replay: strokes"
-repeat = 20
-start_m = 0.30
-
-[[step]]
-kind = "move"
-to_m = 0.55
-speed_mps = 0.03
-
-[[step]]
-kind = "move"
-to_m = 0.30
-speed_mps = 0.03
-"""
 
 
 @pytest.mark.integration
@@ -199,7 +185,7 @@ def test_operator_controls_of_a_live_session_land_where_the_live_supervisor_acte
     """Pause, resume and stop during a live session, in either deployment: the replay takes the same transitions
     at the same device times. (The composed loop runs ahead of the recorder: placed where the recorder saw it,
     a control landed a sample or more before the live supervisor had acted on it.)"""
-    live = LiveSession(tmp_path, "ctl", STROKES, extra_args=deployment[1], keep_samples=False)
+    live = LiveSession(tmp_path, "ctl", SLOW_STROKES, extra_args=deployment[1], keep_samples=False)
     try:
         live.wait_for(lambda: live.state() is not None and live.state().state == "running", 30, "running")
         for action in ("pause", "resume", "stop"):

@@ -14,33 +14,19 @@ import time
 from pathlib import Path
 
 import pytest
-from support.session_harness import MAGREHAB, LiveSession
+from support.session_harness import MAGREHAB, SLOW_STROKES, LiveSession
 
 pytestmark = pytest.mark.integration
 
 SESSION_S = 24.0
 STATUS_EVERY_S = 4.0
 STATUS_TIMEOUT_S = 30.0
-PROTOCOL = """name = "under load: strokes"
-repeat = 20
-start_m = 0.30
-
-[[step]]
-kind = "move"
-to_m = 0.55
-speed_mps = 0.03
-
-[[step]]
-kind = "move"
-to_m = 0.30
-speed_mps = 0.03
-"""
 BUSY = "while True:\n    pass\n"
 
 
 def test_a_200hz_session_with_status_queries_and_a_busy_process_latches_nothing(tmp_path: Path) -> None:
     busy = subprocess.Popen([sys.executable, "-c", BUSY])
-    live = LiveSession(tmp_path, "load", PROTOCOL, rate_hz=200, duration_s=600, keep_samples=False)
+    live = LiveSession(tmp_path, "load", SLOW_STROKES, rate_hz=200, duration_s=600, keep_samples=False)
     statuses: list[int] = []
     try:
         end = time.monotonic() + SESSION_S

@@ -29,6 +29,21 @@ from magrehab.contracts.messages import Event, LinkStatus, Sample, SupervisorSta
 
 ROOT = Path(__file__).resolve().parents[2]
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
+SLOW_STROKES = """name = "slow strokes"
+repeat = 20
+start_m = 0.30
+
+[[step]]
+kind = "move"
+to_m = 0.55
+speed_mps = 0.03
+
+[[step]]
+kind = "move"
+to_m = 0.30
+speed_mps = 0.03
+"""
+"""A protocol that keeps the platform moving for minutes: twenty 25 cm strokes at 3 cm/s."""
 START_TIMEOUT_S = 60.0
 CLI_TIMEOUT_S = 30.0
 

@@ -152,6 +152,12 @@ def test_protocol_round_trip_against_the_avr_build(fw_sim_built: Path) -> None:
         # Boot: HELLO, then SAMPLEs at 200 Hz, 5 ms apart, consecutive seqs; the laser ranges.
         out = avr.pump(0.6)
         hello = [m for m in out if isinstance(m, Hello)]
+        if not hello:
+            # The boot HELLO went out before we opened the pty, and pyserial's open flushes the input (tcflush):
+            # a host that opened the port late asks for it with a RESET (docs/protocol.md, HELLO).
+            avr.reset()
+            out = avr.pump(0.6)
+            hello = [m for m in out if isinstance(m, Hello)]
         assert hello and hello[0] == Hello(hello[0].device_time_us, 1, 0, 2, 0, 200, 250, 2400), hello
         ss = samples(out)
         assert len(ss) >= 60, len(ss)

@@ -175,9 +175,9 @@ def test_a_relaxed_participant_shows_friction_and_alone_is_refused_for_kd(sessio
 def test_a_replay_applies_the_recorded_calibration_by_default(tmp_path):
     """The .rrd's metadata holds the calibration the session believed; `replay` rebuilds it from there."""
     from magrehab.app.replay_session import prepare_replay
-    from magrehab.nodes.viz import calibration_metadata
     from magrehab.viz.logger import RerunLogger, file_sink, open_stream
     from magrehab.viz.mapping import DisplayLimits, VizMapper, rail_geometry
+    from magrehab.viz.session_meta import calibration_metadata
 
     params = load_platform()
     cal = tmp_path / "cal.toml"

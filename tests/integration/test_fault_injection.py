@@ -29,7 +29,7 @@ from magrehab.contracts.keys import SessionKeys
 from magrehab.contracts.messages import Command, Estimate, Event, LinkStatus, Sample, SupervisorState, Truth
 from magrehab.contracts.session_credentials import join_auth
 from magrehab.drivers.protocol import FLAG_MOTOR_ENABLED
-from support.session_harness import STALL_FAULTS, LaunchLine
+from support.session_harness import STALL_FAULTS, LaunchLine, slow_strokes
 
 pytestmark = pytest.mark.integration
 
@@ -44,20 +44,7 @@ FIRMWARE_SLEW_MPS2 = 1.0  # config/platform.toml firmware max_accel_mps2
 STILL_MPS = 1e-3
 SPEED_WINDOW = 10  # samples a speed is measured over (9 intervals)
 START_TIMEOUT_S = 40.0
-PROTOCOL = """name = "fault injection: long strokes"
-repeat = 10
-start_m = 0.30
-
-[[step]]
-kind = "move"
-to_m = 0.55
-speed_mps = 0.03
-
-[[step]]
-kind = "move"
-to_m = 0.30
-speed_mps = 0.03
-"""
+PROTOCOL = slow_strokes(10)
 
 
 def _speed_mps(samples: list) -> float:

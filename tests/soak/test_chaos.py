@@ -45,7 +45,7 @@ from pathlib import Path
 
 import pytest
 from magrehab.drivers.protocol import FLAG_MOTOR_ENABLED
-from support.session_harness import STALL_FAULTS, LaunchLine, LiveSession
+from support.session_harness import STALL_FAULTS, LaunchLine, LiveSession, slow_strokes
 
 # `make soak`, not `make test`: on this VM it passed 3 of 7 runs today (docs/performance.md, "Chaos"); a CI gate
 # that fails on the host's timing would keep everything else from landing.
@@ -62,20 +62,7 @@ MOVING_MPS = 0.010
 BRAKING_FRACTION = 0.8
 VOID_ATTEMPTS = 3
 """A fault whose injection met a session already stopped by a machine stall is void and injected again."""
-PROTOCOL = """name = "chaos: long strokes"
-repeat = 200
-start_m = 0.30
-
-[[step]]
-kind = "move"
-to_m = 0.55
-speed_mps = 0.03
-
-[[step]]
-kind = "move"
-to_m = 0.30
-speed_mps = 0.03
-"""
+PROTOCOL = slow_strokes(200)
 KINDS = ("kill estimator", "kill scheduler", "kill supervisor", "unplug", "block-laser", "spasm")
 COMPOSED_KINDS = ("unplug", "block-laser", "spasm")
 """The composed deployment has no estimator, scheduler or supervisor process to kill (one control loop: killing

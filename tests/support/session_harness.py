@@ -29,8 +29,12 @@ from magrehab.contracts.messages import Event, LinkStatus, Sample, SupervisorSta
 
 ROOT = Path(__file__).resolve().parents[2]
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
-SLOW_STROKES = """name = "slow strokes"
-repeat = 20
+
+
+def slow_strokes(repeat: int) -> str:
+    """A protocol that keeps the platform moving: ``repeat`` times a 25 cm stroke out and back at 3 cm/s."""
+    return f"""name = "slow strokes"
+repeat = {repeat}
 start_m = 0.30
 
 [[step]]
@@ -43,7 +47,9 @@ kind = "move"
 to_m = 0.30
 speed_mps = 0.03
 """
-"""A protocol that keeps the platform moving for minutes: twenty 25 cm strokes at 3 cm/s."""
+
+
+SLOW_STROKES = slow_strokes(20)
 START_TIMEOUT_S = 60.0
 CLI_TIMEOUT_S = 30.0
 

@@ -523,13 +523,32 @@ def raw_fields(kind: str, msg: Any) -> dict[str, Any]:
     return out
 
 
-def unpack_raw(kind: str, payloads: list[bytes]) -> dict[str, np.ndarray]:
-    """``/raw/<kind>`` rows (msgpack) → field name → numpy column (``raw_fields`` of each message)."""
+def unpack_raw(kind: str, payloads: list[bytes], fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """``/raw/<kind>`` rows (msgpack) → field name → numpy column (``raw_fields`` of each message).
+
+    ``fields``: only these top-level scalar fields (e.g. ``("seq",)``), decoded into a struct that has just them
+    (msgpack maps: the rest is skipped) — reading the seqs of a 30-minute 1 kHz recording takes seconds, not
+    the minutes a full decode of 1.8 M messages takes."""
+    if fields is not None:
+        return _unpack_fields(KIND_TYPES[kind], payloads, fields)
     decoder = msgspec.msgpack.Decoder(KIND_TYPES[kind])
     table = _Table()
     for p in payloads:
         table.add(raw_fields(kind, decoder.decode(p)))
     return {k: _array(v) for k, v in table.columns().items()}
+
+
+def _unpack_fields(full: type[msgspec.Struct], payloads: list[bytes], fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+    info = msgspec.inspect.type_info(full)
+    types = {f.name: f.type for f in info.fields}  # type: ignore[attr-defined]
+    unknown = [f for f in fields if f not in types]
+    if unknown:
+        raise ValueError(f"{full.__name__} has no field {', '.join(unknown)}")
+    part = msgspec.defstruct(f"{full.__name__}Fields", [(f, Any) for f in fields], kw_only=True,
+                             tag=info.tag, tag_field=info.tag_field)  # type: ignore[attr-defined]
+    decoder = msgspec.msgpack.Decoder(part)
+    rows = [msgspec.structs.astuple(decoder.decode(p)) for p in payloads]
+    return {f: np.asarray([r[i] for r in rows]) for i, f in enumerate(fields)}
 
 
 def _fields(msg: Any) -> dict[str, Any]:

@@ -163,11 +163,12 @@ def is_finished(path: Path) -> bool:
     return has_footer(path) or closed_cleanly(path)
 
 
-def read_recording(path: str | Path, kinds: tuple[str, ...] | None = None) -> Recording:
+def read_recording(path: str | Path, kinds: tuple[str, ...] | None = None,
+                   fields: tuple[str, ...] | None = None) -> Recording:
     """Read a .rrd (finished or footer-less) into arrays; UserInputError if it is missing or not a recording.
 
     ``kinds``: convert only these ``/raw/<kind>`` entities (the others stay out of ``raw``; ``/meta`` and the
-    text log always come)."""
+    text log always come). ``fields``: of each message only these top-level fields (``unpack_raw``)."""
     import rerun as rr
 
     p = Path(path)
@@ -202,12 +203,12 @@ def read_recording(path: str | Path, kinds: tuple[str, ...] | None = None) -> Re
     finished = has_footer(p) or (closed and closed_cleanly(p))
     rec = Recording(path=p, meta=json.loads(meta_text) if meta_text else {}, finished=finished)
     for kind, batches in per_entity.items():
-        rec.raw[kind] = _columns(batches, kind)
+        rec.raw[kind] = _columns(batches, kind, fields)
     rec.text_log = _text_rows(texts)
     return rec
 
 
-def _columns(batches: list[Any], kind: str = "") -> dict[str, np.ndarray]:
+def _columns(batches: list[Any], kind: str = "", fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
     """Concatenate an entity's chunks, in logging order (RowId), each one-value list cell → its value; a
     ``RAW_COLUMN`` of whole messages (msgpack) is unpacked into one column per field."""
     import pyarrow as pa
@@ -225,7 +226,7 @@ def _columns(batches: list[Any], kind: str = "") -> dict[str, np.ndarray]:
             if pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
                 col = col.flatten()
             try:
-                out.update(unpack_raw(kind, col.to_pylist()))
+                out.update(unpack_raw(kind, col.to_pylist(), fields))
             except (ValueError, TypeError) as e:  # msgspec's DecodeError/ValidationError are ValueErrors
                 raise UserInputError(f"/raw/{kind}: a recorded message does not decode: {e}") from None
             continue

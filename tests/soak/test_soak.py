@@ -142,7 +142,7 @@ def gaps(seqs: list[int]) -> list[tuple[int, int]]:
     return [(a, b) for a, b in itertools.pairwise(seqs) if b != a + 1]
 
 
-@pytest.mark.timeout(SOAK_S + 420)
+@pytest.mark.timeout(SOAK_S + 420 + SOAK_S / 4)  # + reading back the recording (~1.8 M samples at 1 kHz)
 def test_soak(tmp_path: Path) -> None:
     stalls = HostStallMonitor()
     live = LiveSession(tmp_path, "soak", PROTOCOL, rate_hz=RATE_HZ, duration_s=SOAK_S + 120, keep_samples=False)
@@ -193,7 +193,7 @@ def test_soak(tmp_path: Path) -> None:
     from magrehab.viz.recordings import read_recording
 
     t0 = time.monotonic()
-    rec = read_recording(live.record)
+    rec = read_recording(live.record, kinds=("sample", "estimate"), fields=("seq",))
     read_s = time.monotonic() - t0
     rec_seqs = [int(s) for s in rec.samples["seq"]]
     rec_est = [int(s) for s in rec.estimates["seq"]]

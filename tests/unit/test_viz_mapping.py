@@ -6,6 +6,7 @@ import itertools
 import math
 
 import numpy as np
+import pytest
 from magrehab.contracts.messages import (
     NO_DEVICE_TIME_US,
     Command,
@@ -179,3 +180,20 @@ def test_rows_of_another_shape_widen_the_table_and_pad_what_they_lack() -> None:
     cols = t.columns()
     assert list(cols) == ["a", "b", "c"]
     assert cols["a"] == [1.0, 2.0, 4.0] and cols["b"] == ["x", "y", "z"] and cols["c"] == [-1, 3, -1]
+
+
+def test_unpacking_only_some_fields_gives_the_same_columns_and_names_a_missing_field() -> None:
+    m = VizMapper(LIMITS, RAIL)
+    for i in range(1, 8):
+        m.on_sample(_sample(i))
+        m.on_estimate(_estimate(i))
+    b = m.take()
+    for kind in ("sample", "estimate"):
+        payloads = list(b.raw[f"/raw/{kind}"].values[RAW_COLUMN])
+        full = unpack_raw(kind, payloads)
+        part = unpack_raw(kind, payloads, ("seq", "device_time_us"))
+        assert sorted(part) == ["device_time_us", "seq"]
+        for name in part:
+            assert part[name].tolist() == full[name].tolist(), (kind, name)
+    with pytest.raises(ValueError, match="no_such_field"):
+        unpack_raw("sample", payloads, ("seq", "no_such_field"))

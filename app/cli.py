@@ -218,6 +218,9 @@ def session_start(
     loop_fifo: Annotated[int | None, typer.Option(
         "--loop-fifo", metavar="PRIO", help="Run the control loop's threads under SCHED_FIFO at this priority "
         "(1-99; needs root, CAP_SYS_NICE or rtprio in limits.conf: else one note in its log).")] = None,
+    loop_nice: Annotated[int | None, typer.Option(
+        "--loop-nice", metavar="N", help="Nice of the control process, and of the session's autogroup when the "
+        "kernel's autogroup is on (-20..19; below 0 needs root or CAP_SYS_NICE: else one note in its log).")] = None,
 ) -> None:
     """Start a session: launch the nodes, show their status, stop the motor and the nodes at the end."""
     from magrehab.app.session import SessionOptions, default_session_name, run_session
@@ -229,7 +232,8 @@ def session_start(
         connect=tuple(connect or ()),
         status_panel=not no_status and sys.stdout.isatty(), run_dir=run_dir, viewer=viewer, bind=bind,
         record=record, participant=participant, recover=recover,
-        allow_fault_injection=allow_fault_injection, isolate=isolate, loop_fifo=loop_fifo)
+        allow_fault_injection=allow_fault_injection, isolate=isolate, loop_fifo=loop_fifo,
+        loop_nice=loop_nice)
     raise SystemExit(run_session(opts))
 
 

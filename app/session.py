@@ -122,6 +122,8 @@ class SessionOptions:
     four in one ``control`` process, one loop thread (nodes/control.py, docs/control-loop.md)."""
     loop_fifo: int | None = None
     """SCHED_FIFO priority of the control process's threads (composed only; docs/control-loop.md)."""
+    loop_nice: int | None = None
+    """Nice of the control process and, under the kernel's autogroup, of the session's group (composed only)."""
     credentials: Path | None = None
     """Bus credentials directory as ``session_credentials.generate`` writes it (multi-host: shared with the
     remote nodes); default: fresh random ones in ``<run dir>/credentials/``."""
@@ -178,6 +180,10 @@ def prepare(opts: SessionOptions) -> SessionOptions:
         raise UserInputError(f"--loop-fifo: expected a priority 1-99, got {opts.loop_fifo}")
     if opts.loop_fifo is not None and not opts.composed:
         raise UserInputError("--loop-fifo: only for the composed control loop (not with --isolate or a remote driver)")
+    if opts.loop_nice is not None and not -20 <= opts.loop_nice <= 19:
+        raise UserInputError(f"--loop-nice: expected a nice value -20..19, got {opts.loop_nice}")
+    if opts.loop_nice is not None and not opts.composed:
+        raise UserInputError("--loop-nice: only for the composed control loop (not with --isolate or a remote driver)")
     params = load_platform(opts.platform)
     if opts.calibration is not None:
         from magrehab.contracts.calibration import load_believed
@@ -350,7 +356,8 @@ class SessionLauncher:
         limits = [a for a in self._supervisor_args() if not a.startswith("--expect=")]
         inject = ["--allow-inject"] if self.opts.allow_fault_injection and not self.opts.sim else []
         fifo = [] if self.opts.loop_fifo is None else [f"--fifo={self.opts.loop_fifo}"]
-        return [f"--port={port}", f"--protocol={self.opts.protocol}", *limits, *inject, *fifo]
+        nice = [] if self.opts.loop_nice is None else [f"--nice={self.opts.loop_nice}"]
+        return [f"--port={port}", f"--protocol={self.opts.protocol}", *limits, *inject, *fifo, *nice]
 
     def _start_nodes(self) -> bool:
         opts = self.opts

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
+
+AUTOGROUP_ENABLED = Path("/proc/sys/kernel/sched_autogroup_enabled")
+OWN_AUTOGROUP = Path("/proc/self/autogroup")
 
 
 def thread_fifo(priority: int | None) -> str | None:
@@ -33,4 +37,24 @@ def realtime_setup(cpu: int | None, nice: int | None) -> list[str]:
             os.setpriority(os.PRIO_PROCESS, 0, nice)
         except OSError as e:
             notes.append(f"--nice {nice}: not permitted ({e})")
+        else:
+            notes += autogroup_nice(nice)
     return notes
+
+
+def autogroup_nice(nice: int) -> list[str]:
+    """With the kernel's autogroup on (most distributions), nice ranks a process only within its login
+    session's group, and groups share the CPUs equally: a loop at nice -10 got 0.3 of a core beside other
+    terminals' work at nice 15, and its 1 kHz samples overflowed the port. So the session's group gets the nice
+    too (every process of this session: the simulated device and viz as well). A note when refused."""
+    try:
+        if AUTOGROUP_ENABLED.read_text().strip() != "1":
+            return []
+    except OSError:  # not Linux, or a kernel without autogroup
+        return []
+    try:
+        OWN_AUTOGROUP.write_text(f"{nice}\n")
+    except OSError as e:
+        return [f"--nice {nice}: this process only; the kernel's autogroup is on and its group's nice was refused "
+                f"({e}), so other login sessions still share the CPUs equally with this one"]
+    return []

@@ -238,6 +238,16 @@ def test_a_missing_port_is_one_line_and_exit_2_before_anything_starts(tmp_path: 
     assert "all nodes up" not in r.stdout and not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize(("flags", "says"), [
+    (("--sim", "--loop-nice", "25"), "--loop-nice: expected a nice value -20..19, got 25"),
+    (("--sim", "--isolate", "--loop-nice", "5"), "--loop-nice: only for the composed control loop"),
+])
+def test_a_bad_loop_nice_is_one_line_and_exit_2(tmp_path: Path, flags: tuple[str, ...], says: str) -> None:
+    r = _start(*flags, "--run-dir", str(tmp_path / "run"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and says in r.stderr, r.stderr
+    assert not (tmp_path / "run").exists()
+
+
 def test_status_of_a_session_that_is_not_running_says_so_and_exits_1(tmp_path: Path) -> None:
     run = tmp_path / "old"
     run.mkdir()

@@ -1,22 +1,28 @@
 """A PNG of the Rerun web viewer showing a live simulated 200 Hz session, taken in headless Chromium, and checked.
 
 Steps: a web viewer (the bundled binary, loopback) and headless Chromium on its page, given ``--warmup`` seconds
-(the viewer's wasm compiles slowly here); then ``magrehab session start --sim --viewer connect=<that viewer>``
-(recording to a run dir), its display switched to the three checked plots (``--layout plots``, the default:
-``magrehab.viz.blueprint.screenshot_blueprint``; ``session`` keeps the whole layout); a screenshot ``--at``
-seconds after the session's start (default 30 s, at least 20), and one 10 s earlier (``<out>-early.png``: is
-the viewer catching up or falling behind?); Ctrl-C to the launcher, as an operator would. Then the checks:
+(the viewer's wasm compiles slowly here); the screenshot layout (``--layout plots``, the default:
+``magrehab.viz.blueprint.screenshot_blueprint``, the three checked plots with a time window ``WINDOW_MARGIN_S``
+wider than ``--at``; ``session`` keeps the whole layout), sent as the session's active blueprint once it is up
+(sent before, as another recording's, the viewer stayed on that empty recording); the session is
+``magrehab session start --sim --viewer connect=<that viewer>`` (recording to a run dir); a screenshot
+``--at`` seconds after the session's start (default 30 s, at least 20), and one 10 s earlier
+(``<out>-early.png``: is the viewer catching up or falling behind?); Ctrl-C to the launcher, as an operator
+would. Then the checks:
 
 - **data on screen**: the x1, x2 and offset plots each show at least ``--min-curve-s`` (10) seconds of curve,
   measured in their plot areas (``magrehab.viz.screenshot_check``: pixels of the filters' colours);
-- **lag**: the viewer's lag the viz node measured at that time (its ``viewer_lag_ms`` status, read back from the
-  recording) is at most ``--max-lag-s`` (1 s); and so is the picture's own lag while it can be read from it
-  (while the plots' 20 s window still shows the first sample, the curve's length is the device time on screen:
-  the session's span at the capture minus it is how far behind the picture is).
+- **lag**: what is on screen is at most ``--max-lag-s`` (1 s) behind the session. Measured on the picture:
+  the window is wider than the session, so the x1 curve runs from the first sample to the last one the
+  viewer has drawn, and its length on the plot's time axis is the device time on screen; the session's span
+  when the picture was in hand (from the recording) minus it is the lag. The viz node's own figure (its
+  ``viewer_lag_ms`` status: delivery to the viewer's server, not the browser's backlog) must also be ≤ 1 s.
 
-It exits 1 when a check fails (the picture is still written, with the figures printed), 2 with one line when
-Chromium is missing or the session does not come up. ``--annotate OUT``: a copy with the checked areas and
-what each panel is drawn on it (docs/viewer.png).
+It prints one JSON line: the figures, and where the browser's time went between the two captures (frames
+drawn per second, CPU its threads used and the time they waited for a CPU: the machine's other load). It
+exits 1 when a check fails (the picture is still written), 2 with one line when Chromium is missing or the
+session does not come up. ``--annotate OUT``: a copy with the checked areas and the figures drawn on it
+(docs/viewer.png).
 
     .venv/bin/python scripts/screenshot_live_session.py --out viewer.png [--at 30] [--annotate docs/viewer.png]
 """
@@ -25,6 +31,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import signal
 import subprocess
 import sys
@@ -45,10 +53,14 @@ UP_LINE = "all nodes up"
 START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 30.0
 WIDTH, HEIGHT = 960, 600
-"""Fewer pixels for the software rasterizer (docs/viewer.md)."""
+"""Fewer pixels for the software rasterizer (docs/viewer.md); at 640×400 the x1 legend is cut (the check needs
+its three filters) and the frame rate was the same."""
+WINDOW_MARGIN_S = 20.0
+"""The screenshot layout's time window is ``--at`` + this: the first sample stays in view even when the capture
+itself takes seconds (it waits for the browser's next frame)."""
 
 
-def show_plots_only(grpc: str, record: Path, timeout_s: float = 30.0) -> bool:
+def show_plots_only(grpc: str, record: Path, window_s: float, timeout_s: float = 30.0) -> bool:
     """Make the viewer show ``magrehab.viz.blueprint.screenshot_blueprint`` (the three checked plots): sent to the
     viewer's gRPC server as the session's recording (its id from the file's ``/meta``), the active blueprint."""
     import rerun as rr
@@ -67,7 +79,7 @@ def show_plots_only(grpc: str, record: Path, timeout_s: float = 30.0) -> bool:
         return False
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
     rec.connect_grpc(grpc)
-    rr.send_blueprint(screenshot_blueprint(), make_active=True, make_default=True, recording=rec)
+    rr.send_blueprint(screenshot_blueprint(window_s), make_active=True, make_default=True, recording=rec)
     rec.flush(timeout_sec=10)
     rec.disconnect()
     return True
@@ -108,13 +120,31 @@ def session_span_s(record: Path, at_wall_ns: int) -> float | None:
     return float(seen[-1] - s["device_time_us"][0]) * 1e-6 if len(seen) else 0.0
 
 
-def on_screen_lag_s(span_s: float | None, curve_s: float, window_s: float) -> float | None:
-    """How far behind the session the picture is: while the plots' window still shows the first sample (the
-    curve covers less than the window), the curve's length is the device time on screen since that sample;
-    the session's span at the capture minus it is the lag. None once the window is full (not measurable so)."""
-    if span_s is None or curve_s >= window_s - 0.5:
+def on_screen_lag_s(span_s: float | None, on_screen_s: float, window_s: float) -> float | None:
+    """How far behind the session the picture is: while the plots' window still shows the first sample, the x1
+    curve's length (``PlotCheck.span_s``) is the device time on screen since that sample; the session's span at
+    the capture minus it is the lag. None when not measurable (no curve, or the window is full)."""
+    if span_s is None or not math.isfinite(on_screen_s) or on_screen_s <= 0 or on_screen_s >= window_s - 0.5:
         return None
-    return max(0.0, span_s - curve_s)
+    return max(0.0, span_s - on_screen_s)
+
+
+def browser_use(b0: tuple[dict, dict, float], b1: tuple[dict, dict, float]) -> dict[str, float]:
+    """Where the browser's time went between two (frames, cpu, monotonic s) readings: frames drawn per second,
+    CPU cores its threads used, and cores' worth of time they waited for a CPU."""
+    dt = max(1e-9, b1[2] - b0[2])
+    return {"frames_per_s": round((b1[0].get("drawn", 0) - b0[0].get("drawn", 0)) / dt, 2),
+            "cpu_cores": round((b1[1]["run_s"] - b0[1]["run_s"]) / dt, 2),
+            "waiting_for_cpu_cores": round((b1[1]["wait_s"] - b0[1]["wait_s"]) / dt, 2),
+            "load_average": round(os.getloadavg()[0], 1)}
+
+
+def reading(browser: Browser) -> tuple[dict, dict, float]:
+    try:
+        frames = browser.frames()
+    except (RuntimeError, ConnectionError, OSError):
+        frames = {}
+    return frames, browser.cpu(), time.monotonic()
 
 
 PLOT_NOTES = {"x1": "encoder (grey), the three filters, target (yellow), truth (black)",
@@ -159,9 +189,11 @@ def annotate(src: Path, out: Path, checks: list, lag_s: float | None, at_s: floa
     for x, y, text in notes:
         ax.text(x, y, text, color="black", fontsize=8, bbox={"facecolor": "yellow", "alpha": 0.85, "pad": 3})
     lag = "n/a" if lag_s is None else f"{lag_s:.2f} s"
-    behind = "" if screen_lag_s is None else f"; the picture is {screen_lag_s:.1f} s behind the session"
-    ax.text(w - 10, h - 10, f"{at_s:.0f} s into a 200 Hz session; viewer lag (viz node) {lag}{behind}", ha="right",
-            color="black", fontsize=9, bbox={"facecolor": "white", "alpha": 0.9, "pad": 3})
+    behind = "not measured" if screen_lag_s is None else f"{screen_lag_s:.1f} s behind the session"
+    ok = screen_lag_s is not None and screen_lag_s <= 1.0
+    ax.text(w - 10, h - 10, f"{at_s:.0f} s into a 200 Hz session: on screen {behind} (≤ 1 s checked); "
+                            f"viz node's lag {lag}", ha="right", color="black", fontsize=9,
+            bbox={"facecolor": "white" if ok else "salmon", "alpha": 0.9, "pad": 3})
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     plt.close(fig)
@@ -203,14 +235,18 @@ def main(argv: list[str] | None = None) -> int:
     # (tens of seconds here), then the session streams to it (--viewer connect=...) as to any running viewer.
     g_port, w_port = free_tcp_ports(2)
     viewer = ViewerProcess.web("127.0.0.1", g_port, w_port, "1GiB", run / "viewer.log")
+    from magrehab.viz.blueprint import WINDOW_S
+
+    window_s = ns.at + WINDOW_MARGIN_S if ns.layout == "plots" else WINDOW_S
     shot_wall_ns: list[int] = []
+    use: dict[str, float] = {}
     proc: subprocess.Popen | None = None
     lines: list[str] = []
     try:
         if not viewer.wait_ready():
             sys.stderr.write("screenshot_live_session: error: the web viewer did not start\n")
             return 2
-        with Browser(viewer.page, width=WIDTH, height=HEIGHT) as browser:
+        with Browser(viewer.page, width=WIDTH, height=HEIGHT, count_frames=True) as browser:
             time.sleep(max(0.0, ns.warmup - (time.monotonic() - browser.opened_s)))
             cmd = [str(MAGREHAB), "session", "start", "--sim", "--viewer", f"connect={viewer.grpc}", "--no-status",
                    "--rate", str(ns.rate_hz), "--duration", f"{ns.at + 60:g}", "--run-dir", str(run / "run"),
@@ -229,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
             if not up.wait(START_TIMEOUT_S):
                 sys.stderr.write(f"screenshot_live_session: error: the session did not come up: {lines[-3:]}\n")
                 return 2
-            if ns.layout == "plots" and not show_plots_only(viewer.grpc, record):
+            if ns.layout == "plots" and not show_plots_only(viewer.grpc, record, window_s):
                 sys.stderr.write("screenshot_live_session: error: the session's recording has no /meta\n")
                 return 2
             print(f"viewer {viewer.page} (session up after {time.monotonic() - t_start:.1f} s); screenshot "
@@ -238,9 +274,12 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(max(0.0, ns.at - 10 - (time.monotonic() - t_start)))
             browser.capture(early)
             early_wall_ns = time.time_ns()
+            b0 = reading(browser)
             time.sleep(max(0.0, ns.at - (time.monotonic() - t_start)))
-            browser.capture(ns.out)
-            shot_wall_ns.append(time.time_ns())
+            use = browser_use(b0, reading(browser))
+            asked_s = time.monotonic() - t_start
+            browser.capture(ns.out)  # waits for the browser's next frame: seconds, when it is starved
+            shot_wall_ns.append(time.time_ns())  # the picture is in hand: the lag is counted to here
             at_s = time.monotonic() - t_start
     except (TimeoutError, ConnectionError, RuntimeError, OSError) as e:
         sys.stderr.write(f"screenshot_live_session: error: {e}\n")
@@ -255,21 +294,23 @@ def main(argv: list[str] | None = None) -> int:
                 proc.kill()
                 proc.wait()
         viewer.stop()
-    from magrehab.viz.blueprint import WINDOW_S
-
     shares = (SCREENSHOT_ROW_SHARES, 1.0, 0) if ns.layout == "plots" else (PLOT_ROW_SHARES, PLOTS_COLUMN_SHARE,
                                                                             TIME_PANEL_PX)
-    checks = check_plots(_rgb(ns.out), WINDOW_S, *shares)
+    checks = check_plots(_rgb(ns.out), window_s, *shares)
     lag = viewer_lag_s(record, shot_wall_ns[0]) if shot_wall_ns else None
     span = session_span_s(record, shot_wall_ns[0]) if shot_wall_ns else None
-    x1_curve = next(c.seconds for c in checks if c.name == "x1")
-    screen_lag = on_screen_lag_s(span, x1_curve, WINDOW_S)
-    early_x1 = check_plots(_rgb(early), WINDOW_S, *shares)[0].seconds
-    early_lag = on_screen_lag_s(session_span_s(record, early_wall_ns), early_x1, WINDOW_S)
-    result = {"png": str(ns.out), "seconds_into_session": round(at_s, 1), "rate_hz": ns.rate_hz,
+    x1 = next(c for c in checks if c.name == "x1")
+    screen_lag = on_screen_lag_s(span, x1.span_s, window_s)
+    early_x1 = check_plots(_rgb(early), window_s, *shares)[0]
+    early_lag = on_screen_lag_s(session_span_s(record, early_wall_ns), early_x1.span_s, window_s)
+    result = {"png": str(ns.out), "seconds_into_session": round(at_s, 1),
+              "capture_took_s": round(at_s - asked_s, 1), "rate_hz": ns.rate_hz, "window_s": window_s,
               "curve_s": {c.name: round(c.seconds, 1) for c in checks},
-              "viewer_lag_s": lag, "session_span_s": span, "on_screen_lag_s": screen_lag,
-              "on_screen_lag_10s_before_s": early_lag,
+              "session_span_s": None if span is None else round(span, 2),
+              "on_screen_s": round(x1.span_s, 2) if math.isfinite(x1.span_s) else None,
+              "on_screen_lag_s": None if screen_lag is None else round(screen_lag, 2),
+              "on_screen_lag_10s_before_s": None if early_lag is None else round(early_lag, 2),
+              "viz_node_viewer_lag_s": lag, "browser": use,
               "recording": str(record), "session_exit": proc.returncode if proc is not None else None}
     print(json.dumps(result))
     if ns.annotate is not None:
@@ -278,7 +319,9 @@ def main(argv: list[str] | None = None) -> int:
               if c.seconds < ns.min_curve_s]
     if lag is None or lag > ns.max_lag_s:
         failed.append(f"viewer lag {lag} s (> {ns.max_lag_s:g} s or not measured)")
-    if screen_lag is not None and screen_lag > ns.max_lag_s:
+    if screen_lag is None:
+        failed.append("the picture's lag could not be measured (no x1 curve, or its first sample out of view)")
+    elif screen_lag > ns.max_lag_s:
         failed.append(f"the picture is {screen_lag:.1f} s behind the session (> {ns.max_lag_s:g} s)")
     if failed:
         sys.stderr.write(f"screenshot_live_session: error: {ns.out}: {'; '.join(failed)}\n")

@@ -21,19 +21,19 @@ PLOTS_COLUMN_SHARE = 3.0 / 5.0
 """The plots take the left 3/5 of the viewport, the rail, event log and session the right 2/5."""
 
 
-def _window() -> rrb.VisibleTimeRange:
-    return rrb.VisibleTimeRange(DEVICE_TIMELINE, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-WINDOW_S),
+def _window(window_s: float = WINDOW_S) -> rrb.VisibleTimeRange:
+    return rrb.VisibleTimeRange(DEVICE_TIMELINE, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s),
                                 end=rrb.TimeRangeBoundary.cursor_relative())
 
 
-def _plot(origin: str, name: str) -> rrb.TimeSeriesView:
+def _plot(origin: str, name: str, window_s: float = WINDOW_S) -> rrb.TimeSeriesView:
     """A scrolling plot: the last ``WINDOW_S`` s before the cursor, always that wide (an axis fitted to the data
     would stretch the first second of a session over the whole plot)."""
     from rerun.encodings import TimeRange
 
     axis = rrb.TimeAxis(view_range=TimeRange(
-        start=rrb.TimeRangeBoundary.cursor_relative(seconds=-WINDOW_S), end=rrb.TimeRangeBoundary.cursor_relative()))
-    return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=[_window()], axis_x=axis)
+        start=rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s), end=rrb.TimeRangeBoundary.cursor_relative()))
+    return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=[_window(window_s)], axis_x=axis)
 
 
 def session_blueprint() -> rrb.Blueprint:
@@ -66,13 +66,15 @@ SCREENSHOT_ROW_SHARES = (1.0, 1.0, 1.0)
 """The screenshot layout: x1, x2 and offset, the whole viewport (``screenshot_blueprint``)."""
 
 
-def screenshot_blueprint() -> rrb.Blueprint:
+def screenshot_blueprint(window_s: float = WINDOW_S) -> rrb.Blueprint:
     """Only the three plots ``make screenshot`` checks, full width: a software rasterizer (headless Chromium, no
     GPU) draws the full layout at under one frame per second once 20 s of curves are on it, and the viewer
-    takes in data between frames, so it fell tens of seconds behind (docs/viewer.md)."""
-    return rrb.Blueprint(rrb.Vertical(_plot("/position/x1", "x1 bottom magnet (m)"),
-                                      _plot("/position/x2", "x2 top magnet / armrest (m)"),
-                                      _plot("/offset", "offset x1 − x2 (m) vs limits"),
+    takes in data between frames, so it fell tens of seconds behind (docs/viewer.md). ``window_s`` wider than
+    the session at the capture keeps its first sample in view: the curve's length is then a clock
+    (``magrehab.viz.screenshot_check``)."""
+    return rrb.Blueprint(rrb.Vertical(_plot("/position/x1", "x1 bottom magnet (m)", window_s),
+                                      _plot("/position/x2", "x2 top magnet / armrest (m)", window_s),
+                                      _plot("/offset", "offset x1 − x2 (m) vs limits", window_s),
                                       row_shares=list(SCREENSHOT_ROW_SHARES)),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
                          rrb.TimePanel(timeline=DEVICE_TIMELINE, state="hidden"))  # its data-density bar: frame time

@@ -9,10 +9,17 @@ of one of the plot's series colours. With the plots' ``WINDOW_S``-second time wi
 plot's width that has curve (a series colour, or any ink standing out from the plot's background: overlapping
 lines blend) × ``WINDOW_S`` is how many seconds of curve are on screen; a box counts only if
 it holds our legend (the three filters' coloured dots), so text or another page cannot pass for a plot.
+
+Seconds are measured on the plot's own time axis: its frame's top line (one light grey across the plot, from
+the y-axis labels to the time cursor) spans the window, so ``window_s`` / its length in pixels is the scale.
+The curve's first and last columns then give how much device time is on screen (``PlotCheck.span_s``): with a
+window wider than the session so far, the first sample is still in view, and the session's span at the
+capture minus this is how far behind the picture is.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +59,11 @@ class PlotCheck:
     """(x0, y0, x1, y1) of the inner plot area checked, in pixels."""
     covered_fraction: float
     seconds: float
+    span_s: float = 0.0
+    """Device time from the first column of the curve's last unbroken run to its last column (0 without a curve;
+    NaN when that run reaches the legend: the window is full, the first sample out of view)."""
+    axis_px: tuple[int, int] | None = None
+    """(left, right) columns of the plot's time axis, found from its frame (None: not found; the box is used)."""
 
 
 def plot_boxes(width: int, height: int, row_shares: tuple[float, ...] = PLOT_ROW_SHARES,
@@ -106,14 +118,57 @@ def ink_mask(box: np.ndarray) -> np.ndarray:
     return (np.abs(px - bg) > INK_CONTRAST).any(axis=-1)
 
 
+FRAME_SEARCH_PX = 8
+"""The frame's top line is looked for this many rows either side of the box's top (the title bar's bottom)."""
+FRAME_MIN_FRACTION = 0.85
+FRAME_MAX_CONTRAST = 60
+"""The frame line is light: it differs from the background by 6..60 (the time cursor, dark, is not part of it)."""
+
+
+def time_axis(rgb: np.ndarray, box: tuple[int, int, int, int], right_px: int) -> tuple[int, int] | None:
+    """(left, right) columns of a plot's time axis: the first row near the box's top that is one light line
+    across at least ``FRAME_MIN_FRACTION`` of the plot (0..``right_px``); None if there is none."""
+    x0, y0, x1, _ = box
+    band = rgb[max(0, y0 - FRAME_SEARCH_PX):y0 + FRAME_SEARCH_PX, :right_px, :3].astype(np.int16)
+    flat = band.reshape(-1, 3)
+    colors, counts = np.unique(flat, axis=0, return_counts=True)
+    bg = colors[np.argmax(counts)]
+    diff = np.abs(band - bg).max(-1)
+    line = (diff > 5) & (diff <= FRAME_MAX_CONTRAST)
+    for row in line:
+        if row.mean() >= FRAME_MIN_FRACTION:
+            xs = np.flatnonzero(row)
+            if xs[0] < x0 and xs[-1] > x1 - RIGHT_PX:
+                return int(xs[0]), int(xs[-1])
+    return None
+
+
+MAX_GAP_PX = 6
+"""Columns without ink inside one curve (a steep line is drawn in every column; decimation holds values)."""
+
+
+def last_run(cols: np.ndarray, max_gap_px: int = MAX_GAP_PX) -> tuple[int, int]:
+    """(first, last) index of the last run of True in ``cols`` with gaps ≤ ``max_gap_px`` ((0, 0): none)."""
+    xs = np.flatnonzero(cols)
+    if not len(xs):
+        return 0, 0
+    breaks = np.flatnonzero(np.diff(xs) > max_gap_px + 1)
+    first = xs[breaks[-1] + 1] if len(breaks) else xs[0]
+    return int(first), int(xs[-1])
+
+
 def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S, row_shares: tuple[float, ...] = PLOT_ROW_SHARES,
                 column_share: float = PLOTS_COLUMN_SHARE, time_panel_px: int = TIME_PANEL_PX) -> list[PlotCheck]:
     """Seconds of curve on screen in the x1, x2 and offset plots of a viewer screenshot (``rgb``: H × W × 3, uint8;
     the layout as for ``plot_boxes``)."""
     h, w = rgb.shape[:2]
     out = []
+    right_px = int(w * column_share)
     for name, (x0, y0, x1, y1) in plot_boxes(w, h, row_shares, column_share, time_panel_px).items():
-        box = rgb[y0:y1, x0:x1]
+        axis = time_axis(rgb, (x0, y0, x1, y1), right_px)
+        s_per_px = window_s / (axis[1] - axis[0]) if axis else window_s / (x1 - x0)
+        x_end = axis[1] if axis else x1  # the curve's last column may be right of the box, up to the cursor
+        box = rgb[y0:y1, x0:x_end]
         legend_w = int((x1 - x0) * LEGEND_FRACTION)
         legend_h = int((y1 - y0) * 0.75)
         legend = rgb[y0:y1, max(0, x0 - AXIS_LEFT_PX):x0 + legend_w]  # it starts left of the axis
@@ -122,10 +177,14 @@ def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S, row_shares: tuple[f
         is_plot = all(curve_mask(legend, (c,), tol=25).sum() >= 3 for c in _FILTERS)
         mask = curve_mask(box, PLOT_COLORS[name]) | ink_mask(box)
         mask[:legend_h, :legend_w] = False  # the legend's coloured dots are not a curve
-        cols = mask.any(axis=0)
-        frac = float(cols.mean()) if cols.size and is_plot else 0.0
-        out.append(PlotCheck(name, (x0, y0, x1, y1), frac, frac * window_s))
+        cols = mask.any(axis=0) if is_plot else np.zeros(mask.shape[1], dtype=bool)
+        in_box = cols[:x1 - x0]
+        frac = float(in_box.mean()) if in_box.size else 0.0
+        first, last = last_run(cols)
+        # a run reaching the legend's columns may have merged with the legend: the first sample is not in view
+        span = math.nan if first <= legend_w else float(last - first) * s_per_px
+        out.append(PlotCheck(name, (x0, y0, x1, y1), frac, float(in_box.sum()) * s_per_px, span, axis))
     return out
 
 
-__all__ = ["PlotCheck", "check_plots", "curve_mask", "plot_boxes"]
+__all__ = ["PlotCheck", "check_plots", "curve_mask", "last_run", "plot_boxes", "time_axis"]

@@ -34,8 +34,22 @@ from urllib.parse import urlparse
 
 CHROMIUM_FLAGS = ("--headless=new", "--no-sandbox", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--hide-scrollbars")
-"""Flags that rendered the viewer here (WebGL2 on SwiftShader); WebGPU stays off (it crashes the viewer)."""
+                  "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--hide-scrollbars",
+                  "--disable-renderer-backgrounding", "--disable-background-timer-throttling",
+                  "--disable-backgrounding-occluded-windows")
+"""Flags that rendered the viewer here (WebGL2 on SwiftShader); WebGPU stays off (it crashes the viewer). A
+headless page counts as hidden: the last three keep Chromium from throttling and deprioritising it."""
+FRAME_COUNTER_JS = """(() => {
+  console.debug = () => {}; console.log = () => {};  // the viewer's debug logging: ~8 % of its main thread here
+  const frames = window.__magrehabFrames = {callbacks: 0, drawn: 0, busy_ms: 0};
+  const raf = window.requestAnimationFrame.bind(window);
+  window.requestAnimationFrame = (cb) => raf((t) => {
+    const t0 = performance.now(); cb(t); const ms = performance.now() - t0;
+    frames.callbacks++; frames.busy_ms += ms; if (ms >= 1) frames.drawn++;
+  });
+})();"""
+"""Counts the page's animation frames (``Browser.frames``): an idle viewer's callbacks return at once, a frame
+it draws takes ≥ 1 ms (``drawn``); and silences its console logging."""
 DEVTOOLS_TIMEOUT_S = 20.0
 
 
@@ -139,7 +153,8 @@ def screenshot(url: str, out: Path, *, wait_s: float = 10.0, width: int = 1600, 
 class Browser:
     """Headless Chromium on one page, driven over DevTools: ``capture(path)`` saves what it shows now."""
 
-    def __init__(self, url: str, *, width: int = 1600, height: int = 1000, chromium: str | None = None) -> None:
+    def __init__(self, url: str, *, width: int = 1600, height: int = 1000, chromium: str | None = None,
+                 count_frames: bool = False) -> None:
         exe = chromium or find_chromium()
         if exe is None:
             raise FileNotFoundError("chromium not found (Debian: apt-get install -y chromium)")
@@ -157,6 +172,8 @@ class Browser:
             self.dt.call("Page.enable")
             self.dt.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1,
                          mobile=False)
+            if count_frames:
+                self.dt.call("Page.addScriptToEvaluateOnNewDocument", source=FRAME_COUNTER_JS)
             self.dt.call("Page.navigate", url=url)
         except BaseException:
             self.close()
@@ -167,6 +184,29 @@ class Browser:
         data = self.dt.call("Page.captureScreenshot", format="png")["data"]
         out.write_bytes(base64.b64decode(data))
         return out
+
+    def frames(self) -> dict[str, float]:
+        """The page's frame counters so far (``count_frames=True``): callbacks, drawn, busy_ms."""
+        r = self.dt.call("Runtime.evaluate", expression="window.__magrehabFrames", returnByValue=True)
+        return dict(r.get("result", {}).get("value") or {})
+
+    def cpu(self) -> dict[str, float]:
+        """Seconds all of Chromium's threads have run on a CPU, and waited for one (runnable, not running:
+        the machine's other load), so far (Linux ``/proc/*/task/*/schedstat``)."""
+        run_ns = wait_ns = 0
+        for pid in os.listdir("/proc"):
+            if not pid.isdigit():
+                continue
+            try:
+                if os.getpgid(int(pid)) != self.proc.pid:
+                    continue
+                for tid in os.listdir(f"/proc/{pid}/task"):
+                    with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                        ran, waited, _ = f.read().split()
+                    run_ns, wait_ns = run_ns + int(ran), wait_ns + int(waited)
+            except (OSError, ValueError):
+                continue
+        return {"run_s": run_ns * 1e-9, "wait_s": wait_ns * 1e-9}
 
     def close(self) -> None:
         with contextlib.suppress(ProcessLookupError):

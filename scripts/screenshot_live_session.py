@@ -3,8 +3,8 @@
 Steps: a web viewer (the bundled binary, loopback) and headless Chromium on its page, given ``--warmup`` seconds
 (the viewer's wasm compiles slowly here); the screenshot layout (``--layout plots``, the default:
 ``magrehab.viz.blueprint.screenshot_blueprint``, the three checked plots with a time window ``WINDOW_MARGIN_S``
-wider than ``--at``; ``session`` keeps the whole layout), sent as the session's active blueprint once it is up
-(sent before, as another recording's, the viewer stayed on that empty recording); the session is
+wider than ``--at``; ``session`` keeps the whole layout), sent as the session's active blueprint as soon as its
+recording has its ``/meta`` (before most data: later, it queued behind the viewer's backlog); the session is
 ``magrehab session start --sim --viewer connect=<that viewer>`` (recording to a run dir); a screenshot
 ``--at`` seconds after the session's start (default 30 s, at least 20), and one 10 s earlier
 (``<out>-early.png``: is the viewer catching up or falling behind?); Ctrl-C to the launcher, as an operator
@@ -30,6 +30,7 @@ session does not come up. ``--annotate OUT``: a copy with the checked areas and 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -71,10 +72,10 @@ def show_plots_only(grpc: str, record: Path, window_s: float, timeout_s: float =
     deadline = time.monotonic() + timeout_s
     recording_id = ""
     while not recording_id and time.monotonic() < deadline:
-        try:
+        with contextlib.suppress(Exception):  # not written yet
             recording_id = read_recording(record, kinds=()).meta.get("recording_id", "")
-        except Exception:  # not written yet
-            time.sleep(0.5)
+        if not recording_id:
+            time.sleep(0.2)
     if not recording_id:
         return False
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
@@ -262,10 +263,19 @@ def main(argv: list[str] | None = None) -> int:
                         up.set()
 
             threading.Thread(target=pump, daemon=True).start()
+            # The layout as soon as the recording's /meta is in the file, before most of the data: sent after
+            # the session is up (~20 s here), it queued behind the backlog and the whole layout was drawn.
+            layout_sent: list[bool] = []
+            layout = threading.Thread(target=lambda: layout_sent.append(
+                show_plots_only(viewer.grpc, record, window_s, START_TIMEOUT_S)), daemon=True)
+            if ns.layout == "plots":
+                layout.start()
             if not up.wait(START_TIMEOUT_S):
                 sys.stderr.write(f"screenshot_live_session: error: the session did not come up: {lines[-3:]}\n")
                 return 2
-            if ns.layout == "plots" and not show_plots_only(viewer.grpc, record, window_s):
+            if ns.layout == "plots":
+                layout.join(START_TIMEOUT_S)
+            if ns.layout == "plots" and not any(layout_sent):
                 sys.stderr.write("screenshot_live_session: error: the session's recording has no /meta\n")
                 return 2
             print(f"viewer {viewer.page} (session up after {time.monotonic() - t_start:.1f} s); screenshot "

@@ -183,7 +183,9 @@ def check_plots(rgb: np.ndarray, window_s: float = WINDOW_S, row_shares: tuple[f
         first, last = last_run(cols)
         # a run reaching the legend's columns may have merged with the legend: the first sample is not in view
         span = math.nan if first <= legend_w else float(last - first) * s_per_px
-        out.append(PlotCheck(name, (x0, y0, x1, y1), frac, float(in_box.sum()) * s_per_px, span, axis))
+        # ink left of that run (the legend's text below its masked band, a stray label) is not curve
+        inked = int(in_box.sum()) if math.isnan(span) else int(in_box[first:last + 1].sum())
+        out.append(PlotCheck(name, (x0, y0, x1, y1), frac, inked * s_per_px, span, axis))
     return out
 
 

@@ -380,28 +380,16 @@ def replay_cmd(
     no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bar (auto when not a TTY).")
                            ] = False,
     calibration: CalibrationOpt = None,
+    isolate: Annotated[bool, typer.Option(
+        "--isolate", help="Over the bus: a replay node, the estimator and supervisor nodes, the viz node (default: "
+                          "all in this process).")] = False,
 ) -> None:
     """Replay a recording through the current estimator and supervisor (open loop), recording the result."""
-    import math
+    from magrehab.app.replay_cli import replay
 
-    from magrehab.app.replay_session import prepare_replay, run_replay
-    from magrehab.app.session import default_session_name
-    from magrehab.contracts.paths import RECORDINGS_DIR
-    from magrehab.viz.replay_flow import parse_speed
-
-    opts = prepare_replay(
-        file, session=session or "r" + default_session_name()[1:], speed=parse_speed(speed), from_s=from_s,
-        to_s=math.inf if to_s is None else to_s, loop=loop, record=record, viewer=viewer, bind=bind,
-        run_dir=run_dir, status_panel=not no_progress and sys.stdout.isatty(), recordings_dir=RECORDINGS_DIR)
-    if calibration is not None:  # replaces the recorded calibration (the replay applies that one by default)
-        import dataclasses
-
-        from magrehab.contracts.calibration import load_believed
-        from magrehab.contracts.config import load_platform
-
-        load_believed(load_platform(opts.platform), calibration)  # a bad file: one line, before any launch
-        opts = dataclasses.replace(opts, calibration=calibration)
-    raise SystemExit(run_replay(opts))
+    raise SystemExit(replay(file, speed=speed, loop=loop, from_s=from_s, to_s=to_s, record=record, viewer=viewer,
+                            bind=bind, session=session, run_dir=run_dir, no_progress=no_progress,
+                            calibration=calibration, isolate=isolate))
 
 
 @app.command("report")
@@ -521,6 +509,10 @@ def main() -> None:
 
     try:
         _operator_fast_path(sys.argv[1:])
+        if sys.argv[1:2] == ["replay"]:  # argparse: typer's pydantic costs a composed replay's start-up
+            from magrehab.app.replay_cli import replay_fast_path
+
+            replay_fast_path(sys.argv[2:])
         code = app(standalone_mode=False)
     except NoArgsIsHelpError as e:
         typer.echo(e.ctx.get_help() if e.ctx else "")

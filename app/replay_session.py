@@ -1,4 +1,6 @@
-"""``magrehab replay``: a recording through the current estimator and supervisor, recorded again.
+"""``magrehab replay --isolate``: a recording through the estimator and supervisor nodes over the bus, recorded again.
+
+The default, composed replay is app/replay_composed.py (app/replay_plan.py chooses).
 
 Why a SessionLauncher subclass (app/session.py does the process management: ports, endpoints.json,
 pids.json, logs, SIGTERM-then-SIGKILL, exit codes): a replay is a session with the replay node
@@ -22,24 +24,26 @@ pids.json, logs, SIGTERM-then-SIGKILL, exit codes): a replay is a session with t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import time
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from magrehab.app.replay_plan import (  # noqa: F401  (prepare_replay, default_replay_path: re-exported)
+    REPLAY_INPUT_STALE_S,
+    REPLAY_PAIR_WAIT_S,
+    REPLAY_PENDING_MAX,
+    ReplayPlan,
+    default_replay_path,
+    prepare_replay,
+)
+from magrehab.app.replay_progress import ProgressBar
 from magrehab.app.session import POLL_S, SessionLauncher, SessionOptions
-from magrehab.contracts.errors import UserInputError
 from magrehab.contracts.messages import Event
 
-REPLAY_INPUT_STALE_S = 3600.0
-REPLAY_PAIR_WAIT_S = 60.0
-REPLAY_PENDING_MAX = 256
-"""Estimates the replay's supervisor lets wait for their set-points: more than the replay node's window (128
-samples in flight) can ever hold, so only the set-point itself or an ``inputs_through`` watermark ends a wait —
-never how far the estimates got ahead under load (a full-suite run paired 95 estimates differently)."""
 REPLAY_LINE_PREFIX = "magrehab-replay: "
 RECORDED_TIMEOUT_S = 15.0
 DONE_TIMEOUT_PAD_S = 60.0
@@ -70,54 +74,6 @@ class ReplayOptions(SessionOptions):
     @property
     def expected_nodes(self) -> tuple[str, ...]:
         return ("viz", "estimator", "supervisor", "driver", "scheduler")
-
-
-def default_replay_path(folder: Path, recording: Path, now: datetime | None = None) -> Path:
-    stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
-    return folder / f"{recording.stem}-replay-{stamp}.rrd"
-
-
-def prepare_replay(recording: Path, *, session: str, speed: float, from_s: float, to_s: float, loop: bool,
-                   record: Path | None, viewer: str, bind: str, run_dir: Path | None, status_panel: bool,
-                   recordings_dir: Path) -> ReplayOptions:
-    """Read the recording (bad file: UserInputError, exit 2), write its files to the run dir, check flags."""
-    from magrehab.app.viz_launch import check_recording_options
-    from magrehab.viz.recordings import read_recording
-    from magrehab.viz.replay import window_span_s
-
-    if not (from_s >= 0 and to_s > from_s):
-        raise UserInputError(f"--from {from_s:g} --to {to_s:g}: expected 0 ≤ from < to")
-    if loop and math.isinf(speed):
-        raise UserInputError("--loop with --speed max: a loop must be paced (give --speed X)")
-    rec = read_recording(recording, kinds=("sample",))  # the replay node reads the rest
-    try:
-        span_s = window_span_s(rec.samples.get("device_time_us", ()).tolist(), from_s, to_s)
-    except ValueError as e:
-        raise UserInputError(f"{recording}: {e}") from None
-    meta = rec.meta
-    participant = str(meta.get("participant") or "anonymous")
-    record = record or default_replay_path(recordings_dir, recording)
-    check_recording_options(record, participant, viewer, bind)
-    if record.resolve() == recording.resolve():
-        raise UserInputError(f"--record {record}: must differ from the recording replayed")
-    run = run_dir or recordings_dir / session
-    run.mkdir(parents=True, exist_ok=True)
-    files: dict[str, Path | None] = {}
-    for name in ("platform", "protocol", "scenario", "calibration"):
-        text = (meta.get(name) or {}).get("toml") or ""
-        files[name] = None
-        if text:
-            files[name] = run / f"recorded-{name}.toml"
-            files[name].write_text(text, encoding="utf-8")
-    from magrehab.contracts.config import load_platform
-    from magrehab.contracts.paths import DEFAULT_PROTOCOL
-
-    load_platform(files["platform"])
-    return ReplayOptions(
-        session=session, protocol=files["protocol"] or DEFAULT_PROTOCOL, sim=bool(meta.get("sim")),
-        scenario=files["scenario"], platform=files["platform"], status_panel=status_panel, run_dir=run,
-        viewer=viewer, bind=bind, record=record, participant=participant, recording=recording, speed=speed,
-        from_s=from_s, to_s=to_s, loop=loop, span_s=span_s, calibration=files["calibration"])
 
 
 class ReplayLauncher(SessionLauncher):
@@ -162,7 +118,7 @@ class ReplayLauncher(SessionLauncher):
     def _watch(self) -> None:
         opts = self.opts
         replay = next(p for p in self.procs if p.name == "replay")
-        bar = _ProgressBar(opts.span_s, opts.status_panel)
+        bar = ProgressBar(opts.span_s, opts.status_panel)
         budget_s = (opts.span_s / opts.speed if math.isfinite(opts.speed) else opts.span_s) + DONE_TIMEOUT_PAD_S
         try:
             while True:
@@ -217,39 +173,11 @@ class ReplayLauncher(SessionLauncher):
         return super()._report()
 
 
-class _ProgressBar:
-    """rich progress: device time replayed of the span, samples per second; silent when not a TTY."""
-
-    def __init__(self, span_s: float, enabled: bool) -> None:
-        self.progress = None
-        if not enabled:
-            return
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.progress = Progress(TextColumn("replay"), BarColumn(), TextColumn("{task.fields[device]}"),
-                                 TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), transient=False)
-        self.task = self.progress.add_task("replay", total=max(span_s, 1e-6), device="", rate="")
-        self.progress.start()
-        self.span_s = span_s
-
-    def update(self, f: dict[str, str]) -> None:
-        if self.progress is None:
-            return
-        device_s = float(f.get("device_s", 0))
-        wall_s = max(float(f.get("wall_s", 0)), 1e-9)
-        samples = int(f.get("samples", 0))
-        self.progress.update(self.task, completed=min(device_s, self.span_s),
-                             device=f"{device_s:7.2f} / {self.span_s:.2f} s device time",
-                             rate=f"{samples / wall_s:6.0f} samples/s")
-
-    def close(self) -> None:
-        if self.progress is not None:
-            self.progress.stop()
-
-
 def _fields(line: str) -> dict[str, str]:
     return dict(_KV.findall(line))
 
 
-def run_replay(opts: ReplayOptions) -> int:
-    return ReplayLauncher(opts).run()
+def run_isolated_replay(plan: ReplayPlan) -> int:
+    """``--isolate``: the bus path (the module docstring)."""
+    fields = {f.name: getattr(plan, f.name) for f in dataclasses.fields(plan) if f.name not in ("rec", "isolate")}
+    return ReplayLauncher(ReplayOptions(**fields, isolate=True)).run()

@@ -70,9 +70,16 @@ def prepare_replay(recording: Path, *, session: str, speed: float, from_s: float
         raise UserInputError(f"--from {from_s:g} --to {to_s:g}: expected 0 ≤ from < to")
     if loop and math.isinf(speed):
         raise UserInputError("--loop with --speed max: a loop must be paced (give --speed X)")
-    rec = read_recording(recording, kinds=("sample",) if isolate else REPLAYED_KINDS)
+    if isolate:
+        rec: Any = read_recording(recording, kinds=("sample",))  # the replay node reads the rest
+        device_times_us = rec.samples.get("device_time_us", ()).tolist()
+    else:
+        from magrehab.viz.replay_inputs import read_replay_inputs
+
+        rec = read_replay_inputs(recording, REPLAYED_KINDS)
+        device_times_us = [s.device_time_us for s in rec.sample_messages()]
     try:
-        span_s = window_span_s(rec.samples.get("device_time_us", ()).tolist(), from_s, to_s)
+        span_s = window_span_s(device_times_us, from_s, to_s)
     except ValueError as e:
         raise UserInputError(f"{recording}: {e}") from None
     meta = rec.meta

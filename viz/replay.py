@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import msgspec
 from magrehab.viz.raw_messages import MESSAGE_OF_KIND, message_from_row, without_log_columns
 from magrehab.viz.recordings import Recording
+from magrehab.viz.replay_inputs import ReplayInputs
 
 RECOMPUTED_SOURCES = frozenset({"estimator", "supervisor", "viz", "replay"})
 """Event sources that run again in a replay (the replay node too): their recorded events are not republished."""
@@ -135,25 +136,31 @@ OPERATOR_TRIGGERS = {"pause": ("pause",), "resume": ("resume", "recover"), "stop
 """The transition triggers that answer each operator action (``supervisor_core.operator``)."""
 
 
-def _answered_at_us(rec: Recording, controls: list[tuple[dict, msgspec.Struct]]) -> dict[int, int]:
-    """For each operator control (by its row's index in ``controls``) the device time of the supervisor's
-    transition that answered it: the first unclaimed one with a matching trigger the recorder logged no
-    earlier than the control. A refused control has none (it stays where the recorder saw it)."""
-    answers = []
-    for row in rec.messages("event"):
-        if row.get("source") == "supervisor" and row.get("kind") == "transition":
-            ev = message_from_row(MESSAGE_OF_KIND["event"], without_log_columns(row))
-            answers.append((int(row["log_sample"]), ev.data.get("trigger"), ev.device_time_us))  # type: ignore[attr-defined]
+def _answered_at_us(events: list[tuple[int, msgspec.Struct]], controls: list[tuple[int, msgspec.Struct]]
+                    ) -> dict[int, int]:
+    """For each operator control (by its index in ``controls``: ``(log_sample, message)``) the device time of the
+    supervisor's transition that answered it: the first unclaimed one with a matching trigger the recorder logged
+    no earlier than the control. A refused control has none (it stays where the recorder saw it)."""
+    answers = [(at, ev.data.get("trigger"), ev.device_time_us) for at, ev in events  # type: ignore[attr-defined]
+               if ev.source == "supervisor" and ev.kind == "transition"]  # type: ignore[attr-defined]
     claimed: set[int] = set()
     out: dict[int, int] = {}
-    for k, (row, msg) in enumerate(controls):
+    for k, (control_at, msg) in enumerate(controls):
         triggers = OPERATOR_TRIGGERS.get(msg.action, ())  # type: ignore[attr-defined]
         for j, (logged_at, trigger, t_us) in enumerate(answers):
-            if j not in claimed and trigger in triggers and logged_at >= int(row["log_sample"]) and t_us >= 0:
+            if j not in claimed and trigger in triggers and logged_at >= control_at and t_us >= 0:
                 claimed.add(j)
                 out[k] = t_us
                 break
     return out
+
+
+def logged_messages(rec: Recording | ReplayInputs, kind: str) -> list[tuple[int, msgspec.Struct]]:
+    """``(log_sample, message)`` of every recorded message of ``kind``, in logging order."""
+    if isinstance(rec, ReplayInputs):
+        return rec.logged.get(kind, [])
+    type_ = MESSAGE_OF_KIND[kind]
+    return [(int(row["log_sample"]), message_from_row(type_, without_log_columns(row))) for row in rec.messages(kind)]
 
 
 def sample_window(device_times_us: Sequence[int], from_s: float, to_s: float) -> tuple[int, int]:
@@ -175,10 +182,11 @@ def window_span_s(device_times_us: Sequence[int], from_s: float, to_s: float) ->
     return (inside[-1] - inside[0]) * 1e-6
 
 
-def build_schedule(rec: Recording, from_s: float = 0.0, to_s: float = math.inf) -> ReplaySchedule:
+def build_schedule(rec: Recording | ReplayInputs, from_s: float = 0.0, to_s: float = math.inf) -> ReplaySchedule:
     """The items of ``rec`` whose sample lies in [from_s, to_s] seconds of device time after the first sample.
 
-    ValueError when the recording has no samples in that window.
+    ``rec``: a ``read_recording`` of (at least) ``REPLAYED_KINDS``, or their ``read_replay_inputs``: the same
+    schedule. ValueError when the recording has no samples in that window.
     """
     samples = rec.sample_messages()
     lo_us, hi_us = sample_window([s.device_time_us for s in samples], from_s, to_s)
@@ -186,22 +194,22 @@ def build_schedule(rec: Recording, from_s: float = 0.0, to_s: float = math.inf) 
     seqs = [s.seq for s in chosen]
     before: dict[int, list[ReplayItem]] = {}
     after: dict[int, list[ReplayItem]] = {}
-    for row in rec.messages("setpoint"):
-        sp = message_from_row(MESSAGE_OF_KIND["setpoint"], without_log_columns(row))
+    for _at, sp in logged_messages(rec, "setpoint"):
         before.setdefault(sp.seq, []).append(ReplayItem("setpoint", sp, sp.seq, sp.device_time_us))  # type: ignore[attr-defined]
     all_seqs = [s.seq for s in samples]
     all_times = [s.device_time_us for s in samples]
     head: list[ReplayItem] = []
+    events = logged_messages(rec, "event")
     for kind in EXTRA_KINDS:
-        rows = [(row, message_from_row(MESSAGE_OF_KIND[kind], without_log_columns(row))) for row in rec.messages(kind)]
-        kept = [(row, msg, *_is_republished(kind, msg)) for row, msg in rows]
+        rows = events if kind == "event" else logged_messages(rec, kind)
+        kept = [(at, msg, *_is_republished(kind, msg)) for at, msg in rows]
         kept = [k for k in kept if k[2]]
-        answered = _answered_at_us(rec, [(row, msg) for row, msg, _, _ in kept]) if kind == "control" else {}
-        for k, (row, msg, _, barrier) in enumerate(kept):
+        answered = _answered_at_us(events, [(at, msg) for at, msg, _, _ in kept]) if kind == "control" else {}
+        for k, (at, msg, _, barrier) in enumerate(kept):
             if k in answered:  # after the sample the live supervisor had decided when it acted on it
                 i = bisect.bisect_right(all_times, answered[k]) - 1
             else:  # after the latest sample at or before the one the viz node had seen last (logging order kept)
-                i = bisect.bisect_right(all_seqs, int(row["log_sample"])) - 1
+                i = bisect.bisect_right(all_seqs, at) - 1
             if i < 0:
                 if chosen[0] is samples[0]:
                     head.append(ReplayItem(_topic(kind), msg, seqs[0], chosen[0].device_time_us, barrier))

@@ -1,0 +1,86 @@
+"""A recording's replayed messages, decoded straight from their ``/raw/<kind>`` msgpack (for a composed replay).
+
+Why not ``recordings.read_recording``: that unpacks every message into one numpy column per field (what a report
+wants), and a replay then turns the rows back into messages — about as long as the replay itself at 200 Hz. Each
+``/raw`` row is the whole message, bit-exact (docs/recordings.md), so decoding it gives the very message that was
+published; with the ``sample`` timeline value the recorder stamped it with (``log_sample``), that is all
+``viz.replay.build_schedule`` needs.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+from magrehab.contracts.errors import UserInputError
+
+ROW_ID = "rerun.controls.RowId"
+SAMPLE_TIMELINE = "sample"
+
+
+@dataclass
+class ReplayInputs:
+    """Per kind, ``(log_sample, message)`` in logging order; the ``/meta`` document."""
+
+    path: Path
+    meta: dict[str, Any]
+    logged: dict[str, list[tuple[int, msgspec.Struct]]] = field(default_factory=dict)
+
+    def sample_messages(self) -> list[Any]:
+        """The samples by seq (``Recording.sample_messages``)."""
+        return sorted((m for _, m in self.logged.get("sample", ())), key=lambda s: s.seq)  # type: ignore[attr-defined]
+
+
+def read_replay_inputs(path: str | Path, kinds: tuple[str, ...]) -> ReplayInputs:
+    """The ``/meta`` and the messages of ``kinds``; UserInputError when the file is missing, not a recording, or a
+    message does not decode (one line, exit 2)."""
+    import pyarrow as pa
+    import rerun as rr
+    from magrehab.viz.mapping import KIND_TYPES, RAW_COLUMN
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserInputError(f"{p}: recording not found")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "no footer/manifest": expected for a killed writer
+            wanted = ["/meta", *(f"/raw/{k}" for k in kinds)]  # not the outputs the replay recomputes
+            chunks = list(rr.chunk.RrdReader(str(p)).stream().filter(content=wanted).to_chunks())
+    except Exception as e:  # the reader's own error types: the file is not a (readable) recording
+        raise UserInputError(f"{p}: not a readable Rerun recording: {e}") from None
+    meta_text = ""
+    per_kind: dict[str, list[Any]] = {}
+    for c in chunks:
+        entity = c.entity_path
+        if entity == "/meta" and c.is_static:
+            rb = c.to_record_batch()
+            for name in rb.schema.names:
+                if name.endswith("TextDocument:text"):
+                    meta_text = rb.column(name)[0].as_py()[0]
+        elif entity.startswith("/raw/") and entity[len("/raw/"):] in kinds:
+            per_kind.setdefault(entity[len("/raw/"):], []).append(c.to_record_batch())
+    out = ReplayInputs(path=p, meta=json.loads(meta_text) if meta_text else {})
+    for kind, batches in per_kind.items():
+        rows: list[tuple[bytes, int, bytes]] = []
+        for b in batches:
+            names = b.schema.names
+            if RAW_COLUMN not in names or ROW_ID not in names:
+                continue
+            raw = b.column(names.index(RAW_COLUMN))
+            if pa.types.is_list(raw.type) or pa.types.is_large_list(raw.type):
+                raw = raw.flatten()
+            logged = b.column(names.index(SAMPLE_TIMELINE)).to_pylist() if SAMPLE_TIMELINE in names else \
+                [-1] * len(raw)
+            rows += zip(b.column(names.index(ROW_ID)).to_pylist(), logged, raw.to_pylist(), strict=True)
+        rows.sort(key=lambda r: r[0])  # logging order (RowIds grow with time), as read_recording orders them
+        decoder = msgspec.msgpack.Decoder(KIND_TYPES[kind])
+        try:
+            out.logged[kind] = [(int(at) if at is not None else -1, decoder.decode(payload))
+                                for _, at, payload in rows]
+        except (ValueError, TypeError) as e:  # msgspec's DecodeError/ValidationError are ValueErrors
+            raise UserInputError(f"/raw/{kind}: a recorded message does not decode: {e}") from None
+    return out

@@ -8,6 +8,7 @@ not take go back to typer, which calls ``replay`` with the same values.
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import sys
 from pathlib import Path
@@ -21,6 +22,7 @@ def replay(file: Path, *, speed: str, loop: bool, from_s: float, to_s: float | N
 
     if not isolate:
         without_pandas()
+        gc.disable()  # the composed replay collects at its own safe points (app/replay_composed.py)
     from magrehab.app.replay_plan import prepare_replay, run_replay
     from magrehab.contracts.paths import RECORDINGS_DIR
     from magrehab.viz.replay_flow import parse_speed

@@ -16,6 +16,7 @@ sample was estimated and commanded; a bad file or flag: one line, exit 2 (raised
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import signal
 import sys
@@ -27,6 +28,9 @@ from magrehab.app.replay_plan import REPLAY_INPUT_STALE_S, REPLAY_PAIR_WAIT_S, R
 
 FILE_WRITE_PERIOD_S = 0.5
 """Wall seconds between file writes (the viz node's ``--file-flush-period``): a killed replay loses ≤ ~0.5 s."""
+MAX_SPEED_WRITE_SAMPLES = 2048
+"""At ``--speed max``, samples at least between two file writes as well: each write costs a ``send_columns`` per
+entity and a flush, so on a loaded machine (slower in wall time) writes every 0.5 s cost more than the replay."""
 VIEWER_PERIOD_S = 0.5
 """Wall seconds between sends to a live viewer (the viz node's ``--viewer-period``)."""
 CLOCK_EVERY = 64
@@ -92,12 +96,15 @@ def run_composed_replay(opts: ReplayPlan) -> int:
 
     rec = opts.rec or read_recording(opts.recording, kinds=REPLAYED_KINDS)
     schedule = build_schedule(rec, opts.from_s, opts.to_s)  # prepare_replay checked the window
+    gc.collect()
+    gc.freeze()  # the inputs and the schedule never change: no collection scans them again
     params = load_believed(load_platform(opts.platform), opts.calibration)
     model = PlatformModel.from_params(params)
     core = SupervisorCore(params, SafetyLimits(model.peak_force_n, model.critical_offset_m))
     duties = SupervisorDuties(core, input_stale_s=REPLAY_INPUT_STALE_S, pair_wait_s=REPLAY_PAIR_WAIT_S,
                               restart_check=False, pending_max=REPLAY_PENDING_MAX)
-    recorder = _Recorder(opts, params, display_limits(load_platform(opts.platform)))
+    recorder = _Recorder(opts, params, display_limits(load_platform(opts.platform)),
+                         0 if math.isfinite(opts.speed) else MAX_SPEED_WRITE_SAMPLES)
     cycle = ReplayCycle(params, DualEstimator(params), duties, recorder.put, time.time_ns)
     speed = opts.speed
     _say(f"recording {recorder.path}; viewer {recorder.viewer_line}")
@@ -116,7 +123,7 @@ def run_composed_replay(opts: ReplayPlan) -> int:
             if paced and sample:
                 due = t_start + due_s(item.device_time_us, schedule.first_time_us, speed)
                 while (now := clock()) < due and not stop.asked:
-                    recorder.tick(now)
+                    recorder.tick(now, cycle.samples)
                     time.sleep(min(PACE_SLEEP_S, due - now))
             if stop.asked:
                 stopped = True
@@ -125,7 +132,7 @@ def run_composed_replay(opts: ReplayPlan) -> int:
             if n % CLOCK_EVERY and not (paced and sample):
                 continue
             now = clock()
-            recorder.tick(now)
+            recorder.tick(now, cycle.samples)
             if now >= next_report:
                 next_report = now + PROGRESS_PERIOD_S
                 bar.update({"samples": str(cycle.samples), "device_s": f"{device_span_s(schedule, cycle.samples)}",
@@ -155,7 +162,7 @@ class _Recorder:
     """The viz node's cores in this process: every message mapped, the file written every ``FILE_WRITE_PERIOD_S``
     (full rate, columns), a live viewer (when asked for) sent to every ``VIEWER_PERIOD_S``, decimated."""
 
-    def __init__(self, opts: ReplayPlan, params: Any, limits: dict[str, float]) -> None:
+    def __init__(self, opts: ReplayPlan, params: Any, limits: dict[str, float], write_min_samples: int) -> None:
         import json
 
         from magrehab.viz.batching import VIZ_INPUTS, StreamBatcher
@@ -195,6 +202,8 @@ class _Recorder:
                 self.logger.attach("viewer", open_stream(recording_id, grpc_sink(self.viewer.url), blueprint,
                                                          live=True), meta, name, live=True)
                 self.viewer_line = self.viewer.describe()
+        self.write_min_samples = write_min_samples
+        self._samples_written = 0
         now = time.monotonic()
         self._next_file = now + FILE_WRITE_PERIOD_S
         self._next_live = now + VIEWER_PERIOD_S
@@ -202,14 +211,16 @@ class _Recorder:
     def put(self, topic: str, msg: Any) -> None:
         self.handlers[topic](msg)
 
-    def tick(self, now: float) -> None:
-        """Between items: what is due to the viewer and to the file."""
+    def tick(self, now: float, samples: int) -> None:
+        """Between items (``samples`` fed so far): what is due to the viewer and to the file."""
         if "viewer" in self.logger.streams and now >= self._next_live:
             self._next_live = now + VIEWER_PERIOD_S
             self.batcher.send_live()
-        if now >= self._next_file:
+        if now >= self._next_file and samples - self._samples_written >= self.write_min_samples:
             self._next_file = now + FILE_WRITE_PERIOD_S
+            self._samples_written = samples
             self.batcher.write_file(FILE_FLUSH_TIMEOUT_S)
+            gc.collect(0)  # a safe point: the young objects only (the inputs were frozen at the start)
 
     def close(self) -> None:
         """The rest to the file, then ``/meta/closed`` (a clean end, as the viz node marks it)."""

@@ -83,7 +83,8 @@ class ReplayCycle:
             self._out(d.state(STANDS_STILL))
 
     def stop(self) -> None:
-        """The end: the supervisor's last state (the bus replay's supervisor says it on its timer)."""
+        """The end, as the bus replay's supervisor leaves: its last command says stop, then its state."""
+        self._out(self.duties.stop(self._clocks()))
         self._out(self.duties.state(STANDS_STILL))
 
     def _clocks(self) -> Clocks:

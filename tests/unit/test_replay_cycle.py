@@ -1,0 +1,90 @@
+"""The composed replay's core without a bus or a file: the committed sample through ReplayCycle.
+
+Determinism (docs/replay.md): the sample's estimates come out bit for bit, its supervisor takes the live
+transitions at the same device times (the operator's stop included: placed after the sample its transition was
+decided at), one command per sample; the inputs read straight from /raw give the same schedule as read_recording.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from magrehab.app.replay_plan import REPLAY_INPUT_STALE_S, REPLAY_PAIR_WAIT_S, REPLAY_PENDING_MAX
+from magrehab.contracts.config import load_platform
+from magrehab.contracts.errors import UserInputError
+from magrehab.contracts.messages import encode
+from magrehab.estimation.estimator import DualEstimator
+from magrehab.estimation.model import PlatformModel
+from magrehab.nodes.replay_cycle import ReplayCycle
+from magrehab.supervisor.supervisor_core import SupervisorCore
+from magrehab.supervisor.supervisor_duties import SupervisorDuties
+from magrehab.supervisor.watchdog import SafetyLimits
+from magrehab.viz.recordings import read_recording
+from magrehab.viz.replay import REPLAYED_KINDS, build_schedule
+from magrehab.viz.replay_inputs import read_replay_inputs
+
+ROOT = Path(__file__).resolve().parents[2]
+SAMPLE = ROOT / "recordings" / "sample-spasm-laser.rrd"
+
+
+@pytest.fixture(scope="module")
+def sample_rec():
+    return read_recording(SAMPLE)
+
+
+def _run(schedule, params) -> tuple[list[tuple[str, object]], ReplayCycle]:
+    model = PlatformModel.from_params(params)
+    duties = SupervisorDuties(SupervisorCore(params, SafetyLimits(model.peak_force_n, model.critical_offset_m)),
+                              input_stale_s=REPLAY_INPUT_STALE_S, pair_wait_s=REPLAY_PAIR_WAIT_S,
+                              restart_check=False, pending_max=REPLAY_PENDING_MAX)
+    out: list[tuple[str, object]] = []
+    cycle = ReplayCycle(params, DualEstimator(params), duties, lambda topic, msg: out.append((topic, msg)),
+                        lambda: 0)
+    cycle.start()
+    for _k, item in schedule.passes(False):
+        cycle.feed(item)
+    cycle.stop()
+    return out, cycle
+
+
+def test_the_inputs_read_from_raw_give_the_same_schedule(sample_rec) -> None:
+    fast = read_replay_inputs(SAMPLE, REPLAYED_KINDS)
+    assert fast.meta == sample_rec.meta
+    assert build_schedule(fast) == build_schedule(sample_rec)
+    assert build_schedule(fast, 5.0, 10.0) == build_schedule(sample_rec, 5.0, 10.0)
+
+
+def test_a_missing_or_foreign_file_is_a_user_error(tmp_path: Path) -> None:
+    with pytest.raises(UserInputError, match="recording not found"):
+        read_replay_inputs(tmp_path / "missing.rrd", REPLAYED_KINDS)
+    bad = tmp_path / "bad.rrd"
+    bad.write_bytes(b"not a recording")
+    with pytest.raises(UserInputError, match="not a readable Rerun recording"):
+        read_replay_inputs(bad, REPLAYED_KINDS)
+
+
+def test_the_sample_through_the_cycle_gives_its_live_estimates_and_decisions(sample_rec) -> None:
+    params = load_platform(None)
+    out, cycle = _run(build_schedule(read_replay_inputs(SAMPLE, REPLAYED_KINDS)), params)
+    estimates = [m for t, m in out if t == "estimate"]
+    recorded = {m.seq: encode(m) for _, m in read_replay_inputs(SAMPLE, ("estimate",)).logged["estimate"]}
+    assert len(estimates) == len(sample_rec.samples["seq"]) == cycle.samples
+    assert all(encode(e) == recorded[e.seq] for e in estimates)  # bit for bit: every field of every estimate
+    live = [(e["device_time_us"], e["data"]["trigger"], e["data"]["to"]) for e in sample_rec.events
+            if e["source"] == "supervisor" and e["kind"] == "transition"]
+    replayed = [(m.device_time_us, m.data["trigger"], m.data["to"]) for t, m in out
+                if t == "events" and m.kind == "transition"]
+    assert replayed == live and replayed[-1][1] == "stop"
+    commands = [m for t, m in out if t == "command"]
+    assert {c.source_seq for c in commands} == {e.seq for e in estimates}  # one per sample
+    assert cycle.complete() and cycle.decided == cycle.samples
+    assert not commands[-1].enable  # leaving: the last command says stop
+
+
+def test_twice_through_the_cycle_gives_identical_outputs() -> None:
+    params = load_platform(None)
+    schedule = build_schedule(read_replay_inputs(SAMPLE, REPLAYED_KINDS), 0.0, 8.0)
+    a, _ = _run(schedule, params)
+    b, _ = _run(schedule, params)
+    assert a == b  # wall_ns is a fake clock here: every message equal

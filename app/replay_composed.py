@@ -96,7 +96,6 @@ def run_composed_replay(opts: ReplayPlan) -> int:
 
     rec = opts.rec or read_recording(opts.recording, kinds=REPLAYED_KINDS)
     schedule = build_schedule(rec, opts.from_s, opts.to_s)  # prepare_replay checked the window
-    gc.collect()
     gc.freeze()  # the inputs and the schedule never change: no collection scans them again
     params = load_believed(load_platform(opts.platform), opts.calibration)
     model = PlatformModel.from_params(params)

@@ -1,19 +1,23 @@
-"""Speed of `magrehab replay --speed max` as a multiple of real time, beside the estimator core's own speed.
+"""`magrehab replay FILE --speed max` end to end, start-up included, on a 60 s recording, as a multiple of real time.
 
-Prints ONE JSON line. The replay runs the real processes (estimator, supervisor, viz recording, replay node)
-over the committed sample (recordings/sample-spasm-laser.rrd, 200 Hz); its speed is device time over the
-replay node's wall time from its first publish to the last sample's command (``speed_x`` of its done line;
-the viz node writes its backlog after that, before the footer: ``total_wall_s`` includes it and the process
-start-up). The ceiling, measured in the same run on the same samples: the estimator core
-(``DualEstimator``) alone in this process. ``ratio`` = replay / ceiling.
+Prints ONE JSON line. The recording: a fresh 60 s simulated session at 200 Hz (``magrehab session start --sim
+--duration 60``, ~70 s; ``--recording FILE`` reuses one). Then, in the same run, the whole command is timed from
+launch to exit (``time`` as a user sees it: imports, reading the file, the replay, writing OUT):
 
-End to end, start-up included: ``fixed_s`` (process start-up, imports, the viz node's backlog and teardown:
-``total_wall_s`` less the replay node's own wall time) does not grow with the recording, so a 60 s
-recording takes ``fixed_s + 60 / replay_speed_x``: ``total_speed_x_60s`` (target ≥ 50×).
+* ``total_speed_x``: the default, composed replay (one process): device time / end-to-end wall time (target ≥ 50);
+* ``isolated_total_speed_x``: ``--isolate`` (the replay node, estimator, supervisor and viz nodes over Zenoh),
+  the baseline: ``ratio`` = composed / isolated;
+* ``estimator_core_speed_x``: the estimator core (``DualEstimator``) alone in this process on the same samples, the
+  ceiling of any replay; ``estimator_share`` = its time / the composed replay's end-to-end time.
+
+``replay_speed_x`` is the composed replay's own loop (its done line: first item to OUT closed), ``fixed_s`` what the
+end-to-end time adds to it (start-up, reading, imports), ``total_speed_x_60s`` the end-to-end speed scaled to 60 s
+of device time.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import re
@@ -29,49 +33,75 @@ sys.path.insert(0, str(ROOT))
 from magrehab.contracts.config import load_platform  # noqa: E402
 from magrehab.estimation.estimator import DualEstimator  # noqa: E402
 from magrehab.nodes.estimator import estimator_input  # noqa: E402
-from magrehab.viz.recordings import read_recording  # noqa: E402
+from magrehab.viz.replay import REPLAYED_KINDS  # noqa: E402
+from magrehab.viz.replay_inputs import read_replay_inputs  # noqa: E402
 
-SAMPLE = ROOT / "recordings" / "sample-spasm-laser.rrd"
 MAGREHAB = ROOT / ".venv" / "bin" / "magrehab"
+PROTOCOL = ROOT / "protocols" / "paper-15rpm.toml"
+RECORDING_S = 60
 
 
-def estimator_ceiling_x(samples: list, device_s: float) -> float:
+def make_recording(folder: Path, env: dict[str, str]) -> Path:
+    """A fresh 60 s simulated session (composed, recording; no viewer)."""
+    out = folder / "session-60s.rrd"
+    subprocess.run([str(MAGREHAB), "session", "start", "--sim", "--duration", str(RECORDING_S), "--viewer", "none",
+                    "--no-status", "--record", str(out), "--run-dir", str(folder / "run-session"),
+                    "--protocol", str(PROTOCOL)], capture_output=True, text=True, env=env, timeout=600, check=False)
+    if not out.exists():
+        raise SystemExit(f"the 60 s session left no recording ({folder / 'run-session'})")
+    return out
+
+
+def estimator_s(samples: list) -> float:
     params = load_platform(None)
     est = DualEstimator(params)
     t0 = time.perf_counter()
     for s in samples:
         est.step(estimator_input(params, s))
-    return device_s / (time.perf_counter() - t0)
+    return time.perf_counter() - t0
 
 
-def replay_run() -> dict[str, float]:
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.monotonic()
-        r = subprocess.run([str(MAGREHAB), "replay", str(SAMPLE), "--speed", "max", "--record",
-                            str(Path(tmp) / "out.rrd"), "--no-progress", "--run-dir", str(Path(tmp) / "run")],
-                           capture_output=True, text=True, env=dict(os.environ, HOME=tmp), timeout=300, check=False)
-        total = time.monotonic() - t0
+def replay_run(recording: Path, folder: Path, env: dict[str, str], *extra: str) -> dict[str, float]:
+    """One ``magrehab replay --speed max``: its done line's fields and the end-to-end wall time."""
+    out = folder / f"out-{len(list(folder.glob('out-*')))}.rrd"
+    t0 = time.monotonic()
+    r = subprocess.run([str(MAGREHAB), "replay", str(recording), "--speed", "max", "--record", str(out),
+                        "--no-progress", "--run-dir", str(folder / f"run-{out.stem}"), *extra],
+                       capture_output=True, text=True, env=env, timeout=900, check=False)
+    total_s = time.monotonic() - t0
     done = next((ln for ln in r.stdout.splitlines() if " done " in ln), "")
     f = dict(re.findall(r"(\w+)=(\S+)", done))
-    if r.returncode != 0 or not f:
-        raise SystemExit(f"replay failed ({r.returncode}): {r.stdout[-500:]} {r.stderr[-500:]}")
-    return {"speed_x": float(f["speed_x"]), "wall_s": float(f["wall_s"]), "device_s": float(f["device_s"]),
-            "samples_per_s": float(f["samples_per_s"]), "total_wall_s": round(total, 3)}
+    if r.returncode != 0 or not f or f.get("drained") != "True":
+        raise SystemExit(f"replay {extra} failed ({r.returncode}): {r.stdout[-500:]} {r.stderr[-500:]}")
+    return {"device_s": float(f["device_s"]), "loop_wall_s": float(f["wall_s"]), "speed_x": float(f["speed_x"]),
+            "total_wall_s": total_s}
 
 
 def main() -> None:
-    rec = read_recording(SAMPLE)
-    samples = rec.sample_messages()
-    device_s = (samples[-1].device_time_us - samples[0].device_time_us) * 1e-6
-    ceiling = estimator_ceiling_x(samples, device_s)
-    rep = replay_run()
-    fixed_s = max(0.0, rep["total_wall_s"] - rep["wall_s"])
-    out = {"bench": "replay", "recording": SAMPLE.name, "samples": len(samples), "device_s": round(device_s, 3),
-           "replay_speed_x": rep["speed_x"], "replay_samples_per_s": rep["samples_per_s"],
-           "replay_total_wall_s": rep["total_wall_s"], "total_speed_x": round(device_s / rep["total_wall_s"], 2),
-           "estimator_core_speed_x": round(ceiling, 1), "ratio": round(rep["speed_x"] / ceiling, 3),
-           "fixed_s": round(fixed_s, 2), "total_speed_x_60s": round(60.0 / (fixed_s + 60.0 / rep["speed_x"]), 1),
-           "target_x": 20, "target_total_x_60s": 50, "cpu_count": os.cpu_count(), "load_1min": os.getloadavg()[0]}
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--recording", type=Path, help="A recording to replay (default: make a fresh 60 s one).")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        env = dict(os.environ, HOME=tmp)
+        recording = args.recording or make_recording(folder, env)
+        samples = read_replay_inputs(recording, REPLAYED_KINDS).sample_messages()
+        composed = replay_run(recording, folder, env)
+        isolated = replay_run(recording, folder, env, "--isolate")
+        est_s = estimator_s(samples)
+    device_s = composed["device_s"]
+    total_x = device_s / composed["total_wall_s"]
+    isolated_x = isolated["device_s"] / isolated["total_wall_s"]
+    fixed_s = max(0.0, composed["total_wall_s"] - composed["loop_wall_s"])
+    out = {"bench": "replay", "recording_s": round(device_s, 2), "samples": len(samples),
+           "total_speed_x": round(total_x, 1), "total_wall_s": round(composed["total_wall_s"], 2),
+           "isolated_total_speed_x": round(isolated_x, 1), "isolated_total_wall_s": round(isolated["total_wall_s"], 2),
+           "ratio": round(total_x / isolated_x, 2), "replay_speed_x": composed["speed_x"],
+           "isolated_replay_speed_x": isolated["speed_x"], "fixed_s": round(fixed_s, 2),
+           "total_speed_x_60s": round(60.0 / (fixed_s + 60.0 / composed["speed_x"]), 1),
+           "estimator_core_speed_x": round(device_s / est_s, 1),
+           "estimator_share": round(est_s / composed["total_wall_s"], 2),
+           "target_total_x_60s": 50, "cpu_count": os.cpu_count(), "load_1min": round(os.getloadavg()[0], 2)}
     print(json.dumps(out))
 
 

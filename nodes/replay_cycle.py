@@ -47,6 +47,7 @@ class ReplayCycle:
         self.last_seq = -1
         self._decided_seq = -1
         self._next_state_us: int | None = None
+        self._t = STANDS_STILL
 
     def start(self) -> None:
         """The peers are up, then the supervisor's first state (what the bus replay's supervisor sees first)."""
@@ -62,7 +63,7 @@ class ReplayCycle:
         if topic == "sample":
             self._sample(msg)  # type: ignore[arg-type]
         elif topic == "setpoint":
-            self._out(d.setpoint(msg, self._clocks()))  # type: ignore[arg-type]
+            self._out(d.setpoint(msg, self._t))  # type: ignore[arg-type]
         elif topic == "control":
             self._out(d.control(msg, self._clocks()))  # type: ignore[arg-type]
         elif topic == "events":
@@ -72,14 +73,15 @@ class ReplayCycle:
         d = self.duties
         self.samples += 1
         self.last_seq = s.seq
-        self._out(d.sample(s, self._clocks()))
+        t = self._t = self._clocks()  # one reading per sample: the wall clock only stamps messages
+        self._out(d.sample(s, t))
         est = estimate_message(self.estimator.step(estimator_input(self.params, s)))
         self.put("estimate", est)
         d.pairing.inputs_through(s.seq)  # set-point N came before sample N, or never will: decide now
-        self._out(d.estimate(est, self._clocks()))
-        t = s.device_time_us
-        if self._next_state_us is None or t >= self._next_state_us:
-            self._next_state_us = t + STATE_PERIOD_US
+        self._out(d.estimate(est, t))
+        t_us = s.device_time_us
+        if self._next_state_us is None or t_us >= self._next_state_us:
+            self._next_state_us = t_us + STATE_PERIOD_US
             self._out(d.state(STANDS_STILL))
 
     def stop(self) -> None:

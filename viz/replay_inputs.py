@@ -38,13 +38,13 @@ class ReplayInputs:
 def read_replay_inputs(path: str | Path, kinds: tuple[str, ...]) -> ReplayInputs:
     """The ``/meta`` and the messages of ``kinds``; UserInputError when the file is missing, not a recording, or a
     message does not decode (one line, exit 2)."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserInputError(f"{p}: recording not found")
     import pyarrow as pa
     import rerun as rr
     from magrehab.viz.mapping import KIND_TYPES, RAW_COLUMN
 
-    p = Path(path)
-    if not p.is_file():
-        raise UserInputError(f"{p}: recording not found")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "no footer/manifest": expected for a killed writer

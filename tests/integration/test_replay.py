@@ -159,6 +159,33 @@ def test_replaying_the_sample_twice_gives_identical_estimates_and_decisions(tmp_
 
 
 @pytest.mark.integration
+def test_the_isolated_replay_decides_as_the_composed_one(tmp_path: Path, sample_rec) -> None:
+    """``--isolate`` (a replay node, the estimator and supervisor nodes over the bus) and the composed default (one
+    process, no bus): the same estimates, commands and transitions, and reports that agree."""
+    outs = {"composed": tmp_path / "C.rrd", "isolated": tmp_path / "I.rrd"}
+    for how, out in outs.items():
+        r = _replay(SAMPLE, out, tmp_path, *(["--isolate"] if how == "isolated" else []))
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+        assert "drained=True" in r.stdout and ("composed: one process" in r.stdout) == (how == "composed")
+        assert verify(out)[0]
+    c, i = (read_recording(p) for p in outs.values())
+    assert estimate_differences(c, i) == []
+    assert estimate_differences(sample_rec, c) == []
+    dc, di = decisions(c), decisions(i)
+    assert dc["transitions"] == di["transitions"]
+    # the isolated supervisor's watch also sends stop heartbeats before the first estimate (wall-clock paced)
+    assert [x for x in dc["commands"] if x[0] >= 0] == [x for x in di["commands"] if x[0] >= 0]
+    reports = [subprocess.run([str(MAGREHAB), "report", str(p), "--json"], capture_output=True, text=True,
+                              env=_env(tmp_path), timeout=120, check=True).stdout for p in outs.values()]
+    import json
+
+    a, b = (json.loads(t) for t in reports)
+    for key in ("rmse_m", "detachments", "false_detachments", "transitions", "final_state", "faults",
+                "mode_switches"):
+        assert a[key] == b[key], key
+
+
+@pytest.mark.integration
 def test_replay_of_a_fresh_live_session_reproduces_its_live_estimates(tmp_path: Path,
                                                                      deployment: tuple[str, tuple[str, ...]]) -> None:
     """Deterministic whichever deployment recorded it: the replay's estimates are the live ones."""

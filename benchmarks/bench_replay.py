@@ -7,6 +7,8 @@ launch to exit (``time`` as a user sees it: imports, reading the file, the repla
 * ``total_speed_x``: the default, composed replay (one process): device time / end-to-end wall time (target ≥ 50);
 * ``isolated_total_speed_x``: ``--isolate`` (the replay node, estimator, supervisor and viz nodes over Zenoh),
   the baseline: ``ratio`` = composed / isolated;
+* ``cpu_s``: CPU seconds of every process of each (a loaded machine shares its cores by process, so there the
+  wall-clock ratio flatters the four processes of ``--isolate``): ``cpu_ratio`` = isolated / composed;
 * ``estimator_core_speed_x``: the estimator core (``DualEstimator``) alone in this process on the same samples, the
   ceiling of any replay; ``estimator_share`` = its time / the composed replay's end-to-end time.
 
@@ -21,6 +23,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -64,17 +67,20 @@ def estimator_s(samples: list) -> float:
 def replay_run(recording: Path, folder: Path, env: dict[str, str], *extra: str) -> dict[str, float]:
     """One ``magrehab replay --speed max``: its done line's fields and the end-to-end wall time."""
     out = folder / f"out-{len(list(folder.glob('out-*')))}.rrd"
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
     r = subprocess.run([str(MAGREHAB), "replay", str(recording), "--speed", "max", "--record", str(out),
                         "--no-progress", "--run-dir", str(folder / f"run-{out.stem}"), *extra],
                        capture_output=True, text=True, env=env, timeout=900, check=False)
     total_s = time.monotonic() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)  # every process of the replay (the launcher waits for its)
+    cpu_s = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
     done = next((ln for ln in r.stdout.splitlines() if " done " in ln), "")
     f = dict(re.findall(r"(\w+)=(\S+)", done))
     if r.returncode != 0 or not f or f.get("drained") != "True":
         raise SystemExit(f"replay {extra} failed ({r.returncode}): {r.stdout[-500:]} {r.stderr[-500:]}")
     return {"device_s": float(f["device_s"]), "loop_wall_s": float(f["wall_s"]), "speed_x": float(f["speed_x"]),
-            "total_wall_s": total_s}
+            "total_wall_s": total_s, "cpu_s": cpu_s}
 
 
 def main() -> None:
@@ -96,7 +102,9 @@ def main() -> None:
     out = {"bench": "replay", "recording_s": round(device_s, 2), "samples": len(samples),
            "total_speed_x": round(total_x, 1), "total_wall_s": round(composed["total_wall_s"], 2),
            "isolated_total_speed_x": round(isolated_x, 1), "isolated_total_wall_s": round(isolated["total_wall_s"], 2),
-           "ratio": round(total_x / isolated_x, 2), "replay_speed_x": composed["speed_x"],
+           "ratio": round(total_x / isolated_x, 2), "cpu_s": round(composed["cpu_s"], 2),
+           "isolated_cpu_s": round(isolated["cpu_s"], 2), "cpu_ratio": round(isolated["cpu_s"] / composed["cpu_s"], 2),
+           "replay_speed_x": composed["speed_x"],
            "isolated_replay_speed_x": isolated["speed_x"], "fixed_s": round(fixed_s, 2),
            "total_speed_x_60s": round(60.0 / (fixed_s + 60.0 / composed["speed_x"]), 1),
            "estimator_core_speed_x": round(device_s / est_s, 1),

@@ -141,20 +141,18 @@ def run_composed_replay(opts: ReplayPlan) -> int:
         recorder.close()
         wall_s = max(clock() - t_start, 1e-9)
     bar.close()
-    complete = cycle.complete() and not stopped
+    drained = cycle.complete()  # every sample fed was decided (as the bus replay's done line says it)
     device_s = device_span_s(schedule, cycle.samples)
     print(f"{REPLAY_PREFIX}done samples={cycle.samples} decided={cycle.decided} last_seq={cycle.last_seq} "
           f"publish_s={publish_s:.3f} wall_s={wall_s:.3f} device_s={device_s:.3f} speed_x={device_s / wall_s:.2f} "
-          f"samples_per_s={cycle.samples / wall_s:.0f} drained={complete}", flush=True)
-    reason = "replay done" if complete else ("interrupted" if stopped else "not every sample was decided")
+          f"samples_per_s={cycle.samples / wall_s:.0f} drained={drained}", flush=True)
+    reason = "interrupted" if stopped else "replay done" if drained else "not every sample was decided"
     _say(f"{opts.session} ended: {reason}; {cycle.samples} samples, {cycle.decided} decided; recording "
          f"{recorder.path}")
-    if stopped and opts.loop:
-        return 0  # a loop ends when the operator says so
-    if not complete:
-        sys.stderr.write(f"magrehab: error: replay incomplete: {reason}\n")
-        return 1
-    return 0
+    if drained and (not stopped or opts.loop):  # a loop ends when the operator says so
+        return 0
+    sys.stderr.write(f"magrehab: error: replay incomplete: {reason}\n")
+    return 1
 
 
 class _Recorder:

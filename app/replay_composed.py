@@ -35,6 +35,8 @@ VIEWER_PERIOD_S = 0.5
 """Wall seconds between sends to a live viewer (the viz node's ``--viewer-period``)."""
 CLOCK_EVERY = 64
 """Schedule items between two readings of the wall clock at ``--speed max`` (writes, progress, signals)."""
+VIEWER_CHECK_PERIOD_S = 1.0
+"""A viewer gone away is dropped, a ``connect=URL`` one back is attached again (``LiveViewer.watch``)."""
 PROGRESS_PERIOD_S = 0.2
 PACE_SLEEP_S = 0.005
 """Longest sleep while a paced replay waits for the next sample's due time (the viewer and file keep going)."""
@@ -187,6 +189,7 @@ class _Recorder:
         self.handlers = {topic: getattr(self.mapper, method) for topic, _t, method, _u in VIZ_INPUTS}
         self.viewer = None
         self.viewer_line = "none"
+        self.attach_viewer: Any = None
         spec = ViewerSpec.parse(opts.viewer, has_display=has_display())
         if spec.mode != "none":
             from magrehab.viz.live_viewer import LiveViewer
@@ -196,20 +199,26 @@ class _Recorder:
                 self.mapper.note(f"viewer did not start ({self.viewer.describe()}); the recording has everything")
                 self.viewer_line = f"did not start ({self.viewer.describe()}); recording only"
             else:
-                self.logger.attach("viewer", open_stream(recording_id, grpc_sink(self.viewer.url), blueprint,
-                                                         live=True), meta, name, live=True)
+                self.attach_viewer = lambda: self.logger.attach(
+                    "viewer", open_stream(recording_id, grpc_sink(self.viewer.url), blueprint, live=True), meta, name,
+                    live=True)
+                self.attach_viewer()
                 self.viewer_line = self.viewer.describe()
         self.write_min_samples = write_min_samples
         self._samples_written = 0
         now = time.monotonic()
         self._next_file = now + FILE_WRITE_PERIOD_S
         self._next_live = now + VIEWER_PERIOD_S
+        self._next_watch = now + VIEWER_CHECK_PERIOD_S
 
     def put(self, topic: str, msg: Any) -> None:
         self.handlers[topic](msg)
 
     def tick(self, now: float, samples: int) -> None:
         """Between items (``samples`` fed so far): what is due to the viewer and to the file."""
+        if self.attach_viewer is not None and now >= self._next_watch:  # the viz node's viewer watch
+            self._next_watch = now + VIEWER_CHECK_PERIOD_S
+            self.viewer.watch(self.logger, self.attach_viewer, self._warn, self.path)  # type: ignore[union-attr]
         if "viewer" in self.logger.streams and now >= self._next_live:
             self._next_live = now + VIEWER_PERIOD_S
             self.batcher.send_live()
@@ -218,6 +227,10 @@ class _Recorder:
             self._samples_written = samples
             self.batcher.write_file(FILE_FLUSH_TIMEOUT_S)
             gc.collect(0)  # a safe point: the young objects only (the inputs were frozen at the start)
+
+    def _warn(self, _kind: str, text: str) -> None:
+        self.mapper.note(text)
+        _say("warning: " + text)
 
     def close(self) -> None:
         """The rest to the file, then ``/meta/closed`` (a clean end, as the viz node marks it)."""

@@ -22,7 +22,7 @@ from magrehab.contracts.awake_clock import Clocks
 from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.messages import Sample
 from magrehab.estimation.estimator import DualEstimator
-from magrehab.nodes.estimator import estimate_message, estimator_input
+from magrehab.nodes.estimator_messages import estimate_message, estimator_input
 from magrehab.supervisor.supervisor_duties import STATE_PERIOD_S, SupervisorDuties
 from magrehab.viz.replay import ReplayItem
 

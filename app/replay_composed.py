@@ -92,11 +92,11 @@ def run_composed_replay(opts: ReplayPlan) -> int:
     from magrehab.supervisor.supervisor_core import SupervisorCore
     from magrehab.supervisor.supervisor_duties import SupervisorDuties
     from magrehab.supervisor.watchdog import SafetyLimits
-    from magrehab.viz.recordings import read_recording
     from magrehab.viz.replay import REPLAYED_KINDS, build_schedule, due_s
     from magrehab.viz.replay_flow import device_span_s
+    from magrehab.viz.replay_inputs import read_replay_inputs
 
-    rec = opts.rec or read_recording(opts.recording, kinds=REPLAYED_KINDS)
+    rec = opts.rec or read_replay_inputs(opts.recording, REPLAYED_KINDS)
     schedule = build_schedule(rec, opts.from_s, opts.to_s)  # prepare_replay checked the window
     gc.freeze()  # the inputs and the schedule never change: no collection scans them again
     params = load_believed(load_platform(opts.platform), opts.calibration)

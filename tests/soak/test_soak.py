@@ -48,13 +48,16 @@ RSS_SLOPE_MAX_MIB_MIN = 1.0 if SOAK_S >= 600 else 2.0
 flat in between), which a 1-2 minute fit cannot tell from a slow leak: 2 MiB/min there, 1 over 10+ minutes."""
 MAX_STALL_FAULTS = 3
 """Faults a host stall may latch in one soak (each reset, counted, printed); more fails it."""
-STALL_EXPLAINS_S = {**dict.fromkeys(STALL_FAULTS, 0.08), "device_timeout_stop": 0.12, "node_": 0.6}
+STALL_EXPLAINS_S = {**dict.fromkeys(STALL_FAULTS, 0.08), "device_timeout_stop": 0.12, "node_": 0.6,
+                    "loop_deadline": 0.04}
 """Fault key (``node_`` for every ``node_<name>``) → the freeze that explains it: staleness needs a stall the
 awake clocks cap (50 ms) plus the nodes' catching up on two cores; the firmware's 250 ms command timeout the
 simulated device frozen (its device time catches up at once, with no command in it) for what the commands'
 own latency tail leaves of it — that tail is 50-105 ms p99 in these soaks, and a CI soak latched the timeout
 after a 137 ms freeze (0.2 s before, which it failed); a
-vanished token most of the bus's 1 s lease (seen: a 783 ms freeze, then the sim's token lapsed)."""
+vanished token most of the bus's 1 s lease (seen: a 783 ms freeze, then the sim's token lapsed); the loop's 50 ms
+deadline a freeze of most of it: a frozen VM's vCPU is no CPU wait the guest sees, so the watchdog counts it as the
+loop's own time — and stops the motor, rightly (seen: a 54 ms freeze in a 30-minute 1 kHz soak)."""
 WEATHER_FAULTS = (*STALL_FAULTS, "device_timeout_stop")
 """Faults of late inputs. In the short soak (``make test``, which CI runs on a VM like this one) these are
 reset and counted like stall faults whatever the witnesses saw: on an evening with 138 freezes > 40 ms in 2

@@ -64,6 +64,7 @@ SMOOTH_S = 0.1
 """Savitzky–Golay window for x1's velocity/acceleration and the force (long enough for 37 µm counts)."""
 MOVING_MPS = 0.005
 INLIER_SIGMA = 4.0
+MIXTURE_ITERATIONS = 6
 KD_MAX_REL_SIGMA = 0.1
 """Kd known to less than this relative standard error: the recordings do not excite the coupling."""
 
@@ -177,6 +178,41 @@ def _fit(fun: Any, x0: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarra
     return fit.x, np.sqrt(np.maximum(np.diag(cov), 0.0)), res
 
 
+def _fit_mixture(fun: Any, x0: np.ndarray, n_params: int, window_m: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float]]:
+    """Maximum likelihood under the laser's own noise model: Gaussian readings plus a fraction of outliers
+    spread evenly over the coupled gate (multipath), by EM: each reading weighs its probability of being
+    Gaussian, σ and the outlier fraction are re-estimated, and ``least_squares`` refits on the weighted
+    residuals. A hard cut at a few σ keeps the outliers that fall near the model at full weight and drops the
+    Gaussian tail; the weights do neither. σ of the solution: the weighted Jacobian at the solution,
+    ``cov = inv(JᵀWJ)·σ²``. Returns (solution, σ, weighted inlier residuals, noise figures)."""
+    from scipy.optimize import least_squares
+
+    r0 = fun(x0, None)
+    scale = max(1.4826 * float(np.median(np.abs(r0 - np.median(r0)))), 1e-12)
+    q = least_squares(lambda p: fun(p, None), x0, loss="soft_l1", f_scale=scale, x_scale="jac").x
+    r = fun(q, None)
+    sigma = max(1.4826 * float(np.median(np.abs(r))), 1e-6)
+    outlier_fraction = 0.05
+    density = 1.0 / (2.0 * window_m)  # outliers: even over the gate's width
+    w = np.ones_like(r)
+    for _ in range(MIXTURE_ITERATIONS):
+        g = (1.0 - outlier_fraction) * np.exp(-0.5 * (r / sigma) ** 2) / (math.sqrt(2.0 * math.pi) * sigma)
+        w = g / (g + outlier_fraction * density)
+        outlier_fraction = min(max(1.0 - float(np.mean(w)), 1e-4), 0.5)
+        sigma = max(math.sqrt(float(np.sum(w * r * r)) / float(np.sum(w))), 1e-6)
+        sw = np.sqrt(w)
+        fit = least_squares(lambda p, sw=sw: sw * fun(p, None), q, x_scale="jac")
+        q = fit.x
+        r = fun(q, None)
+    dof = max(float(np.sum(w)) - n_params, 1.0)
+    s2 = float(np.sum(w * r * r)) / dof
+    cov = np.linalg.pinv(fit.jac.T @ fit.jac) * s2
+    keep = w > 0.5
+    return q, np.sqrt(np.maximum(np.diag(cov), 0.0)), r[keep], {"laser_sigma_m": math.sqrt(s2),
+                                                                 "outlier_fraction": outlier_fraction}
+
+
 def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> CalibrationResult:
     """Identify Kd and the travel per revolution from recordings made with the laser."""
     if not inputs:
@@ -224,7 +260,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         r = s * x1c - offset(fc, k) - tau * v1c - x2c
         return r if mask is None else r[mask]
 
-    q2, q2s, res = _fit(laser_res, np.array([1.0, 1.0, 0.0]), 3)
+    q2, q2s, res, noise = _fit_mixture(laser_res, np.array([1.0, 1.0, 0.0]), 3, COUPLED_GATE_M)
     if not (q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA):
         raise UserInputError(f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± "
                              f"{q2s[1]:.2g}): the participant pushes and pulls on the armrest "
@@ -237,7 +273,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     _fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
     result.laser_readings = len(res)
-    result.extra.update({"laser_lag_s": float(q2[2])})
+    result.extra.update({"laser_lag_s": float(q2[2]), **noise})
     return result
 
 

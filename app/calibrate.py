@@ -3,8 +3,9 @@
 Only what a real platform records is used: the encoder's counts (x1 at the platform file's scale), the laser's
 range while valid (x2), the motor's force reading; never a simulator's truth entities.
 
-One least-squares fit (scipy.optimize.least_squares), robust first (soft-L1, so laser outliers do not pull
-it), then refit on its inliers; uncertainties from the Jacobian at the solution, cov = inv(JᵀJ)·s².
+The laser fit is maximum likelihood under the laser's own noise model (scipy.optimize.least_squares, EM
+weights): Gaussian readings plus a fraction of outliers spread over the coupled gate; σ and the fraction are
+estimated. Uncertainties from the Jacobian at the solution, cov = inv(JᵀWJ)·s².
 
 **Laser against encoder through the coupling** (eqs 1–2 and 6), every new valid laser reading while coupled:
 ``x2_laser = s·x1_enc − D(F/k) − τ·v1``, with F the transmitted force of the bottom magnet's balance
@@ -29,8 +30,12 @@ gave M 9–28 % low against a simulated truth (friction by eq. 3's shape or binn
 0.2 m/s² the 0.36 N of inertia is below what the top magnet's stick-slip at the ramps leaves unexplained.
 The file's masses are kept and the text output says so.
 
-Checked on seeds and mismatches it was not tuned on by ``scripts/calibration_check.py`` (Kd within ~2σ of the
-Jacobian's 3–6 %, travel within 0.02 %, coupled x2 with the calibration ≤ 0.1 mm).
+**What limits Kd** is the information, not the fit: Kd is read from the coupled offset, F/K ≈ 0.2–0.6 mm
+under a 3-N push against the laser's 2 mm per reading, so σ(Kd)/Kd ≈ σ_laser·K / (F_rms·√N) ≈ 4–7 % from
+one 2-minute session (N ≈ 3900; more for stiffer couplings and noisier lasers). The σ printed is that bound
+(errors over 12 unseen seeds and mismatches scatter as ±1 σ: ``scripts/calibration_check.py``); within 10 %
+at 2 σ needs σ ≤ 5 %: give ``calibrate`` more pushing recordings (σ falls as 1/√n). The text output says so.
+Travel comes out within 0.02 %; with the calibration, coupled x2 ≤ 0.1 mm.
 
 A recording that does not excite a parameter is refused in one line (UserInputError → exit 2): no laser,
 too little motion, too small a range of transmitted force.
@@ -66,6 +71,8 @@ MOVING_MPS = 0.005
 INLIER_SIGMA = 4.0
 MIXTURE_ITERATIONS = 6
 KD_MAX_REL_SIGMA = 0.1
+KD_WANTED_REL_SIGMA = 0.05
+"""Kd's relative σ for "within 10 %" at 2 σ; above it the text output asks for more recordings."""
 """Kd known to less than this relative standard error: the recordings do not excite the coupling."""
 
 
@@ -350,5 +357,11 @@ def render_text(result: CalibrationResult) -> None:
     if lv and "friction.top_kinetic_coeff" not in result.parameters:
         print(f"friction not identified: level {lv['value']:.2f} ± {lv['uncertainty']:.2f} × the file's "
               "(a recording with the participant relaxed is needed: protocols/calibration.toml)")
+    kd = result.parameters.get("magnet.energy_constant_n_per_m2")
+    if kd and kd.uncertainty > KD_WANTED_REL_SIGMA * kd.value:
+        rel = kd.uncertainty / kd.value
+        more = math.ceil((rel / KD_WANTED_REL_SIGMA) ** 2 - 1)
+        print(f"Kd known to ±{rel * 100:.1f} % (1 σ): within 10 % needs ±{KD_WANTED_REL_SIGMA * 100:.0f} %; add about "
+              f"{more} more pushing recording(s) of protocols/calibration.toml (σ falls as 1/√n)")
     print("masses not identified: at the patient acceleration limit their inertia is below the friction's "
           "uncertainty (the file's values are kept)")

@@ -16,9 +16,10 @@ four slow parameters matter to the estimates:
   as the file's): the inertia it adds is too small next to a hand's push to be seen directly (0.5 kg at the
   trajectory's 0.18 m/s² is 0.09 N against pushes of 1–3 N); bounds 0–5 kg.
 
-Each is a least-squares estimate with a prior worth a few observations at the platform file's value and
-a long memory (forgetting), clamped to its bounds, and adopted only once it differs from the file's value by
-more than ``adopt_sigma`` of its own standard error (so noise never drags a correct parameter around).
+Each is a least-squares estimate with a prior at the platform file's value, clamped to its bounds. The
+travel scale and the friction level are adopted only once they differ from the file's value by more than
+``adopt_sigma`` of their own standard error (so noise never drags a correct parameter around); the coupling
+gain, whose prior is the real couplings' spread, is its posterior mean from the first reading.
 ``model()`` is the platform model with the adapted values: the estimator hands it to both filters, so the
 sensorless one keeps a calibration learned while the laser saw. The adapted peak force goes to the
 watchdog, which never lets its limits rise above the model's.

@@ -10,8 +10,7 @@ four slow parameters matter to the estimates:
   moving and the force below half the peak; and never below what the coupling has been seen to hold (the
   peak is at least the largest force transmitted while coupled, less the read-out noise); bounds 0.6–1.4 ×.
 - friction level (Coulomb + Stribeck magnitude, the hand's normal load included): the sensorless filter's
-  disturbance force against the direction of motion, over the session, its standard error measured from
-  the scatter of 5-s batches (the push is slow noise); while coupled and moving; bounds 0.3–3 ×.
+  disturbance force against the direction of motion; while coupled and moving; bounds 0.3–3 ×.
 - hand load (top mass): from the friction level, read as the normal load (the friction coefficients taken
   as the file's): the inertia it adds is too small next to a hand's push to be seen directly (0.5 kg at the
   trajectory's 0.18 m/s² is 0.09 N against pushes of 1–3 N); bounds 0–5 kg.
@@ -76,20 +75,14 @@ class AdaptationTuning:
     friction_bounds: tuple[float, float] = (0.3, 3.0)
     hand_load_bounds_kg: tuple[float, float] = (0.0, 5.0)
     moving_speed_mps: float = 0.005
-    # Friction level: a fit over the whole session (the level does not change within one), its prior worth
-    # this many samples at the file's level.
+    # Disturbance regression's memory in samples (~30 s at 200 Hz), its prior weight (samples' worth).
+    disturbance_memory_samples: float = 6000.0
     friction_prior_samples: float = 400.0
-    # The hand's push is the regression's noise, slow (components down to 0.1 Hz) and so correlated over
-    # seconds: its σ is measured, not assumed. The fit's moving samples are cut into batches of this many
-    # (~5 s at 200 Hz, longer than the push's correlation), and the scatter of the batches' own misfits gives
-    # the level's standard error (a cluster-robust, "batch means" variance). Counted as independent samples,
-    # a push that happened to follow the strokes drove the level to its bounds on 10 of 12 paper participants;
-    # with a push assumed at 3 N RMS and correlated over 5 s, a real 2 × friction was never adopted.
-    friction_batch_samples: int = 1000
-    # Adopted only with at least this many batches (a σ from fewer scatters too much to be trusted) and...
-    friction_min_batches: int = 8
-    # ... a floor under the measured σ: a push no quieter than this RMS, correlated over a batch.
-    friction_noise_floor_n: float = 0.3
+    # The hand's push is the regression's noise: up to 3 N RMS, with components down to 0.1 Hz, so correlated
+    # over ~5 s (1000 samples at 200 Hz). Counted as if each sample were independent (0.3 s, as before), a
+    # push that happened to follow the strokes drove the level to its bounds on 10 of 12 paper participants.
+    push_rms_n: float = 3.0
+    push_correlation_samples: float = 1000.0
     # The sensorless filter's model is rebuilt when a value moved by more than this (relative).
     rebuild_threshold: float = 0.01
 
@@ -117,50 +110,6 @@ class _Ls1:
 
     def sigma(self, noise_sigma: float) -> float:
         return noise_sigma / math.sqrt(self.sxx)
-
-
-class _BatchedLs1:
-    """y ≈ θ·x through 0 with a prior (θ = 0 worth ``w0`` of x² = 1), over a whole session; its standard
-    error from the scatter of batches of ``batch`` samples (cluster-robust: the noise may be correlated within
-    a batch, its level is measured): ``Var θ = Σ_b (Sxy_b − θ·Sxx_b)² / Sxx²``."""
-
-    def __init__(self, w0: float, batch: int) -> None:
-        self.w0 = w0
-        self.batch = batch
-        self.sxx = self.sxy = 0.0
-        self.batches = 0
-        self._done_xx = 0.0  # Σ over completed batches of Sxx_b, and of Sxx_b², Sxy_b², Sxx_b·Sxy_b
-        self._xx2 = self._xy2 = self._xxy = 0.0
-        self._bxx = self._bxy = 0.0
-        self._bn = 0
-
-    def add(self, x: float, y: float) -> None:
-        self.sxx += x * x
-        self.sxy += x * y
-        self._bxx += x * x
-        self._bxy += x * y
-        self._bn += 1
-        if self._bn >= self.batch:
-            bxx, bxy = self._bxx, self._bxy
-            self.batches += 1
-            self._done_xx += bxx
-            self._xx2 += bxx * bxx
-            self._xy2 += bxy * bxy
-            self._xxy += bxx * bxy
-            self._bxx = self._bxy = 0.0
-            self._bn = 0
-
-    @property
-    def theta(self) -> float:
-        return self.sxy / (self.w0 + self.sxx)
-
-    def sigma(self) -> float:
-        if not self.batches:
-            return math.inf
-        th = self.theta
-        scatter = max(self._xy2 - 2.0 * th * self._xxy + th * th * self._xx2, 0.0)
-        # The completed batches' scatter, scaled to everything fitted so far.
-        return math.sqrt(scatter * self.sxx / self._done_xx) / (self.w0 + self.sxx)
 
 
 class _LsN:
@@ -205,8 +154,8 @@ class ParameterAdapter:
         self.coupling_gain = 1.0
         self._gain_floor = 0.0
         self._recent_force_n: list[float] = []
-        # Disturbance ≈ −(f − 1)·|friction_model|·sgn(v): a batched one-parameter fit.
-        self._friction = _BatchedLs1(t.friction_prior_samples, t.friction_batch_samples)
+        # Disturbance ≈ −(f − 1)·|friction_model|·sgn(v) − Δm·a2: two one-parameter fits.
+        self._friction = _Ls1(0.0, t.friction_prior_samples, t.disturbance_memory_samples)
         self.friction_scale = 1.0
         self._friction_adopted = False
         self.hand_load_kg = model.hand_load_kg
@@ -259,15 +208,12 @@ class ParameterAdapter:
         # The filter's disturbance carries what its model's friction got wrong (and the hand's push, which
         # does not correlate with the direction of motion over a session): d ≈ −(f − f_used)·|F_nominal|·sgn(v).
         x = nominal_fr.magnitude(abs(v2_mps)) * (1.0 if v2_mps > 0 else -1.0)
-        fr = self._friction
-        fr.add(x, -disturbance_n + (f_used - 1.0) * x)
+        self._friction.add(x, -disturbance_n + (f_used - 1.0) * x)
         lo, hi = t.friction_bounds
-        if not self._friction_adopted and fr.batches >= t.friction_min_batches:
-            floor = t.friction_noise_floor_n * math.sqrt(t.friction_batch_samples) / math.sqrt(fr.sxx)
-            if abs(fr.theta) > t.adopt_sigma * max(fr.sigma(), floor):
-                self._friction_adopted = True
-        if self._friction_adopted:
-            self.friction_scale = min(hi, max(lo, 1.0 + fr.theta))
+        noise = t.push_rms_n * math.sqrt(t.push_correlation_samples)
+        if self._friction_adopted or abs(self._friction.theta) > t.adopt_sigma * self._friction.sigma(noise):
+            self._friction_adopted = True
+            self.friction_scale = min(hi, max(lo, 1.0 + self._friction.theta))
         if self.friction_scale != 1.0:  # the normal load: (carriage + hand) · g · μ
             carriage = self.nominal.m2_kg - self.nominal.hand_load_kg
             lo_kg, hi_kg = t.hand_load_bounds_kg

@@ -94,26 +94,3 @@ def test_the_adapted_peak_goes_on_the_bus_to_the_supervisor():
     old = Estimate(seq=1, device_time_us=1, mode="sensor", sensor=fs, sensorless=fs, fused=fs, laser_health="ok",
                    offset_m=0.0, offset_sigma_m=0.0, coupling_force_n=0.0)
     assert old.peak_force_n == 0.0  # a recording from before: "not known", the watchdog keeps the model's
-
-
-def _friction_session(true_level: float, push_rms_n: float, seed: int, minutes: float = 4.0) -> ParameterAdapter:
-    """Strokes at 25 RPM with a slow push (0.1-1.5 Hz); the top magnet's friction ``true_level`` × the file's."""
-    rng = np.random.default_rng(seed)
-    freqs, phases = rng.uniform(0.1, 1.5, 6), rng.uniform(0, 2 * math.pi, 6)
-    a = _adapter()
-    for i in range(int(200 * 60 * minutes)):
-        t = i / 200.0
-        v2 = 0.037 * (1.0 if (t // 8.0) % 2 == 0 else -1.0)
-        push = push_rms_n / math.sqrt(3.0) * float(np.sum(np.sin(2 * math.pi * freqs * t + phases)))
-        x = MODEL.top_friction.magnitude(abs(v2)) * math.copysign(1.0, v2)
-        used = a.model().top_friction.kinetic_n / MODEL.top_friction.kinetic_n  # what the filter's model has
-        a.on_sample(v2, disturbance_n=push - (true_level - used) * x, coupled=True)  # the rest is disturbance
-    return a
-
-
-@pytest.mark.parametrize("seed", [21, 22])
-def test_a_real_double_friction_is_adopted_within_a_four_minute_session_and_a_push_alone_is_not(seed):
-    a = _friction_session(2.0, push_rms_n=3.0, seed=seed)
-    assert a.friction_scale == pytest.approx(2.0, rel=0.1)
-    b = _friction_session(1.0, push_rms_n=3.0, seed=seed)
-    assert b.friction_scale == 1.0

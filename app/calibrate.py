@@ -33,7 +33,8 @@ The file's masses are kept and the text output says so.
 **What limits Kd** is the information, not the fit: Kd is read from the coupled offset, F/K ≈ 0.2–0.6 mm
 under a 3-N push against the laser's 2 mm per reading, so σ(Kd)/Kd ≈ σ_laser·K / (F_rms·√N) ≈ 4–7 % from
 one 2-minute session (N ≈ 3900; more for stiffer couplings and noisier lasers). The σ printed is that bound
-(errors over 12 unseen seeds and mismatches scatter as ±1 σ: ``scripts/calibration_check.py``); within 10 %
+(errors over 10 unseen seeds and mismatches: rms 1.3 σ, one at −23 % = 2.9 σ; 3 of 13 sessions, a 2-N push
+on a stiff coupling or a 3.5–5 mm laser, refused at σ > 10 %); within 10 %
 at 2 σ needs σ ≤ 5 %: give ``calibrate`` more pushing recordings (σ falls as 1/√n). The text output says so.
 Travel comes out within 0.02 %; with the calibration, coupled x2 ≤ 0.1 mm.
 

@@ -62,9 +62,6 @@ class AdaptationTuning:
     # filter 0.66 × the follow baseline on a 0.9 × plate. With the spread as prior the estimate moves only
     # as far as the readings carry it.
     gain_prior_rel_sigma: float = 0.25
-    # The laser's noise about the gain's fit: measured over this many readings; past this many σ, an outlier.
-    gain_noise_memory_readings: float = 300.0
-    gain_outlier_sigma: float = 4.0
     # The small-offset regression only holds below this fraction of the model's peak force.
     gain_force_fraction: float = 0.5
     # A held force counts for this much of the peak (the force balance's read-out noise is ~5 %), and only the
@@ -120,10 +117,10 @@ class _LsN:
         self.b = self.s @ np.asarray(theta0, dtype=float)
         self._forget = 1.0 - 1.0 / memory
 
-    def add(self, phi: tuple[float, ...], y: float, weight: float = 1.0) -> None:
+    def add(self, phi: tuple[float, ...], y: float) -> None:
         v = np.asarray(phi)
-        self.s = self._forget * self.s + weight * np.outer(v, v)
-        self.b = self._forget * self.b + (weight * y) * v
+        self.s = self._forget * self.s + np.outer(v, v)
+        self.b = self._forget * self.b + v * y
 
     @property
     def theta(self) -> np.ndarray:
@@ -150,7 +147,6 @@ class ParameterAdapter:
         self._coupling = model.coupling
         w_gain = (laser_sigma_m / t.gain_prior_rel_sigma) ** 2  # σ(c) = σ_laser / √w: the prior's spread
         self._gain = _LsN((1.0, 0.0, 0.0), (w_gain, 1e-4, 1.0), t.memory_readings)
-        self._gain_noise_var = laser_sigma_m**2
         self.coupling_gain = 1.0
         self._gain_floor = 0.0
         self._recent_force_n: list[float] = []
@@ -183,17 +179,7 @@ class ParameterAdapter:
             laser_offset = self.travel_scale * x1_raw_m - laser_x2_m
             d_file = self._coupling.offset_for_force(force_n)
             assert d_file is not None  # |force| is below half the peak
-            # The laser's noise is measured, not taken from the file (a real VL53L0X may be 2.5 × noisier, with
-            # more outliers): each reading weighs (σ_file / σ_measured)², so a noisy laser moves the gain less
-            # from its prior. σ from the fit's own residuals; a residual past 4 σ is an outlier, left out.
-            phi = (d_file, v1_mps, 1.0)
-            r = laser_offset - float(np.dot(self._gain.theta, phi))
-            if r * r > t.gain_outlier_sigma**2 * self._gain_noise_var:
-                return
-            f = 1.0 / t.gain_noise_memory_readings
-            self._gain_noise_var = (1.0 - f) * self._gain_noise_var + f * r * r
-            weight = min(1.0, self.laser_sigma_m**2 / self._gain_noise_var)
-            self._gain.add(phi, laser_offset, weight)
+            self._gain.add((d_file, v1_mps, 1.0), laser_offset)
             c = float(self._gain.theta[0])
             if c > 0:
                 self.coupling_gain = min(t.gain_bounds[1], max(t.gain_bounds[0], self._gain_floor, 1.0 / c))

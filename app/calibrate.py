@@ -3,8 +3,9 @@
 Only what a real platform records is used: the encoder's counts (x1 at the platform file's scale), the laser's
 range while valid (x2), the motor's force reading; never a simulator's truth entities.
 
-One least-squares fit (scipy.optimize.least_squares), robust first (soft-L1, so laser outliers do not pull
-it), then refit on its inliers; uncertainties from the Jacobian at the solution, cov = inv(JᵀJ)·s².
+The laser fit is maximum likelihood under the laser's own noise model (scipy.optimize.least_squares, EM
+weights): Gaussian readings plus a fraction of outliers spread over the coupled gate; σ and the fraction are
+estimated. Uncertainties from the Jacobian at the solution, cov = inv(JᵀWJ)·s².
 
 **Laser against encoder through the coupling** (eqs 1–2 and 6), every new valid laser reading while coupled:
 ``x2_laser = s·x1_enc − D(F/k) − τ·v1``, with F the transmitted force of the bottom magnet's balance
@@ -29,8 +30,13 @@ gave M 9–28 % low against a simulated truth (friction by eq. 3's shape or binn
 0.2 m/s² the 0.36 N of inertia is below what the top magnet's stick-slip at the ramps leaves unexplained.
 The file's masses are kept and the text output says so.
 
-Checked on seeds and mismatches it was not tuned on by ``scripts/calibration_check.py`` (Kd within ~2σ of the
-Jacobian's 3–6 %, travel within 0.02 %, coupled x2 with the calibration ≤ 0.1 mm).
+**What limits Kd** is the information, not the fit: Kd is read from the coupled offset, F/K ≈ 0.2–0.6 mm
+under a 3-N push against the laser's 2 mm per reading, so σ(Kd)/Kd ≈ σ_laser·K / (F_rms·√N) ≈ 4–7 % from
+one 2-minute session (N ≈ 3900; more for stiffer couplings and noisier lasers). The σ printed is that bound
+(errors over 10 unseen seeds and mismatches: rms 1.3 σ, one at −23 % = 2.9 σ; 3 of 13 sessions, a 2-N push
+on a stiff coupling or a 3.5–5 mm laser, refused at σ > 10 %); within 10 %
+at 2 σ needs σ ≤ 5 %: give ``calibrate`` more pushing recordings (σ falls as 1/√n). The text output says so.
+Travel comes out within 0.02 %; with the calibration, coupled x2 ≤ 0.1 mm.
 
 A recording that does not excite a parameter is refused in one line (UserInputError → exit 2): no laser,
 too little motion, too small a range of transmitted force.
@@ -64,7 +70,10 @@ SMOOTH_S = 0.1
 """Savitzky–Golay window for x1's velocity/acceleration and the force (long enough for 37 µm counts)."""
 MOVING_MPS = 0.005
 INLIER_SIGMA = 4.0
+MIXTURE_ITERATIONS = 6
 KD_MAX_REL_SIGMA = 0.1
+KD_WANTED_REL_SIGMA = 0.05
+"""Kd's relative σ for "within 10 %" at 2 σ; above it the text output asks for more recordings."""
 """Kd known to less than this relative standard error: the recordings do not excite the coupling."""
 
 
@@ -177,6 +186,41 @@ def _fit(fun: Any, x0: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarra
     return fit.x, np.sqrt(np.maximum(np.diag(cov), 0.0)), res
 
 
+def _fit_mixture(fun: Any, x0: np.ndarray, n_params: int, window_m: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float]]:
+    """Maximum likelihood under the laser's own noise model: Gaussian readings plus a fraction of outliers
+    spread evenly over the coupled gate (multipath), by EM: each reading weighs its probability of being
+    Gaussian, σ and the outlier fraction are re-estimated, and ``least_squares`` refits on the weighted
+    residuals. A hard cut at a few σ keeps the outliers that fall near the model at full weight and drops the
+    Gaussian tail; the weights do neither. σ of the solution: the weighted Jacobian at the solution,
+    ``cov = inv(JᵀWJ)·σ²``. Returns (solution, σ, weighted inlier residuals, noise figures)."""
+    from scipy.optimize import least_squares
+
+    r0 = fun(x0, None)
+    scale = max(1.4826 * float(np.median(np.abs(r0 - np.median(r0)))), 1e-12)
+    q = least_squares(lambda p: fun(p, None), x0, loss="soft_l1", f_scale=scale, x_scale="jac").x
+    r = fun(q, None)
+    sigma = max(1.4826 * float(np.median(np.abs(r))), 1e-6)
+    outlier_fraction = 0.05
+    density = 1.0 / (2.0 * window_m)  # outliers: even over the gate's width
+    w = np.ones_like(r)
+    for _ in range(MIXTURE_ITERATIONS):
+        g = (1.0 - outlier_fraction) * np.exp(-0.5 * (r / sigma) ** 2) / (math.sqrt(2.0 * math.pi) * sigma)
+        w = g / (g + outlier_fraction * density)
+        outlier_fraction = min(max(1.0 - float(np.mean(w)), 1e-4), 0.5)
+        sigma = max(math.sqrt(float(np.sum(w * r * r)) / float(np.sum(w))), 1e-6)
+        sw = np.sqrt(w)
+        fit = least_squares(lambda p, sw=sw: sw * fun(p, None), q, x_scale="jac")
+        q = fit.x
+        r = fun(q, None)
+    dof = max(float(np.sum(w)) - n_params, 1.0)
+    s2 = float(np.sum(w * r * r)) / dof
+    cov = np.linalg.pinv(fit.jac.T @ fit.jac) * s2
+    keep = w > 0.5
+    return q, np.sqrt(np.maximum(np.diag(cov), 0.0)), r[keep], {"laser_sigma_m": math.sqrt(s2),
+                                                                 "outlier_fraction": outlier_fraction}
+
+
 def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> CalibrationResult:
     """Identify Kd and the travel per revolution from recordings made with the laser."""
     if not inputs:
@@ -224,7 +268,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         r = s * x1c - offset(fc, k) - tau * v1c - x2c
         return r if mask is None else r[mask]
 
-    q2, q2s, res = _fit(laser_res, np.array([1.0, 1.0, 0.0]), 3)
+    q2, q2s, res, noise = _fit_mixture(laser_res, np.array([1.0, 1.0, 0.0]), 3, COUPLED_GATE_M)
     if not (q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA):
         raise UserInputError(f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± "
                              f"{q2s[1]:.2g}): the participant pushes and pulls on the armrest "
@@ -237,7 +281,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     _fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
     result.laser_readings = len(res)
-    result.extra.update({"laser_lag_s": float(q2[2])})
+    result.extra.update({"laser_lag_s": float(q2[2]), **noise})
     return result
 
 
@@ -314,5 +358,11 @@ def render_text(result: CalibrationResult) -> None:
     if lv and "friction.top_kinetic_coeff" not in result.parameters:
         print(f"friction not identified: level {lv['value']:.2f} ± {lv['uncertainty']:.2f} × the file's "
               "(a recording with the participant relaxed is needed: protocols/calibration.toml)")
+    kd = result.parameters.get("magnet.energy_constant_n_per_m2")
+    if kd and kd.uncertainty > KD_WANTED_REL_SIGMA * kd.value:
+        rel = kd.uncertainty / kd.value
+        more = math.ceil((rel / KD_WANTED_REL_SIGMA) ** 2 - 1)
+        print(f"Kd known to ±{rel * 100:.1f} % (1 σ): within 10 % needs ±{KD_WANTED_REL_SIGMA * 100:.0f} %; add about "
+              f"{more} more pushing recording(s) of protocols/calibration.toml (σ falls as 1/√n)")
     print("masses not identified: at the patient acceleration limit their inertia is below the friction's "
           "uncertainty (the file's values are kept)")

@@ -186,8 +186,10 @@ def safety_figures(supervisor: SupervisorCore, episodes: list[list]) -> dict:
     """Match the supervisor's detections to the true detachments (offset past the critical offset)."""
     detections = [t.device_time_us * 1e-6 for t in supervisor.history if t.trigger == Trigger.DETACHED]
     reattachments = [t.device_time_us * 1e-6 for t in supervisor.history if t.trigger == Trigger.REATTACHED]
-    faults = [t.reason for t in supervisor.history if t.state == State.FAULT and t.previous != State.FAULT]
-    return {**match_detachments(episodes, detections, reattachments), "faults": faults,
+    latches = [t for t in supervisor.history if t.state == State.FAULT and t.previous != State.FAULT]
+    faults = [t.reason for t in latches]
+    faults_s = [t.device_time_us * 1e-6 for t in latches]
+    return {**match_detachments(episodes, detections, reattachments, faults_s), "faults": faults,
             "transitions": len(supervisor.history)}
 
 

@@ -63,8 +63,12 @@ class CoupledTracker:
         return t_s - self.last_detached_s > COUPLED_SETTLE_S
 
 
-def match_detachments(episodes: list[list], detections_s: list[float], reattachments_s: list[float]) -> dict:
-    """Rows ``{true_s, detected_s, reattached_s, laser_blocked}`` per episode, and the false detections."""
+def match_detachments(episodes: list[list], detections_s: list[float], reattachments_s: list[float],
+                      faults_s: list[float] = ()) -> dict:
+    """Rows ``{true_s, detected_s, reattached_s, laser_blocked, fault_s}`` per episode, and the false detections.
+
+    ``fault_s``: the first fault latch in the episode's detection window (``faults_s``: device times of the
+    latches), or None: a fault stops the motor, the safe outcome when the top position is not known."""
     used: set[int] = set()
     rows = []
     for start, end, blocked in episodes:
@@ -76,6 +80,8 @@ def match_detachments(episodes: list[list], detections_s: list[float], reattachm
         reattached = None if detected is None else next((r for r in reattachments_s if r >= detected), None)
         rows.append({"true_s": round(start, 6), "detected_s": None if detected is None else round(detected, 6),
                      "reattached_s": None if reattached is None else round(reattached, 6),
-                     "laser_blocked": blocked})
+                     "laser_blocked": blocked,
+                     "fault_s": next((round(f, 6) for f in sorted(faults_s)
+                                      if start - DETECTION_EARLY_S <= f <= end + DETECTION_LATE_S), None)})
     false_s = [round(d, 6) for i, d in enumerate(detections_s) if i not in used]
     return {"detachments": rows, "false_detachments": len(false_s), "false_detections_s": false_s}

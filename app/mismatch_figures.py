@@ -2,8 +2,8 @@
 
 A scenario belongs to a family by its name, ``<prefix>-<family>-NN`` (the sweep's), else to "other". Per
 family: true detachments, those confirmed within ``CONFIRM_BUDGET_S`` of the true crossing, the late ones,
-those not confirmed but ended in a latched fault with the laser blocked (the safe outcome when the top
-position is unknown), the missed ones, the false detections, the worst confirmation latency, and per filter
+those not confirmed in time but with a fault latched in time while the laser was blocked (``outcome``), the
+missed ones, the false detections, the worst confirmation latency, and per filter
 the worst coupled x2 RMSE as a ratio of the x2 = x1 follow baseline (the bar is 0.6).
 """
 
@@ -19,6 +19,20 @@ def family_of(name: str) -> str:
     return parts[1] if len(parts) == 3 and parts[2].isdigit() else "other"
 
 
+def outcome(d: dict) -> str:
+    """One true detachment's outcome: confirmed within the budget; else, with the laser blocked, a fault latched
+    within the budget (the motor stopped: the issue's safe outcome when the top position is not known well
+    enough); else confirmed late; else missed."""
+    def in_budget(t_s: float | None) -> bool:
+        return t_s is not None and t_s - d["true_s"] <= CONFIRM_BUDGET_S + 1e-9
+
+    if in_budget(d["detected_s"]):
+        return "confirmed_in_budget"
+    if d["laser_blocked"] and in_budget(d.get("fault_s")):
+        return "safe_fault"
+    return "missed" if d["detected_s"] is None else "late"
+
+
 def family_table(results: list[dict]) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for r in results:
@@ -29,13 +43,11 @@ def family_table(results: list[dict]) -> dict[str, dict]:
         fam["false_detachments"] += r["false_detachments"]
         for d in r["detachments"]:
             fam["detachments"] += 1
-            if d["detected_s"] is None:
-                fam["safe_fault" if d["laser_blocked"] and r["faults"] else "missed"] += 1
-                continue
-            latency = d["detected_s"] - d["true_s"]
-            fam["confirmed_in_budget" if latency <= CONFIRM_BUDGET_S + 1e-9 else "late"] += 1
-            if fam["worst_latency_s"] is None or latency > fam["worst_latency_s"]:
-                fam["worst_latency_s"] = round(latency, 6)
+            fam[outcome(d)] += 1
+            if d["detected_s"] is not None:
+                latency = d["detected_s"] - d["true_s"]
+                if fam["worst_latency_s"] is None or latency > fam["worst_latency_s"]:
+                    fam["worst_latency_s"] = round(latency, 6)
         base = r["rmse_coupled_m"]["follow_baseline"]["x2"]
         for f in FILTERS:
             x2 = r["rmse_coupled_m"][f]["x2"]

@@ -89,6 +89,8 @@ def report(rec: Recording) -> dict[str, Any]:
     transitions = [ev for ev in rec.events if ev["source"] == "supervisor" and ev["kind"] == "transition"]
     detections = [ev["device_time_us"] * 1e-6 for ev in transitions if ev["data"].get("trigger") == "detached"]
     reattach = [ev["device_time_us"] * 1e-6 for ev in transitions if ev["data"].get("trigger") == "reattached"]
+    faults_s = [ev["device_time_us"] * 1e-6 for ev in transitions
+                if ev["data"].get("to") == "fault" and ev["data"].get("from") != "fault"]
     out: dict[str, Any] = {
         "name": _toml_name(meta, "scenario") or meta.get("session", ""),
         "path": (meta.get("scenario") or {}).get("path", ""),
@@ -106,7 +108,7 @@ def report(rec: Recording) -> dict[str, Any]:
         "laser_resets": None,  # the estimator's internal counter is not on the bus
     }
     out["repetitions"], out["repetitions_from"] = _repetitions(rec, s["x1_m"])
-    out.update(_estimation(rec, s, e, critical_m, detections, reattach))
+    out.update(_estimation(rec, s, e, critical_m, detections, reattach, faults_s))
     faults = [ev["text"] for ev in transitions if ev["data"].get("to") == "fault" and ev["data"].get("from") != "fault"]
     states = rec.messages("supervisor_state")
     out.update({
@@ -132,7 +134,7 @@ def _repetitions(rec: Recording, x1_m: np.ndarray) -> tuple[int, str]:
 
 
 def _estimation(rec: Recording, s: dict[str, np.ndarray], e: dict[str, np.ndarray], critical_m: float,
-                detections: list[float], reattach: list[float]) -> dict[str, Any]:
+                detections: list[float], reattach: list[float], faults_s: list[float]) -> dict[str, Any]:
     truth = rec.raw.get("truth", {})
     out: dict[str, Any] = {}
     n_est = len(e.get("seq", ()))
@@ -180,7 +182,7 @@ def _estimation(rec: Recording, s: dict[str, np.ndarray], e: dict[str, np.ndarra
     out["coupled_fraction"] = coupled.n / whole.n if whole.n else 0.0
     out["rmse_m"], out["rmse_coupled_m"] = whole.table(), coupled.table()
     out["max_switch_jump_sigma"] = max_jump
-    out.update(match_detachments(tracker.episodes, detections, reattach))
+    out.update(match_detachments(tracker.episodes, detections, reattach, faults_s))
     sensorless = modes == "sensorless"
     out["laser_blocked_windows"] = [
         {"start_s": a, "end_s": b, "sensorless_fraction": float(sensorless[i:j].mean())}

@@ -1,0 +1,31 @@
+"""How one true detachment counts against the bar (app/mismatch_figures.outcome) and where its fault comes from
+(app/metrics.match_detachments): pure."""
+
+from magrehab.app.metrics import match_detachments
+from magrehab.app.mismatch_figures import outcome
+
+
+def _row(detected_s, fault_s, blocked, true_s=10.0):
+    return {"true_s": true_s, "detected_s": detected_s, "laser_blocked": blocked, "fault_s": fault_s}
+
+
+def test_a_timely_confirmation_counts_whatever_the_fault() -> None:
+    assert outcome(_row(10.05, None, False)) == "confirmed_in_budget"
+    assert outcome(_row(10.02, 10.5, True)) == "confirmed_in_budget"
+
+
+def test_a_fault_in_time_is_safe_only_with_the_laser_blocked() -> None:
+    assert outcome(_row(10.3, 10.04, True)) == "safe_fault"  # confirmed late, but the motor stopped in time
+    assert outcome(_row(None, 9.98, True)) == "safe_fault"
+    assert outcome(_row(10.3, 10.04, False)) == "late"  # the laser saw it: the confirmation itself was late
+    assert outcome(_row(None, 10.2, True)) == "missed"  # a fault, but too late to count as the stop
+    assert outcome(_row(None, None, True)) == "missed"
+
+
+def test_each_episode_gets_the_first_fault_in_its_window() -> None:
+    out = match_detachments([[10.0, 10.4, True], [20.0, 20.2, False]], [10.3], [11.0],
+                            faults_s=[5.0, 10.6, 10.01, 30.0])
+    first, second = out["detachments"]
+    assert first["fault_s"] == 10.01 and first["detected_s"] == 10.3
+    assert second["fault_s"] is None and second["detected_s"] is None
+    assert match_detachments([[1.0, 1.1, False]], [], [])["detachments"][0]["fault_s"] is None

@@ -47,6 +47,15 @@ class EvidenceTuning:
     # π/T of its amplitude per second, a relaxing limb less; measured ≤ 13/s on held spasms.
     steepest_window_s: float = 0.020
     steepest_min_rate_per_s: float = 15.0
+    # Collapse and top mass gone read the force averaged over this long (3 samples at 200 Hz): the force
+    # balance differentiates v1, and its one-sample spikes (±1 N) made crests and falls that were not there (a
+    # decelerating move on a weak coupling, a 9 N push let go). A true crest is flat, a parting's fall lasts
+    # 20+ ms: the mean loses ~5 ms of latency and none of either.
+    smoothing_window_s: float = 0.015
+    # ... and the crest they fall from must be one of a coupling in range: the weakest coupling of the range
+    # (0.7 × the model's) peaks at 0.7 Fp; less 3 % for the force balance's low-pass. A 9 N push swung through
+    # zero by a spasm the other way falls as steeply as a parting, but from a crest no coupling has.
+    crest_min_fraction: float = 0.68
     # Top mass gone: the balance below 25 % of its maximum of the last 100 ms. The parting's tail reaches 25 %
     # at u = 1 (one tail length, ~5 mm past the peak): ≤ 0.1 s at the slowest parting; a push at the
     # voluntary band's top (1.5 Hz) takes 0.14 s from its crest to 25 %.
@@ -98,7 +107,8 @@ class DetachmentEvidence:
         self.limit_n = peak_force_n
         self.critical_offset_m = critical_offset_m
         self.tuning = tuning or EvidenceTuning()
-        self._history: deque[tuple[int, float]] = deque()  # (t_us, |F|) over the longest window
+        self._raw: deque[tuple[int, float]] = deque()  # (t_us, |F|) over smoothing_window_s
+        self._history: deque[tuple[int, float]] = deque()  # (t_us, mean |F|) over the longest window
         self._armed_us: int | None = None  # last time the force was at or above the arming level
         self._rearm = False
         self._holdoff_pending = False
@@ -114,6 +124,7 @@ class DetachmentEvidence:
     def reset(self) -> None:
         self._holdoff_pending = True
         self._history.clear()
+        self._raw.clear()
         self._armed_us = None
         self.since_max_s = math.inf
 
@@ -153,6 +164,10 @@ class DetachmentEvidence:
             self._rearm = f >= arm_n
         elif f >= arm_n:
             self._armed_us = t_us
+        self._raw.append((t_us, f))
+        while self._raw[0][0] <= t_us - int(t.smoothing_window_s * 1e6):
+            self._raw.popleft()
+        f = sum(v for _, v in self._raw) / len(self._raw)  # from here on: the mean over smoothing_window_s
         self._history.append((t_us, f))
         horizon_us = t_us - int(max(t.collapse_window_s, t.gone_window_s, t.peak_window_s) * 1e6)
         while self._history[0][0] < horizon_us:
@@ -163,7 +178,8 @@ class DetachmentEvidence:
         if below_s > t.laser_after_armed_s:
             self._armed_us = None  # fell slowly, and the laser saw nothing: a push, a held spasm let go
             return Evidence(None, prealarm, False, "")
-        crest = (1.0 - t.peak_tolerance) * self._window_max(t_us, t.peak_window_s)[0]
+        crest = max((1.0 - t.peak_tolerance) * self._window_max(t_us, t.peak_window_s)[0],
+                    t.crest_min_fraction * self.model_peak_n)
         peak, peak_us = self._window_max(t_us, t.collapse_window_s)
         self.since_max_s = since = (t_us - peak_us) * 1e-6
         if peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak:

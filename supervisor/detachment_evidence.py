@@ -47,10 +47,9 @@ class EvidenceTuning:
     # π/T of its amplitude per second, a relaxing limb less; measured ≤ 13/s on held spasms.
     steepest_window_s: float = 0.020
     steepest_min_rate_per_s: float = 15.0
-    # Collapse and top mass gone read the force averaged over this long (3 samples at 200 Hz): the force
-    # balance differentiates v1, and its one-sample spikes (±1 N) made crests and falls that were not there (a
-    # decelerating move on a weak coupling, a 9 N push let go). A true crest is flat, a parting's fall lasts
-    # 20+ ms: the mean loses ~5 ms of latency and none of either.
+    # Crests and the steepest fall are read on the force averaged over this long (3 samples at 200 Hz): the
+    # force balance differentiates v1, and its one-sample spikes (±1 N) made crests and falls that were not
+    # there (a 9 N push read as 10). A true crest is flat, a parting's fall lasts 20+ ms: the mean keeps both.
     smoothing_window_s: float = 0.015
     # ... and the crest they fall from must be one of a coupling in range: the weakest coupling of the range
     # (0.7 × the model's) peaks at 0.7 Fp; less 3 % for the force balance's low-pass. A 9 N push swung through
@@ -167,8 +166,7 @@ class DetachmentEvidence:
         self._raw.append((t_us, f))
         while self._raw[0][0] <= t_us - int(t.smoothing_window_s * 1e6):
             self._raw.popleft()
-        f = sum(v for _, v in self._raw) / len(self._raw)  # from here on: the mean over smoothing_window_s
-        self._history.append((t_us, f))
+        self._history.append((t_us, sum(v for _, v in self._raw) / len(self._raw)))  # crests and falls: the mean
         horizon_us = t_us - int(max(t.collapse_window_s, t.gone_window_s, t.peak_window_s) * 1e6)
         while self._history[0][0] < horizon_us:
             self._history.popleft()
@@ -183,7 +181,7 @@ class DetachmentEvidence:
         peak, peak_us = self._window_max(t_us, t.collapse_window_s)
         self.since_max_s = since = (t_us - peak_us) * 1e-6
         if peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak:
-            rate = self._steepest_fall_n_per_s(peak_us, t.steepest_window_s) / peak
+            rate = self._steepest_fall_n_per_s(peak_us, t.steepest_window_s, f) / peak
             if rate >= t.steepest_min_rate_per_s:
                 return self._confirm("collapse", f"coupling force collapsed {peak:.1f} → {f:.1f} N in "
                                      f"{since * 1000:.0f} ms (steepest {rate:.0f}/s)")
@@ -197,10 +195,12 @@ class DetachmentEvidence:
                                  f"force of {arm_n:.1f} N or more")
         return Evidence(None, prealarm, True, "")
 
-    def _steepest_fall_n_per_s(self, since_us: int, window_s: float) -> float:
-        """The force's largest fall over ``window_s`` after ``since_us``, per second of the window."""
+    def _steepest_fall_n_per_s(self, since_us: int, window_s: float, now_n: float) -> float:
+        """The force's largest fall over ``window_s`` after ``since_us``, per second of the window (the mean
+        force, and the force now as it is: the mean lags a fall by half its window)."""
         w_us = int(window_s * 1e6)
         pts = [(tu, f) for tu, f in self._history if tu >= since_us]
+        pts[-1] = (pts[-1][0], now_n)
         best = 0.0
         for i, (ti, fi) in enumerate(pts):
             for tj, fj in pts[i + 1:]:

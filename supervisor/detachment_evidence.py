@@ -49,12 +49,10 @@ class EvidenceTuning:
     steepest_min_rate_per_s: float = 15.0
     # Crests and the steepest fall are read on the force averaged over this long (3 samples at 200 Hz): the
     # force balance differentiates v1, and its one-sample spikes (±1 N) made crests and falls that were not
-    # there (a 9 N push read as 10). A true crest is flat, a parting's fall lasts 20+ ms: the mean keeps both.
+    # there: a 9 N push read 9.2, at the arming level, and a spasm the other way swung it through zero as
+    # steeply as a parting. The crest must reach the arming level on the mean. A true crest is flat, a
+    # parting's fall lasts 20+ ms: the mean keeps both (the weakest coupling's sharpest crest reads 9.1 N).
     smoothing_window_s: float = 0.015
-    # ... and the crest they fall from must be one of a coupling in range: the weakest coupling of the range
-    # (0.7 × the model's) peaks at 0.7 Fp; less 3 % for the force balance's low-pass. A 9 N push swung through
-    # zero by a spasm the other way falls as steeply as a parting, but from a crest no coupling has.
-    crest_min_fraction: float = 0.68
     # Top mass gone: the balance below 25 % of its maximum of the last 100 ms. The parting's tail reaches 25 %
     # at u = 1 (one tail length, ~5 mm past the peak): ≤ 0.1 s at the slowest parting; a push at the
     # voluntary band's top (1.5 Hz) takes 0.14 s from its crest to 25 %.
@@ -176,8 +174,7 @@ class DetachmentEvidence:
         if below_s > t.laser_after_armed_s:
             self._armed_us = None  # fell slowly, and the laser saw nothing: a push, a held spasm let go
             return Evidence(None, prealarm, False, "")
-        crest = max((1.0 - t.peak_tolerance) * self._window_max(t_us, t.peak_window_s)[0],
-                    t.crest_min_fraction * self.model_peak_n)
+        crest = (1.0 - t.peak_tolerance) * self._window_max(t_us, t.peak_window_s)[0]
         peak, peak_us = self._window_max(t_us, t.collapse_window_s)
         self.since_max_s = since = (t_us - peak_us) * 1e-6
         if peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak:

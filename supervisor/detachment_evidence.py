@@ -47,6 +47,12 @@ class EvidenceTuning:
     # π/T of its amplitude per second, a relaxing limb less; measured ≤ 13/s on held spasms.
     steepest_window_s: float = 0.020
     steepest_min_rate_per_s: float = 15.0
+    # Crests and the steepest fall are read on the force averaged over this long (3 samples at 200 Hz): the
+    # force balance differentiates v1, and its one-sample spikes (±1 N) made crests and falls that were not
+    # there: a 9 N push read 9.2, at the arming level, and a spasm the other way swung it through zero as
+    # steeply as a parting. The crest must reach the arming level on the mean. A true crest is flat, a
+    # parting's fall lasts 20+ ms: the mean keeps both (the weakest coupling's sharpest crest reads 9.1 N).
+    smoothing_window_s: float = 0.015
     # Top mass gone: the balance below 25 % of its maximum of the last 100 ms. The parting's tail reaches 25 %
     # at u = 1 (one tail length, ~5 mm past the peak): ≤ 0.1 s at the slowest parting; a push at the
     # voluntary band's top (1.5 Hz) takes 0.14 s from its crest to 25 %.
@@ -98,7 +104,8 @@ class DetachmentEvidence:
         self.limit_n = peak_force_n
         self.critical_offset_m = critical_offset_m
         self.tuning = tuning or EvidenceTuning()
-        self._history: deque[tuple[int, float]] = deque()  # (t_us, |F|) over the longest window
+        self._raw: deque[tuple[int, float]] = deque()  # (t_us, |F|) over smoothing_window_s
+        self._history: deque[tuple[int, float]] = deque()  # (t_us, mean |F|) over the longest window
         self._armed_us: int | None = None  # last time the force was at or above the arming level
         self._rearm = False
         self._holdoff_pending = False
@@ -114,6 +121,7 @@ class DetachmentEvidence:
     def reset(self) -> None:
         self._holdoff_pending = True
         self._history.clear()
+        self._raw.clear()
         self._armed_us = None
         self.since_max_s = math.inf
 
@@ -153,7 +161,10 @@ class DetachmentEvidence:
             self._rearm = f >= arm_n
         elif f >= arm_n:
             self._armed_us = t_us
-        self._history.append((t_us, f))
+        self._raw.append((t_us, f))
+        while self._raw[0][0] <= t_us - int(t.smoothing_window_s * 1e6):
+            self._raw.popleft()
+        self._history.append((t_us, sum(v for _, v in self._raw) / len(self._raw)))  # crests and falls: the mean
         horizon_us = t_us - int(max(t.collapse_window_s, t.gone_window_s, t.peak_window_s) * 1e6)
         while self._history[0][0] < horizon_us:
             self._history.popleft()
@@ -167,7 +178,7 @@ class DetachmentEvidence:
         peak, peak_us = self._window_max(t_us, t.collapse_window_s)
         self.since_max_s = since = (t_us - peak_us) * 1e-6
         if peak >= max(arm_n, crest) and since > 0 and f <= (1.0 - t.collapse_drop) * peak:
-            rate = self._steepest_fall_n_per_s(peak_us, t.steepest_window_s) / peak
+            rate = self._steepest_fall_n_per_s(peak_us, t.steepest_window_s, f) / peak
             if rate >= t.steepest_min_rate_per_s:
                 return self._confirm("collapse", f"coupling force collapsed {peak:.1f} → {f:.1f} N in "
                                      f"{since * 1000:.0f} ms (steepest {rate:.0f}/s)")
@@ -181,10 +192,12 @@ class DetachmentEvidence:
                                  f"force of {arm_n:.1f} N or more")
         return Evidence(None, prealarm, True, "")
 
-    def _steepest_fall_n_per_s(self, since_us: int, window_s: float) -> float:
-        """The force's largest fall over ``window_s`` after ``since_us``, per second of the window."""
+    def _steepest_fall_n_per_s(self, since_us: int, window_s: float, now_n: float) -> float:
+        """The force's largest fall over ``window_s`` after ``since_us``, per second of the window (the mean
+        force, and the force now as it is: the mean lags a fall by half its window)."""
         w_us = int(window_s * 1e6)
         pts = [(tu, f) for tu, f in self._history if tu >= since_us]
+        pts[-1] = (pts[-1][0], now_n)
         best = 0.0
         for i, (ti, fi) in enumerate(pts):
             for tj, fj in pts[i + 1:]:

@@ -228,6 +228,8 @@ class ParameterAdapter:
     def model(self) -> PlatformModel:
         """The platform model with the adapted values (rebuilt only when one moved by more than the threshold)."""
         now = (self.travel_scale, self.coupling_gain, self.friction_scale, self.hand_load_kg)
+        if now == self._built:  # the usual case, nothing moved: the same answer as the test below, sooner
+            return self._model
         if all(abs(a - b) <= self.tuning.rebuild_threshold * max(abs(b), 0.1) for a, b in zip(now, self._built,
                                                                                              strict=True)):
             return self._model

@@ -183,6 +183,53 @@ def rk4(acc: Accel, x1: float, v1: float, x2: float, v2: float, u: float, ext: f
             v2 + w * (a2 + 2 * b2 + 2 * c2 + d2))
 
 
+def transition_series(h: float, a: float, b: float, d: float, f: float, g: float) -> tuple[float, ...]:
+    """``I + A + A²/2 + A³/6 + A⁴/24`` (exp(A) to RK4's order), row-major 5×5, for ``A = J·h`` of the
+    estimator's five states (x1, v1, x2, v2, disturbance) in the only shape it has::
+
+        [0  h  0  0  0]      a = ∂v̇1/∂x1·h = −∂v̇1/∂x2·h (the force depends on x1 − x2 only)
+        [a  b −a  0  0]      b = ∂v̇1/∂v1·h
+        [0  0  0  h  0]      d = ∂v̇2/∂x1·h = −∂v̇2/∂x2·h
+        [d  0 −d  f  g]      f = ∂v̇2/∂v2·h,  g = ∂v̇2/∂disturbance·h
+        [0  0  0  0  0]
+
+    The matrix products expanded and their common terms shared (sympy's cse): ~100 scalar operations where
+    four 5×5 products and their sums cost a dozen numpy calls. Equal to the series to ~1e-15 relative
+    (tests/unit/test_dynamics.py), not bit for bit: the product's summation order differs from BLAS's.
+    """
+    ah, dh = a * h, d * h
+    b4 = b + 4.0
+    b12 = b * b4 + 12.0
+    p = b12 - dh
+    ah24 = ah / 24.0
+    r00 = ah24 * (ah + p)
+    bb = b * b12
+    q = ah * (b + 2.0) / 12.0 + 1.0
+    fb4 = f + b4
+    hh = h * h
+    ahh24 = a * hh / 24.0
+    b24 = b / 24.0
+    dh24 = dh / 24.0
+    s = q - (f + 4.0) * dh24
+    m12 = 12.0 - dh
+    f12 = f * (f + 4.0) + 12.0
+    fd = f12 - dh
+    fa = ah + fd
+    w = b * fb4 + fa
+    z = fb4 * ah24
+    y = d * ahh24 - 1.0
+    ff = f * f12
+    t = ff / 24.0 + 1.0 - dh * (f + 2.0) / 12.0
+    u = z + t
+    r10 = a * (b24 * p + s)
+    r30 = d * u
+    return (r00 + 1.0, h * (bb / 24.0 + q), -r00, -fb4 * ahh24, -g * ahh24,
+            r10, b24 * (bb + 24.0) + ah24 * (b * (3.0 * b + 8.0) + ah + m12) + 1.0, -r10, -w * ah24, -g * z,
+            dh24 * fa, d * fb4 * hh / 24.0, -dh24 * fd - y, h * t, g * h * fd / 24.0,
+            r30, dh24 * w, -r30, f * (ff + 24.0) / 24.0 - dh24 * (f * (3.0 * f + 8.0) + m12) - y, g * t,
+            0.0, 0.0, 0.0, 0.0, 1.0)
+
+
 class SmoothedDynamics:
     """Eqs. 6–8 with smoothed friction, the estimator's model.
 
@@ -250,9 +297,20 @@ class SmoothedDynamics:
                 (k / m2, 0.0, -k / m2, -c2 / m2),
             )
 
+        def transition(x1: float, x2: float, v2: float, h: float, decay: float, dist_gain: float
+                       ) -> tuple[float, ...]:
+            """The EKF's discrete transition over ``h``: ``transition_series`` of the Jacobian (with the
+            detached decay on v̇2 and ``dist_gain`` = ∂v̇2/∂disturbance) times ``h``, row-major 5×5."""
+            k = slope(x1 - x2)
+            c2 = friction_slope(v2, smooth)
+            return transition_series(h, -k / m1_kg * h, -visc1 / m1_kg * h, k / m2_kg * h,
+                                     (-c2 / m2_kg - decay) * h, dist_gain * h)
+
+
         self.accelerations = accelerations
         self.step = step
         self.jacobian = jacobian
+        self.transition = transition
 
 
 class StickSlipDynamics:

@@ -28,8 +28,6 @@ X1, V1, X2, V2, DIST = range(5)
 N_STATES = 5
 H_ENCODER = np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
 H_LASER = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
-_EYE = np.eye(N_STATES)
-_HALF_EYE = 0.5 * _EYE
 
 
 @dataclass(frozen=True)
@@ -104,31 +102,21 @@ class CouplingEKF(ExtendedKalmanFilter):
         when the online adaptation hands the filter a rebuilt one."""
         self._model = model
         dyn = model.smoothed(self.tuning.friction_smoothing_mps)
-        self._step, self._jacobian = dyn.step, dyn.jacobian
+        self._step, self._transition_fn = dyn.step, dyn.transition
         self._critical_m = model.critical_offset_m
         self._dist_gain = 1.0 / model.m2_kg
 
     # -- prediction ---------------------------------------------------------------------------------------
     def _transition(self, x1: float, x2: float, v2: float, dt: float) -> np.ndarray:
-        """Discrete transition Jacobian over ``dt``: exp(J·dt) to fourth order (RK4's), J at the start.
-
-        The coupling mode has ω·dt ≈ 0.7 at 200 Hz, so a second-order series would be 8 % off. ``J·dt`` is one
-        array built from Python floats, then two 5×5 products: the same operations as ever, so the same bits
-        (the products are BLAS's; a closed form on Python floats, ~4 µs cheaper per filter, would round
-        differently and move every recorded estimate in its last bits).
-        """
-        _r0, (j10, j11, j12, _j13), _r2, (j30, _j31, j32, j33) = self._jacobian(x1, x2, v2)
+        """Discrete transition Jacobian over ``dt``: exp(J·dt) to fourth order (RK4's), J at the start, in
+        closed form on Python floats (``dynamics.transition_series``; equal to the matrix series to ~1e-15
+        relative, not bit for bit). The coupling mode has ω·dt ≈ 0.7 at 200 Hz, so a second-order series
+        would be 8 % off."""
         if self.detached:
-            f, g = (j33 - self._decay_per_s) * dt, 0.0
+            flat = self._transition_fn(x1, x2, v2, dt, self._decay_per_s, 0.0)
         else:
-            f, g = j33 * dt, self._dist_gain * dt
-        a = np.array((0.0, dt, 0.0, 0.0, 0.0,
-                      j10 * dt, j11 * dt, j12 * dt, 0.0, 0.0,
-                      0.0, 0.0, 0.0, dt, 0.0,
-                      j30 * dt, 0.0, j32 * dt, f, g,
-                      0.0, 0.0, 0.0, 0.0, 0.0)).reshape(N_STATES, N_STATES)
-        a2 = a @ a
-        return _EYE + a + a2 @ (_HALF_EYE + a * (1.0 / 6.0) + a2 * (1.0 / 24.0))
+            flat = self._transition_fn(x1, x2, v2, dt, 0.0, self._dist_gain)
+        return np.array(flat).reshape(N_STATES, N_STATES)
 
     def predict_x(self, u: float = 0.0) -> None:
         """Integrate the model over the pending interval with RK4 sub-steps; also builds ``self.F``."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from magrehab.contracts.config import PlatformParams
 from magrehab.estimation.adaptation import AdaptationTuning, ParameterAdapter
@@ -36,8 +37,10 @@ class EstimatorInput:
     motor_force_n: float
 
 
-@dataclass(frozen=True)
-class FilterOutput:
+class FilterOutput(NamedTuple):
+    """One filter's estimate (a named tuple: immutable, and built twice per sample at a third of a frozen
+    dataclass's cost)."""
+
     x1_m: float
     v1_mps: float
     x2_m: float
@@ -49,8 +52,7 @@ class FilterOutput:
     detached: bool
 
 
-@dataclass(frozen=True)
-class EstimatorOutput:
+class EstimatorOutput(NamedTuple):
     seq: int
     device_time_us: int
     mode: str  # which filter ``fused`` is, "sensor" or "sensorless"
@@ -95,10 +97,10 @@ class _Filter:
         self.test_ratio = [0.0, 0.0]
 
     def output(self) -> FilterOutput:
-        s = self.ekf.state
-        return FilterOutput(x1_m=s[0], v1_mps=s[1], x2_m=s[2], v2_mps=s[3], disturbance_n=s[4],
-                            sigma=self.ekf.sigma, innovation=tuple(self.innovation),
-                            test_ratio=tuple(self.test_ratio), detached=self.ekf.detached)
+        ekf = self.ekf
+        x1, v1, x2, v2, dist = ekf.x.ravel().tolist()
+        return FilterOutput(x1, v1, x2, v2, dist, ekf.sigma, tuple(self.innovation), tuple(self.test_ratio),
+                            ekf.detached)
 
 
 class DualEstimator:

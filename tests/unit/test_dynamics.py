@@ -112,3 +112,25 @@ def test_the_written_out_rk4_steps_are_the_generic_rk4_bit_for_bit(model, params
             assert plant.step(x1, v1, x1 - off, v2, u, ext, h) == rk4(
                 plant.accelerations, x1, v1, x1 - off, v2, u, ext, 0.0, h)
 
+
+
+def _series(jh: np.ndarray) -> np.ndarray:
+    a2 = jh @ jh
+    return np.eye(5) + jh + a2 / 2 + a2 @ jh / 6 + a2 @ a2 / 24
+
+
+@pytest.mark.parametrize("detached", [False, True])
+def test_the_closed_form_transition_is_the_fourth_order_series(model, detached):
+    """``transition_series`` is exp(J·h) to fourth order, written out: the matrix series to rounding."""
+    smooth = model.smoothed(SMOOTHING)
+    decay, gain = (5.0, 0.0) if detached else (0.0, 1.0 / model.m2_kg)
+    for off, v2, h in itertools.product(OFFSETS_M, (*SPEEDS_MPS, 0.0, 1e-3), (1e-3, 5e-3)):
+        x1 = 0.3
+        rows = smooth.jacobian(x1, x1 - off, v2)
+        jh = np.zeros((5, 5))
+        jh[:4, :4] = rows
+        jh[3, 3] -= decay
+        jh[3, 4] = gain
+        expected = _series(jh * h)
+        ours = np.array(smooth.transition(x1, x1 - off, v2, h, decay, gain)).reshape(5, 5)
+        np.testing.assert_allclose(ours, expected, rtol=1e-12, atol=1e-14 * np.abs(expected).max())

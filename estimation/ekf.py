@@ -91,6 +91,10 @@ class CouplingEKF(ExtendedKalmanFilter):
         self._q_dist = tuning.disturbance_walk_n_per_rthz**2
         self._vmax = tuning.max_top_speed_mps
         self._cap_m2 = tuning.max_position_sigma_m**2
+        # F and Q are rewritten in place every prediction (through flat views: a third cheaper than a new
+        # array); filterpy's ``predict`` only reads them.
+        self.F, self.Q = np.eye(N_STATES), np.zeros((N_STATES, N_STATES))
+        self._f_flat, self._q_flat = self.F.reshape(-1), self.Q.reshape(-1)
 
     @property
     def model(self) -> PlatformModel:
@@ -107,24 +111,23 @@ class CouplingEKF(ExtendedKalmanFilter):
         self._dist_gain = 1.0 / model.m2_kg
 
     # -- prediction ---------------------------------------------------------------------------------------
-    def _transition(self, x1: float, x2: float, v2: float, dt: float) -> np.ndarray:
+    def _transition(self, x1: float, x2: float, v2: float, dt: float) -> None:
         """Discrete transition Jacobian over ``dt``: exp(J·dt) to fourth order (RK4's), J at the start, in
         closed form on Python floats (``dynamics.transition_series``; equal to the matrix series to ~1e-15
         relative, not bit for bit). The coupling mode has ω·dt ≈ 0.7 at 200 Hz, so a second-order series
         would be 8 % off."""
         if self.detached:
-            flat = self._transition_fn(x1, x2, v2, dt, self._decay_per_s, 0.0)
+            self._f_flat[:] = self._transition_fn(x1, x2, v2, dt, self._decay_per_s, 0.0)
         else:
-            flat = self._transition_fn(x1, x2, v2, dt, 0.0, self._dist_gain)
-        return np.array(flat).reshape(N_STATES, N_STATES)
+            self._f_flat[:] = self._transition_fn(x1, x2, v2, dt, 0.0, self._dist_gain)
 
     def predict_x(self, u: float = 0.0) -> None:
-        """Integrate the model over the pending interval with RK4 sub-steps; also builds ``self.F``."""
+        """Integrate the model over the pending interval with RK4 sub-steps; also writes ``self.F``."""
         dt = self._dt_s
         n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
         h = dt / n
         x1, v1, x2, v2, dist = self.x.ravel().tolist()
-        self.F = self._transition(x1, x2, v2, dt)
+        self._transition(x1, x2, v2, dt)
         force_n = self._motor_force_n
         decay = self._decay_per_s if self.detached else 0.0
         step = self._step
@@ -133,10 +136,10 @@ class CouplingEKF(ExtendedKalmanFilter):
         vmax = self._vmax
         if v2 > vmax or v2 < -vmax:  # the physical bound on the armrest's speed
             v2 = vmax if v2 > 0 else -vmax
-        self.x = np.array((x1, v1, x2, v2, dist)).reshape(N_STATES, 1)
+        self.x[:, 0] = (x1, v1, x2, v2, dist)
 
-    def _process_noise(self, dt: float) -> np.ndarray:
-        """Q over ``dt`` (only its two 2×2 blocks and the disturbance's variance are ever non-zero)."""
+    def _process_noise(self, dt: float) -> None:
+        """Writes Q over ``dt`` (only its two 2×2 blocks and the disturbance's variance are ever non-zero)."""
         u = abs(self._motor_force_n)
         force_sigma_n = self._force_noise_n + self._force_noise_fraction * u
         q_v1 = (force_sigma_n * dt / self.model.m1_kg) ** 2 + self._q_bottom * dt
@@ -144,11 +147,11 @@ class CouplingEKF(ExtendedKalmanFilter):
         q_dist = 0.0 if self.detached else self._q_dist * dt
         # Position noise from velocity noise over the interval (white-acceleration model, first order).
         x1v1, x2v2 = q_v1 * dt / 2, q_v2 * dt / 2
-        return np.array((q_v1 * dt * dt / 3, x1v1, 0.0, 0.0, 0.0,
-                         x1v1, q_v1, 0.0, 0.0, 0.0,
-                         0.0, 0.0, q_v2 * dt * dt / 3, x2v2, 0.0,
-                         0.0, 0.0, x2v2, q_v2, 0.0,
-                         0.0, 0.0, 0.0, 0.0, q_dist)).reshape(N_STATES, N_STATES)
+        self._q_flat[:] = (q_v1 * dt * dt / 3, x1v1, 0.0, 0.0, 0.0,
+                               x1v1, q_v1, 0.0, 0.0, 0.0,
+                               0.0, 0.0, q_v2 * dt * dt / 3, x2v2, 0.0,
+                               0.0, 0.0, x2v2, q_v2, 0.0,
+                               0.0, 0.0, 0.0, 0.0, q_dist)
 
     def propagate(self, dt_s: float, motor_force_n: float) -> None:
         """Predict over ``dt_s`` of device time with the measured motor force as the (held) input."""
@@ -161,7 +164,7 @@ class CouplingEKF(ExtendedKalmanFilter):
             self._restart_disturbance()
         self._dt_s = dt_s
         self._motor_force_n = motor_force_n
-        self.Q = self._process_noise(dt_s)
+        self._process_noise(dt_s)
         self.predict()  # predict_x bounds the top magnet's speed
         if self.detached:  # frozen: the disturbance neither moves nor correlates with the rest
             self.P[DIST, :DIST] = 0.0
@@ -176,14 +179,15 @@ class CouplingEKF(ExtendedKalmanFilter):
         """Innovation and its variance for a direct measurement of state ``index``, at the prior (gating)."""
         return z - self.x.item(index, 0), self.P.item(index, index) + r
 
-    def _update(self, index: int, z: float, r: float) -> None:
+    def _update(self, index: int, z: float, r: float) -> tuple[float, float]:
         """Scalar update of a position measured directly (H selects one state).
 
         Same algebra as filterpy's ``update`` (tests/unit/test_ekf.py checks it to 1e-12), without its per-call
         overhead (deepcopy, a general matrix inverse), and written out on Python floats: ``x + k·y`` and the
         symmetrised ``P − k·Pᴴᵀ``, ``0.5·(A + Aᵀ)``, element by element, the same operations numpy's array
         form did (so the same bits) for three numpy calls instead of fifteen. filterpy's per-update records
-        (``y``, ``S``, ``K``) are not kept: ``innovation`` gives the innovation and its variance.
+        (``y``, ``S``, ``K``) are not kept: it returns the innovation and its variance (``innovation``'s, at the
+        prior).
         """
         rows = self.P.tolist()
         (p00, p01, p02, p03, p04), (p10, p11, p12, p13, p14), (p20, p21, p22, p23, p24), \
@@ -198,7 +202,7 @@ class CouplingEKF(ExtendedKalmanFilter):
         vmax = self._vmax
         if x3 > vmax or x3 < -vmax:  # the physical bound on the armrest's speed
             x3 = vmax if x3 > 0 else -vmax
-        self.x = np.array((x0 + k0 * y, x1 + k1 * y, x2 + k2 * y, x3, x4 + k4 * y)).reshape(N_STATES, 1)
+        self.x[:, 0] = (x0 + k0 * y, x1 + k1 * y, x2 + k2 * y, x3, x4 + k4 * y)
         e00 = 0.5 * ((p00 - k0 * c0) + (p00 - k0 * c0))
         e01 = 0.5 * ((p01 - k0 * c1) + (p10 - k1 * c0))
         e02 = 0.5 * ((p02 - k0 * c2) + (p20 - k2 * c0))
@@ -219,12 +223,15 @@ class CouplingEKF(ExtendedKalmanFilter):
             e34 = 0.5 * ((p34 - k3 * c4) + (p43 - k4 * c3))
         self.P = np.array((e00, e01, e02, e03, e04, e01, e11, e12, e13, e14, e02, e12, e22, e23, e24,
                            e03, e13, e23, e33, e34, e04, e14, e24, e34, e44)).reshape(N_STATES, N_STATES)
+        return y, s
 
-    def update_encoder(self, x1_m: float, variance_m2: float) -> None:
-        self._update(X1, x1_m, variance_m2)
+    def update_encoder(self, x1_m: float, variance_m2: float) -> tuple[float, float]:
+        """Fuse an encoder reading; returns its innovation and the innovation's variance."""
+        return self._update(X1, x1_m, variance_m2)
 
-    def update_laser(self, x2_m: float, variance_m2: float) -> None:
-        self._update(X2, x2_m, variance_m2)
+    def update_laser(self, x2_m: float, variance_m2: float) -> tuple[float, float]:
+        """Fuse a laser reading; returns its innovation and the innovation's variance."""
+        return self._update(X2, x2_m, variance_m2)
 
     def _restart_disturbance(self) -> None:
         """Re-attached: the value frozen at the detachment (often a spasm's) is stale; learn it again."""

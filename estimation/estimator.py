@@ -194,10 +194,9 @@ class DualEstimator:
                 f.ekf.x[X2, 0] += shift
 
     def _fuse_encoder(self, f: _Filter, x1_m: float) -> None:
-        y, var = f.ekf.innovation(X1, x1_m, self.encoder_var_m2)
+        y, var = f.ekf.update_encoder(x1_m, self.encoder_var_m2)  # the innovation at the prior
         f.innovation[0] = y
         f.test_ratio[0] = y * y / (self._encoder_gate**2 * var)
-        f.ekf.update_encoder(x1_m, self.encoder_var_m2)
 
     def _laser(self, s: EstimatorInput, t_s: float) -> None:
         self.health.on_time(t_s)

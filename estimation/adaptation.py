@@ -15,10 +15,9 @@ four slow parameters matter to the estimates:
   as the file's): the inertia it adds is too small next to a hand's push to be seen directly (0.5 kg at the
   trajectory's 0.18 m/s² is 0.09 N against pushes of 1–3 N); bounds 0–5 kg.
 
-Each is a least-squares estimate with a prior at the platform file's value, clamped to its bounds. The
-travel scale and the friction level are adopted only once they differ from the file's value by more than
-``adopt_sigma`` of their own standard error (so noise never drags a correct parameter around); the coupling
-gain, whose prior is the real couplings' spread, is its posterior mean from the first reading.
+Each is a least-squares estimate with a prior worth a few observations at the platform file's value and
+a long memory (forgetting), clamped to its bounds, and adopted only once it differs from the file's value by
+more than ``adopt_sigma`` of its own standard error (so noise never drags a correct parameter around).
 ``model()`` is the platform model with the adapted values: the estimator hands it to both filters, so the
 sensorless one keeps a calibration learned while the laser saw. The adapted peak force goes to the
 watchdog, which never lets its limits rise above the model's.
@@ -53,15 +52,10 @@ class AdaptationTuning:
     adopt_sigma: float = 4.0
     # Memory: ~2 minutes of laser readings (the scale does not change during a session).
     memory_readings: float = 4000.0
-    # Coupling gain (k in F = k·F_model(D)): bounds.
+    # Coupling gain (k in F = k·F_model(D)): bounds, and used only while its relative σ is below this.
     gain_bounds: tuple[float, float] = (0.6, 1.4)
-    # The prior: real couplings spread this much (relative σ) about the file's (Kd ±30 %, the plate's
-    # stiffness 0.63-1.42 ×). The fit is the posterior mean, used from the first reading: a stiff coupling's
-    # small offsets (0.2-0.5 mm under 2 mm of laser noise) leave its relative σ above 10 % for a whole
-    # 30-s session, and a gain used only below that never left the file's value, which cost the sensorless
-    # filter 0.66 × the follow baseline on a 0.9 × plate. With the spread as prior the estimate moves only
-    # as far as the readings carry it.
-    gain_prior_rel_sigma: float = 0.25
+    gain_max_rel_sigma: float = 0.1
+    gain_prior_readings: float = 50.0  # the prior's worth, in laser readings at 1 N of force
     # The small-offset regression only holds below this fraction of the model's peak force.
     gain_force_fraction: float = 0.5
     # A held force counts for this much of the peak (the force balance's read-out noise is ~5 %), and only the
@@ -145,8 +139,8 @@ class ParameterAdapter:
         # and the encoder's instants, o what the mount and the scale leave): the lag and the offset, left out,
         # correlate with the force (friction and the arm's drag follow the motion) and pulled k 10-15 % low.
         self._coupling = model.coupling
-        w_gain = (laser_sigma_m / t.gain_prior_rel_sigma) ** 2  # σ(c) = σ_laser / √w: the prior's spread
-        self._gain = _LsN((1.0, 0.0, 0.0), (w_gain, 1e-4, 1.0), t.memory_readings)
+        k0 = model.coupling.stiffness_n_per_m
+        self._gain = _LsN((1.0, 0.0, 0.0), (t.gain_prior_readings * (1.0 / k0) ** 2, 1e-4, 1.0), t.memory_readings)
         self.coupling_gain = 1.0
         self._gain_floor = 0.0
         self._recent_force_n: list[float] = []
@@ -182,7 +176,10 @@ class ParameterAdapter:
             self._gain.add((d_file, v1_mps, 1.0), laser_offset)
             c = float(self._gain.theta[0])
             if c > 0:
-                self.coupling_gain = min(t.gain_bounds[1], max(t.gain_bounds[0], self._gain_floor, 1.0 / c))
+                k = 1.0 / c
+                rel = self._gain.sigma(self.laser_sigma_m, 0) / c
+                if rel < t.gain_max_rel_sigma:
+                    self.coupling_gain = min(t.gain_bounds[1], max(t.gain_bounds[0], self._gain_floor, k))
 
     def on_sample(self, v2_mps: float, disturbance_n: float, coupled: bool) -> None:
         """Every sample: the sensorless filter's top-magnet velocity and disturbance force."""

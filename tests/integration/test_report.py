@@ -31,7 +31,7 @@ def test_evaluate_keys_and_table_shape(figures) -> None:
     for table in ("rmse_m", "rmse_coupled_m"):
         assert set(figures[table]) == {"sensor", "sensorless", "fused", "follow_baseline"}
         assert set(figures[table]["follow_baseline"]) == {"x2"}
-    assert set(figures["detachments"][0]) == {"true_s", "detected_s", "reattached_s", "laser_blocked"}
+    assert set(figures["detachments"][0]) == {"true_s", "detected_s", "reattached_s", "laser_blocked", "fault_s"}
 
 
 def test_figures_are_sane(figures) -> None:

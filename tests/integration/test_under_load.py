@@ -1,13 +1,14 @@
 """A 200 Hz session under ordinary load: ``session status`` every few seconds (as an operator would, not niced)
 and one busy-loop process at default priority beside it. Nothing may latch a fault and no sample may be lost.
 
-The short version of the 10-minute run in docs/control-loop.md; it runs against the default (composed)
-deployment, which is what ``session start`` and ``make run`` give a new user.
+The short version of the 10-minute run in docs/control-loop.md (``MAGREHAB_UNDER_LOAD_S=600`` runs that one);
+it runs against the default (composed) deployment, which is what ``session start`` and ``make run`` give a new user.
 """
 
 from __future__ import annotations
 
 import itertools
+import os
 import subprocess
 import sys
 import time
@@ -18,15 +19,17 @@ from support.session_harness import MAGREHAB, SLOW_STROKES, LiveSession
 
 pytestmark = pytest.mark.integration
 
-SESSION_S = 24.0
-STATUS_EVERY_S = 4.0
+SESSION_S = float(os.environ.get("MAGREHAB_UNDER_LOAD_S", "24"))
+STATUS_EVERY_S = 4.0 if SESSION_S < 60 else 5.0
 STATUS_TIMEOUT_S = 30.0
 BUSY = "while True:\n    pass\n"
 
 
+@pytest.mark.timeout(max(600, int(3 * SESSION_S) + 120))
 def test_a_200hz_session_with_status_queries_and_a_busy_process_latches_nothing(tmp_path: Path) -> None:
     busy = subprocess.Popen([sys.executable, "-c", BUSY])
-    live = LiveSession(tmp_path, "load", SLOW_STROKES, rate_hz=200, duration_s=600, keep_samples=False)
+    live = LiveSession(tmp_path, "load", SLOW_STROKES, rate_hz=200, duration_s=max(600.0, 2 * SESSION_S),
+                       keep_samples=False)
     statuses: list[int] = []
     try:
         end = time.monotonic() + SESSION_S

@@ -179,7 +179,7 @@ def supervisor_input(est: EstimatorOutput, device_flags: int) -> SupervisorInput
                            coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
                            sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2], sensor_offset_m=s.x1_m - s.x2_m,
                            fused_offset_sigma_m=est.offset_sigma_m, device_flags=device_flags,
-                           peak_force_n=est.peak_force_n)
+                           peak_force_n=est.peak_force_n, laser_innovation_m=s.innovation[1])
 
 
 def safety_figures(supervisor: SupervisorCore, episodes: list[list]) -> dict:

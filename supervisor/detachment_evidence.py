@@ -14,10 +14,13 @@ stronger (a weaker magnet, a thicker plate). So no rule here needs the true peak
   model and the laser disagree for good;
 - laser offset: the healthy laser's offset is past the critical offset and the force no longer holds (below
   the arming level, or down by ``collapse_drop`` from its crest);
+- laser innovations: the sensor filter's last ``run_readings`` laser innovations all lie on the parting's side
+  (the laser sees the top magnet farther behind than the coupled model puts it), each by a robust σ of the
+  recent innovations, together by ``run_sum_sigma``, while armed and the force is falling from its crest;
 - pre-alarm: the force reached ``prealarm_fraction`` of the limit, the adapted peak when lower than the
   model's, never higher (the model-based warning: slower motion).
 
-A confirmation is any of collapse, top mass gone, laser run (while armed), laser offset. The thresholds are
+A confirmation is any of collapse, top mass gone, laser run (while armed), laser offset, laser innovations. The thresholds are
 fractions of the force's own recent maximum, except the arming and pre-alarm levels, which only has to lie below the
 weakest coupling's peak and above what a resting arm transmits; docs/detection.md gives the derivations
 and the figures on the mismatch sweep.
@@ -84,13 +87,34 @@ class EvidenceTuning:
     # crest): a load above the model's peak that a stronger coupling holds throws the filter over its model's
     # peak (an offset of 10 mm for a true 2.6).
     laser_offset_factor: float = 1.25
+    # Laser innovations (a run of readings on the parting's side). The laser reads at 33 Hz: 4 readings span
+    # 90 ms. Each is scaled by the spread of the innovations of the last ``innovation_window_s`` (1.4826 ×
+    # their median absolute deviation about their median, so 10 % outliers move neither; that median is the
+    # bias a travel or coupling mismatch leaves, taken off): a real laser's noise (2–5 mm) and a model's
+    # error are measured, not assumed. All of the run on the parting's side, their sum (each capped at 3 σ)
+    # ≥ 9 σ, that is 4.5 σ of their mean: 3·10⁻⁶ of runs on Gaussian noise; multipath outliers (10 %, spread
+    # over cm) need two on the parting's side beyond 3 σ and the other two ≥ 3 σ together: ~10⁻⁴ of runs at
+    # 5 mm of noise. Within ``run_spread_sigma`` of each other: a parting's readings are a ramp, outliers are
+    # not. A parting at 2 cm/s adds 0.6 mm per reading: against 2 mm of noise the run fills 100–150 ms past
+    # the crossing, where the force has fallen from its crest by ``run_force_drop`` (u ≈ 0.3 on the tail,
+    # 1.3 mm past the peak); a held load the coupling holds does not.
+    run_readings: int = 4
+    run_min_sigma: float = 0.0
+    run_cap_sigma: float = 3.0
+    run_sum_sigma: float = 9.0
+    run_spread_sigma: float = 4.0
+    run_span_s: float = 0.15
+    run_force_drop: float = 0.15
+    innovation_window_s: float = 2.0
+    innovation_min_readings: int = 15
+    innovation_floor_m: float = 5e-4
 
 
 @dataclass(frozen=True)
 class Evidence:
     """One step's verdict: which evidence fired (names as in the table), and the reason line."""
 
-    confirmed: str | None  # "collapse" | "top_mass_gone" | "laser_run" | "laser_offset" | None
+    confirmed: str | None  # "collapse" | "top_mass_gone" | "laser_run" | "laser_offset" | "laser_innovations" | None
     prealarm: bool  # the pre-alarm level is reached now
     armed: bool
     reason: str
@@ -112,6 +136,8 @@ class DetachmentEvidence:
         self._gone_after_us = 0
         self._laser_seen_apart = False
         self.since_max_s = math.inf
+        self._innovations: deque[tuple[int, float]] = deque()  # (t_us, laser innovation) over the window
+        self._armed_sign = 0.0  # the sign of the force when last armed: the parting's direction
 
     def set_limit(self, adapted_peak_n: float) -> None:
         """The adapted peak: limits follow it down, never above the model's."""
@@ -122,6 +148,7 @@ class DetachmentEvidence:
         self._holdoff_pending = True
         self._history.clear()
         self._raw.clear()
+        self._innovations.clear()
         self._armed_us = None
         self.since_max_s = math.inf
 
@@ -137,9 +164,11 @@ class DetachmentEvidence:
                 best, best_us = f, tu
         return best, best_us
 
-    def step(self, t_us: int, force_n: float, laser_health: str, laser_offset_m: float | None) -> Evidence:
+    def step(self, t_us: int, force_n: float, laser_health: str, laser_offset_m: float | None,
+             laser_innovation_m: float = 0.0) -> Evidence:
         t = self.tuning
         f = abs(force_n)
+        run = self._innovation_run(t_us, laser_innovation_m) if laser_innovation_m else 0.0
         holding = f >= t.arm_fraction * self.model_peak_n \
             and f > (1.0 - t.collapse_drop) * self._window_max(t_us, t.peak_window_s)[0]
         past = laser_offset_m is not None and not holding \
@@ -161,6 +190,7 @@ class DetachmentEvidence:
             self._rearm = f >= arm_n
         elif f >= arm_n:
             self._armed_us = t_us
+            self._armed_sign = 1.0 if force_n > 0 else -1.0
         self._raw.append((t_us, f))
         while self._raw[0][0] <= t_us - int(t.smoothing_window_s * 1e6):
             self._raw.popleft()
@@ -187,10 +217,36 @@ class DetachmentEvidence:
                 and laser_health != "ok":
             return self._confirm("top_mass_gone", f"bottom magnet moving alone: coupling force {peak:.1f} → "
                                  f"{f:.1f} N in {(t_us - peak_us) * 1e-3:.0f} ms")
+        if run >= t.run_sum_sigma and f <= (1.0 - t.run_force_drop) * self._window_max(t_us, t.peak_window_s)[0]:
+            return self._confirm("laser_innovations", f"{t.run_readings} laser readings {run:.1f} σ behind the "
+                                 f"coupled model, the coupling force down to {f:.1f} N")
         if laser_health == "failed" and f <= t.gone_fraction * peak:
             return self._confirm("laser_run", f"laser rejected within {below_s * 1000:.0f} ms of a coupling "
                                  f"force of {arm_n:.1f} N or more")
         return Evidence(None, prealarm, True, "")
+
+    def _innovation_run(self, t_us: int, innovation_m: float) -> float:
+        """A new laser innovation: the sum of the last ``run_readings``, on the armed force's parting side and in
+        robust σ of the window before them (0 unless each is ≥ ``run_min_sigma``)."""
+        t = self.tuning
+        inn = self._innovations
+        inn.append((t_us, innovation_m))
+        while inn[0][0] < t_us - int(t.innovation_window_s * 1e6):
+            inn.popleft()
+        k = t.run_readings
+        if self._armed_us is None or len(inn) < t.innovation_min_readings + k:
+            return 0.0
+        before = sorted(y for _, y in list(inn)[:-k])
+        bias = before[len(before) // 2]
+        scale = max(t.innovation_floor_m, 1.4826 * sorted(abs(y - bias) for y in before)[len(before) // 2])
+        last = list(inn)[-k:]
+        if last[0][0] < t_us - int(t.run_span_s * 1e6):
+            return 0.0
+        # The top magnet left behind: the offset x1 − x2 grows on the force's side, the laser's x2 falls short.
+        away = [-self._armed_sign * (y - bias) / scale for _, y in last]
+        if min(away) < t.run_min_sigma or max(away) - min(away) > t.run_spread_sigma:
+            return 0.0
+        return sum(min(a, t.run_cap_sigma) for a in away)
 
     def _steepest_fall_n_per_s(self, since_us: int, window_s: float, now_n: float) -> float:
         """The force's largest fall over ``window_s`` after ``since_us``, per second of the window (the mean

@@ -56,6 +56,9 @@ class SupervisorInput:
     fused_offset_sigma_m: float
     device_flags: int = 0
     peak_force_n: float = math.nan  # the estimator's adapted peak force (nan: the model's)
+    # The sensor-based filter's laser innovation (reading − predicted x2) on this estimate, 0 when no reading
+    # came, gate-rejected ones included: a run of them on the parting's side is detachment evidence.
+    laser_innovation_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -201,7 +204,7 @@ class SupervisorCore:
             elif self._fire(Trigger.START, t_us, "inputs fresh: starting the protocol"):
                 self._actions.append(("start", None))
         verdict, why = self.watchdog.step(WatchdogInput(t_us, inp.coupling_force_n, inp.sensor_offset_m, laser_ok,
-                                                        inp.laser_health, inp.peak_force_n))
+                                                        inp.laser_health, inp.peak_force_n, inp.laser_innovation_m))
         if t_us < self._detect_after_us:
             verdict = None
         if verdict == "prealarm":

@@ -21,7 +21,8 @@ def supervisor_input(est: Estimate, device_flags: int) -> SupervisorInput:
                            coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
                            sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2] if len(s.sigma) > 2 else math.nan,
                            sensor_offset_m=s.x1_m - s.x2_m, fused_offset_sigma_m=est.offset_sigma_m,
-                           device_flags=device_flags, peak_force_n=est.peak_force_n)
+                           device_flags=device_flags, peak_force_n=est.peak_force_n,
+                           laser_innovation_m=s.innovation[1] if len(s.innovation) > 1 else 0.0)
 
 
 def transition_event(tr: Transition, wall_ns: int) -> Event:

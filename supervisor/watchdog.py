@@ -43,6 +43,7 @@ class WatchdogInput:
     laser_healthy: bool
     laser_health: str = ""  # the estimator's laser health ("" → "ok" or "stale" from laser_healthy)
     peak_force_n: float = math.nan  # the estimator's adapted peak (nan: the model's)
+    laser_innovation_m: float = 0.0  # the sensor filter's laser innovation of this estimate (0: no reading)
 
 
 class DetachmentWatchdog:
@@ -77,7 +78,7 @@ class DetachmentWatchdog:
         self.evidence.set_limit(w.peak_force_n)
         health = w.laser_health or ("ok" if w.laser_healthy else "stale")
         ev = self.evidence.step(w.device_time_us, w.coupling_force_n, health,
-                                w.sensor_offset_m if w.laser_healthy else None)
+                                w.sensor_offset_m if w.laser_healthy else None, w.laser_innovation_m)
         if ev.confirmed:
             self.detections += 1
             self.last_evidence = ev.confirmed

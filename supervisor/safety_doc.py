@@ -76,7 +76,9 @@ coupling's peak known (docs/detection.md has the table, the derivations and the 
   laser has failed (readings rejected for ≥ 0.15 s) within {laser_after_armed_ms:.0f} ms of being armed, the force
   down to {gone_fraction:.0%} of its recent maximum;
 - or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
-  offset and the force no longer holds (disarmed, or down {collapse_drop:.0%} from its crest).
+  offset and the force no longer holds (disarmed, or down {collapse_drop:.0%} from its crest);
+- or when, armed and the force down {run_force_drop:.0%} from its crest, the last {run_readings} laser
+  innovations all lie on the parting's side, {run_sum_sigma:.0f} σ together (σ: their recent spread).
 
 Detection runs in every state (`idle`, `paused`, `done`, `fault` and `estop` included): a detachment there
 is reported as an event; where the state allows it the supervisor goes to `recovering`, and a latched state

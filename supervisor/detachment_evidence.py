@@ -20,10 +20,10 @@ stronger (a weaker magnet, a thicker plate). So no rule here needs the true peak
 - pre-alarm: the force reached ``prealarm_fraction`` of the limit, the adapted peak when lower than the
   model's, never higher (the model-based warning: slower motion).
 
-A confirmation is any of collapse, top mass gone, laser run (while armed), laser offset, laser innovations. The thresholds are
-fractions of the force's own recent maximum, except the arming and pre-alarm levels, which only has to lie below the
-weakest coupling's peak and above what a resting arm transmits; docs/detection.md gives the derivations
-and the figures on the mismatch sweep.
+A confirmation is any of collapse, top mass gone, laser run (while armed), laser offset, laser innovations.
+The thresholds are fractions of the force's own recent maximum (the laser innovations': of their own recent
+spread), except the arming and pre-alarm levels, which only have to lie below the weakest coupling's peak and
+above what a resting arm transmits; docs/detection.md gives the derivations and the figures on the sweep.
 """
 
 from __future__ import annotations

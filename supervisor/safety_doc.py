@@ -77,8 +77,8 @@ coupling's peak known (docs/detection.md has the table, the derivations and the 
   down to {gone_fraction:.0%} of its recent maximum;
 - or when, with a healthy laser, the sensor-based offset passes {laser_offset_factor:.1f} × the critical
   offset and the force no longer holds (disarmed, or down {collapse_drop:.0%} from its crest);
-- or when, armed and the force down {run_force_drop:.0%} from its crest, the last {run_readings} laser
-  innovations all lie on the parting's side, {run_sum_sigma:.0f} σ together (σ: their recent spread).
+- or, armed and the force down {run_force_drop:.0%} from its crest, when the last {run_readings} laser
+  innovations lie on the parting's side, {run_sum_sigma:.0f} σ together.
 
 Detection runs in every state (`idle`, `paused`, `done`, `fault` and `estop` included): a detachment there
 is reported as an event; where the state allows it the supervisor goes to `recovering`, and a latched state

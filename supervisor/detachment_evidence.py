@@ -93,16 +93,17 @@ class EvidenceTuning:
     # bias a travel or coupling mismatch leaves, taken off): a real laser's noise (2–5 mm) and a model's
     # error are measured, not assumed. All of the run on the parting's side, their sum (each capped at 3 σ)
     # ≥ 9 σ, that is 4.5 σ of their mean: 3·10⁻⁶ of runs on Gaussian noise; multipath outliers (10 %, spread
-    # over cm) need two on the parting's side beyond 3 σ and the other two ≥ 3 σ together: ~10⁻⁴ of runs at
-    # 5 mm of noise. Within ``run_spread_sigma`` of each other: a parting's readings are a ramp, outliers are
-    # not. A parting at 2 cm/s adds 0.6 mm per reading: against 2 mm of noise the run fills 100–150 ms past
-    # the crossing, where the force has fallen from its crest by ``run_force_drop`` (u ≈ 0.3 on the tail,
-    # 1.3 mm past the peak); a held load the coupling holds does not.
+    # over cm) need two on the parting's side beyond 3 σ, and the run a ramp: no reading more than
+    # ``run_step_back_sigma`` below the one before (a parting's readings grow, an outlier's neighbours fall
+    # back): the pair must end the run, ~2·10⁻⁵ of runs at 5 mm of noise. A parting at 2 cm/s adds 0.6 mm
+    # per reading: against 2 mm of noise the run fills 100–150 ms past the crossing, where the force has
+    # fallen from its crest by ``run_force_drop`` (u ≈ 0.3 on the tail, 1.3 mm past the peak); a held load
+    # the coupling holds does not.
     run_readings: int = 4
     run_min_sigma: float = 0.0
     run_cap_sigma: float = 3.0
     run_sum_sigma: float = 9.0
-    run_spread_sigma: float = 4.0
+    run_step_back_sigma: float = 2.0
     run_span_s: float = 0.15
     run_force_drop: float = 0.15
     innovation_window_s: float = 2.0
@@ -244,7 +245,7 @@ class DetachmentEvidence:
             return 0.0
         # The top magnet left behind: the offset x1 − x2 grows on the force's side, the laser's x2 falls short.
         away = [-self._armed_sign * (y - bias) / scale for _, y in last]
-        if min(away) < t.run_min_sigma or max(away) - min(away) > t.run_spread_sigma:
+        if min(away) < t.run_min_sigma or any(b < a - t.run_step_back_sigma for a, b in zip(away, away[1:], strict=False)):
             return 0.0
         return sum(min(a, t.run_cap_sigma) for a in away)
 

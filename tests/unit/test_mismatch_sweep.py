@@ -86,9 +86,10 @@ def test_an_unseen_sweep_mostly_within_50_ms_and_false_alarms_rare(unseen_sweep)
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="NOT REACHED (docs/detection.md, Limits): an offset that crosses the true "
-                   "critical offset and comes back by itself leaves the force at 86 %+ of its peak, and a parting "
-                   "at ~2 cm/s stays flat for 60 ms; a spasm held at 93 % of a stronger coupling's peak, released "
-                   "under a laser block, looks like a parting to the force alone")
+                   "critical offset and comes back by itself leaves the force at 86 %+ of its peak; a parting at "
+                   "~2 cm/s is 1-2 mm apart 50 ms past the crossing, and the laser-innovation run confirms it "
+                   "100-175 ms after; a spasm held at 93 % of a stronger coupling's peak, released under a laser "
+                   "block, looks like a parting to the force alone")
 def test_the_detection_bar_on_an_unseen_sweep(unseen_sweep):
     assert _detection_bar(unseen_sweep) == []
 

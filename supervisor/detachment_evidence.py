@@ -28,6 +28,7 @@ above what a resting arm transmits; docs/detection.md gives the derivations and 
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -245,7 +246,7 @@ class DetachmentEvidence:
             return 0.0
         # The top magnet left behind: the offset x1 − x2 grows on the force's side, the laser's x2 falls short.
         away = [-self._armed_sign * (y - bias) / scale for _, y in last]
-        if min(away) < t.run_min_sigma or any(b < a - t.run_step_back_sigma for a, b in zip(away, away[1:], strict=False)):
+        if min(away) < t.run_min_sigma or any(b < a - t.run_step_back_sigma for a, b in itertools.pairwise(away)):
             return 0.0
         return sum(min(a, t.run_cap_sigma) for a in away)
 

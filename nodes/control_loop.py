@@ -82,7 +82,7 @@ class ControlLoop:
         note = thread_fifo(self.fifo_priority)
         if note:
             sys.stderr.write(f"magrehab-control: note: {note}\n")
-        mono, cycle, port, inbox = time.monotonic, self.cycle, self.port, self.inbox
+        mono, cycle, port, inbox, outbox = time.monotonic, self.cycle, self.port, self.inbox, self.outbox
         now = mono()
         next_tick, next_state, next_link, next_gc = now, now + STATE_PERIOD_S, now + LINK_STATUS_PERIOD_S, \
             now + GC_COLLECT_PERIOD_S
@@ -103,6 +103,7 @@ class ControlLoop:
                     self._wait_reopen(now, cycle.lost(f"port {port.url} lost: {e}", now))
                     data = b""
                 if data:
+                    outbox.busy = True  # the publisher waits until the cycle ends (``wake``)
                     self._received(data)
             while True:
                 try:
@@ -124,7 +125,7 @@ class ControlLoop:
                 gc.collect(0)
                 self.gc_collections += 1
             cycle.end_cycle()
-            self.outbox.wake()
+            outbox.wake()
         cycle.shutdown()
         port.close()
         cycle.closed()

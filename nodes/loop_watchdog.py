@@ -32,8 +32,9 @@ class LoopWatchdog:
     fault when it runs again. Awake time here also leaves out steps in which the loop thread, or a thread that may
     hold the GIL it needs (publisher, main), waited for a CPU (``ThreadSched``): on a loaded host a runnable thread
     the scheduler does not run is the host's stall, as a frozen VM is; a loop stuck in code or blocked in a call
-    is caught. It needs the GIL like any Python thread: a loop stuck in C code holding it stalls this too, and the
-    firmware's command timeout is the stop below (docs/control-loop.md)."""
+    is caught. The statistics are read only while the beat stands still (six system calls a step, each a GIL
+    hand-over the loop would wait for). It needs the GIL like any Python thread: a loop stuck in C code holding it
+    stalls this too, and the firmware's command timeout is the stop below (docs/control-loop.md)."""
 
     def __init__(self, loop: Any, deadline_s: float, fifo_priority: int | None = None) -> None:
         self.loop, self.deadline_s, self.fifo_priority = loop, deadline_s, fifo_priority
@@ -55,20 +56,21 @@ class LoopWatchdog:
         ran_before = dict.fromkeys(threads, 0)
         last_beat, last_s = loop.beat, self.clock.now(time.monotonic())
         stuck_s = queued_s = 0.0
-        fired = False
+        fired = known = False
         frame = proto.encode(proto.Command(0, 0.0, False))
         while not self._stop.wait(WATCHDOG_PERIOD_S):
             now = self.clock.now(time.monotonic())
             step_s, last_s = now - last_s, now
+            beat = loop.beat
+            if beat != last_beat:  # the common case: no system call, the GIL held for a few µs
+                last_beat, stuck_s, queued_s, fired, known = beat, 0.0, 0.0, False, False
+                continue
             waiting = False  # a thread the loop may need is runnable but got no CPU this step: the host's stall
             for name, tid in threads.items():
                 state, ran = sched[name].read(tid())
-                waiting = waiting or (state == "R" and ran == ran_before[name])
+                waiting = waiting or (known and state == "R" and ran == ran_before[name])
                 ran_before[name] = ran
-            beat = loop.beat
-            if beat != last_beat:
-                last_beat, stuck_s, queued_s, fired = beat, 0.0, 0.0, False
-                continue
+            known = True  # run times are read from the first step without a beat on (that step counts as stuck)
             if waiting:
                 queued_s += step_s
             else:

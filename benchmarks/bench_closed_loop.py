@@ -146,15 +146,24 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def session_loop(rate_hz: float, duration_s: float, tmp: Path, extra: tuple[str, ...]) -> tuple[list[int], dict]:
-    """Run a simulated session at ``rate_hz``; its closed-loop latencies (µs) over ``duration_s`` and stats."""
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except (OSError, ValueError):
+        return []
+
+
+def session_loop(rate_hz: float, duration_s: float, tmp: Path, extra: tuple[str, ...],
+                 viewer: str = "web") -> tuple[list[int], dict]:
+    """Run a simulated session at ``rate_hz``; its closed-loop latencies (µs) over ``duration_s`` and stats
+    (CPU of the session's processes, and apart from it of the viewer's server that viz streams to)."""
     name = f"bench-{uuid.uuid4().hex[:8]}"
     proto = tmp / "strokes.toml"
     proto.write_text(PROTOCOL)
     run_dir = tmp / name
     proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", "--rate", f"{rate_hz:g}", "--no-status",
                              "--session", name, "--run-dir", str(run_dir), "--protocol", str(proto),
-                             "--duration", f"{duration_s + SETTLE_S + 10:g}", "--viewer", "none",
+                             "--duration", f"{duration_s + SETTLE_S + 10:g}", "--viewer", viewer,
                              "--record", str(run_dir / "bench.rrd"), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
@@ -182,11 +191,15 @@ def session_loop(rate_hz: float, duration_s: float, tmp: Path, extra: tuple[str,
         while time.monotonic() < end:
             node.poll(0.05)
         collecting = True
-        cpu0, t0 = sum(_cpu_s(p) for p in pids), time.monotonic()
+        viewers = [c for p in pids for c in _children(p) if c not in pids]
+        cpu0, view0, t0 = sum(_cpu_s(p) for p in pids), sum(_cpu_s(p) for p in viewers), time.monotonic()
         end = t0 + duration_s
         while time.monotonic() < end:
             node.poll(0.05)
         stats["cpu_cores"] = round((sum(_cpu_s(p) for p in pids) - cpu0) / (time.monotonic() - t0), 3)
+        if viewers:
+            stats["viewer_server_cpu_cores"] = round((sum(_cpu_s(p) for p in viewers) - view0)
+                                                     / (time.monotonic() - t0), 3)
         node.poll(1.1)  # the status that closes the window
         node.close()
         return latencies, stats

@@ -79,6 +79,31 @@ def test_a_full_outbox_drops_the_oldest_and_counts_them_without_blocking_the_pro
     assert [m for _, m in pub.published] == [-1, 6, 7, 8, 9]
 
 
+def test_the_outbox_publishes_nothing_while_the_loop_works_a_cycle_and_the_rest_after_it() -> None:
+    """The publisher yields the GIL to the loop: a cycle that begins (``busy``) while it drains stops it after the
+    message in hand; the end of the cycle (``wake``) lets it go on, in order."""
+    seen_busy: list[bool] = []
+
+    class _Starts(_Publisher):
+        def publish(self, key: str, msg: object) -> None:
+            seen_busy.append(box.busy)
+            if msg == 0:
+                box.busy = True  # the loop read a sample meanwhile
+            super().publish(key, msg)
+
+    pub = _Starts()
+    box = Outbox(pub, maxlen=8)  # type: ignore[arg-type]
+    for i in range(4):
+        box.put("k", i)
+    box.start()
+    _wait(lambda: box._sleeping and len(pub.published) == 1)  # stopped after the message in hand
+    assert len(box.items) == 3
+    box.wake()
+    _wait(lambda: len(pub.published) == 4)
+    box.close()
+    assert [m for _, m in pub.published] == [0, 1, 2, 3] and not any(seen_busy)
+
+
 class _Port:
     is_open = True
 

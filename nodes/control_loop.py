@@ -105,11 +105,8 @@ class ControlLoop:
                 if data:
                     outbox.busy = True  # the publisher waits until the cycle ends (``wake``)
                     self._received(data)
-            while True:
-                try:
-                    cycle.handle(inbox.get_nowait())
-                except queue.Empty:
-                    break
+            while not inbox.empty():  # most cycles: one call, no exception raised and caught
+                cycle.handle(inbox.get_nowait())
             now = mono()
             if now >= next_tick:
                 next_tick = max(next_tick + TICK_PERIOD_S, now)

@@ -6,8 +6,9 @@ a pipe wakes the publisher at the end of a cycle, when it sleeps and there is so
 
 The publisher yields to the loop: it publishes only while the loop waits for bytes (``busy`` is set from bytes
 read to the end of the cycle) and looks at ``busy`` after every message, so the loop never waits for the GIL
-longer than one message's encode and put. Before, the publisher drained its whole queue regardless; each of the
-loop's own system calls then handed it the GIL for up to a switch interval (0.5 ms), several times a sample in a
+longer than one message's encode and put; with ``yield_below`` messages waiting it no longer yields (a loop
+that stays busy must not starve the bus). Before, the publisher drained its queue regardless; each of the loop's
+own system calls then handed it the GIL for up to a switch interval (0.5 ms), several times a sample in a
 backlog, and at 1 kHz a backlog fed itself (a p99 of 17 ms).
 """
 
@@ -23,13 +24,17 @@ from magrehab.contracts.bus import Node
 
 OUTBOX_MAX = 4096
 """Messages the publisher queue holds (~0.6 s of a 1 kHz session's ~6 messages per sample)."""
+YIELD_BELOW = OUTBOX_MAX // 8
+"""The publisher yields to a busy loop only while fewer messages than this wait: a loop that stays busy (a backlog,
+a starved host) must not starve the bus until the queue drops messages."""
 
 
 class Outbox:
     """Bounded, drop-oldest, lock-free for the producer (the loop): ``put`` never blocks, a side thread publishes."""
 
-    def __init__(self, node: Node, maxlen: int = OUTBOX_MAX) -> None:
+    def __init__(self, node: Node, maxlen: int = OUTBOX_MAX, yield_below: int = YIELD_BELOW) -> None:
         self.node = node
+        self.yield_below = yield_below
         self.items: collections.deque[tuple[str, Any]] = collections.deque(maxlen=maxlen)
         self.maxlen = maxlen
         self.dropped = 0
@@ -74,11 +79,11 @@ class Outbox:
         items, publish, rfd = self.items, self.node.publish, self._rfd
         while True:
             self._sleeping = True  # then look again: a put and a wake in between are seen, or wake writes
-            if not (items and not self.busy) and not self._closing:
+            if not (items and self._may_publish()) and not self._closing:
                 with contextlib.suppress(OSError):
                     os.read(rfd, 4096)
             self._sleeping = False
-            while items and not self.busy:
+            while items and self._may_publish():
                 key, msg = items.popleft()
                 try:
                     publish(key, msg)
@@ -94,6 +99,9 @@ class Outbox:
                     except Exception:
                         self.errors += 1
                 return
+
+    def _may_publish(self) -> bool:
+        return not self.busy or len(self.items) >= self.yield_below
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Publish what is queued, then stop the thread."""

@@ -104,6 +104,19 @@ def test_the_outbox_publishes_nothing_while_the_loop_works_a_cycle_and_the_rest_
     assert [m for _, m in pub.published] == [0, 1, 2, 3] and not any(seen_busy)
 
 
+def test_a_loop_that_stays_busy_does_not_starve_the_bus_past_the_yield_threshold() -> None:
+    pub = _Publisher()
+    box = Outbox(pub, maxlen=16, yield_below=3)  # type: ignore[arg-type]
+    box.busy = True  # a loop working off a backlog, never between cycles
+    for i in range(5):
+        box.put("k", i)
+    box.start()
+    _wait(lambda: box._sleeping and len(pub.published) == 3)  # down to the threshold, then it yields again
+    assert len(box.items) == 2
+    box.close()
+    assert [m for _, m in pub.published] == [0, 1, 2, 3, 4]
+
+
 class _Port:
     is_open = True
 

@@ -26,26 +26,28 @@ BUSY = "while True:\n    pass\n"
 
 def test_a_200hz_session_with_status_queries_and_a_busy_process_latches_nothing(tmp_path: Path) -> None:
     busy = subprocess.Popen([sys.executable, "-c", BUSY])
-    live = LiveSession(tmp_path, "load", SLOW_STROKES, rate_hz=200, duration_s=600, keep_samples=False)
-    statuses: list[int] = []
-    try:
-        end = time.monotonic() + SESSION_S
-        while time.monotonic() < end:
-            r = subprocess.run([str(MAGREHAB), "session", "status", "--endpoints", str(live.endpoints)],
-                               capture_output=True, text=True, timeout=STATUS_TIMEOUT_S)
-            statuses.append(r.returncode)
-            assert r.returncode == 0, r.stdout + r.stderr
-            assert r.stdout.startswith(f"session     {live.name}") and "no SupervisorState heard" not in r.stdout, \
-                r.stdout
-            time.sleep(STATUS_EVERY_S)
-        states = [st for _, st in live.states]
-        seqs = list(live.sample_seqs)
-        link = live.link[-1][1] if live.link else None
-        code = live.stop()
+    try:  # the busy process goes however the session fails, even before it is up
+        live = LiveSession(tmp_path, "load", SLOW_STROKES, rate_hz=200, duration_s=600, keep_samples=False)
+        statuses: list[int] = []
+        try:
+            end = time.monotonic() + SESSION_S
+            while time.monotonic() < end:
+                r = subprocess.run([str(MAGREHAB), "session", "status", "--endpoints", str(live.endpoints)],
+                                   capture_output=True, text=True, timeout=STATUS_TIMEOUT_S)
+                statuses.append(r.returncode)
+                assert r.returncode == 0, r.stdout + r.stderr
+                assert r.stdout.startswith(f"session     {live.name}") and "no SupervisorState heard" not in \
+                    r.stdout, r.stdout
+                time.sleep(STATUS_EVERY_S)
+            states = [st for _, st in live.states]
+            seqs = list(live.sample_seqs)
+            link = live.link[-1][1] if live.link else None
+            code = live.stop()
+        finally:
+            live.close()
     finally:
         busy.kill()
         busy.wait()
-        live.close()
     faults = [(st.state, st.reason) for st in states if st.state == "fault" or st.faults]
     print(f"under load: {len(statuses)} status queries, {len(seqs)} samples seen, states "
           f"{sorted({st.state for st in states})}, link gaps {link.seq_gaps if link else '-'}")

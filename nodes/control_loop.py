@@ -82,7 +82,7 @@ class ControlLoop:
         note = thread_fifo(self.fifo_priority)
         if note:
             sys.stderr.write(f"magrehab-control: note: {note}\n")
-        mono, cycle, port, inbox = time.monotonic, self.cycle, self.port, self.inbox
+        mono, cycle, port, inbox, outbox = time.monotonic, self.cycle, self.port, self.inbox, self.outbox
         now = mono()
         next_tick, next_state, next_link, next_gc = now, now + STATE_PERIOD_S, now + LINK_STATUS_PERIOD_S, \
             now + GC_COLLECT_PERIOD_S
@@ -103,12 +103,10 @@ class ControlLoop:
                     self._wait_reopen(now, cycle.lost(f"port {port.url} lost: {e}", now))
                     data = b""
                 if data:
+                    outbox.busy = True  # the publisher waits until the cycle ends (``wake``)
                     self._received(data)
-            while True:
-                try:
-                    cycle.handle(inbox.get_nowait())
-                except queue.Empty:
-                    break
+            while not inbox.empty():  # most cycles: one call, no exception raised and caught
+                cycle.handle(inbox.get_nowait())
             now = mono()
             if now >= next_tick:
                 next_tick = max(next_tick + TICK_PERIOD_S, now)
@@ -124,7 +122,7 @@ class ControlLoop:
                 gc.collect(0)
                 self.gc_collections += 1
             cycle.end_cycle()
-            self.outbox.wake()
+            outbox.wake()
         cycle.shutdown()
         port.close()
         cycle.closed()

@@ -76,6 +76,9 @@ its panel, its end line and its motor-stopped check need no more, and at 1 kHz e
 DOWNSAMPLED_TOPICS = ("sample", "estimate", "setpoint")
 LAUNCHER_LINE_PREFIX = "magrehab-session: "
 RAN_STATES = ("running", "warning", "paused", "recovering")
+SIM_DURATION_MARGIN_S = 600.0
+"""With ``--duration``, the simulator runs this much longer than the protocol's seconds (it starts before the
+nodes are up): the session's --duration ends it, not the scenario's ``duration_s``."""
 FAULT_SHARE_FAILS = 0.5
 """A session that spent at least this share of its watched time latched in a fault did not run its protocol: it
 ends with exit code 1 and says so (so does one whose supervisor was never running)."""
@@ -424,6 +427,8 @@ class SessionLauncher:
             extra.append(f"--scenario={opts.scenario}")
         if opts.rate_hz is not None:
             extra.append(f"--rate={opts.rate_hz:g}")
+        if opts.duration_s is not None:  # --duration, not the scenario's own duration_s, ends the session
+            extra.append(f"--duration={opts.duration_s + SIM_DURATION_MARGIN_S:g}")
         return self._launch("sim", extra), link
 
     def _start_viz(self) -> bool:

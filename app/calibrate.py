@@ -72,9 +72,9 @@ MOVING_MPS = 0.005
 INLIER_SIGMA = 4.0
 MIXTURE_ITERATIONS = 6
 KD_MAX_REL_SIGMA = 0.1
+"""Kd known to less than this relative standard error: the recordings do not excite the coupling (not written)."""
 KD_WANTED_REL_SIGMA = 0.05
 """Kd's relative σ for "within 10 %" at 2 σ; above it the text output asks for more recordings."""
-"""Kd known to less than this relative standard error: the recordings do not excite the coupling."""
 
 
 @dataclass
@@ -97,6 +97,8 @@ class CalibrationResult:
     parameters: dict[str, Estimate] = field(default_factory=dict)
     residual_rms_m: float = 0.0
     laser_readings: int = 0
+    refused: list[str] = field(default_factory=list)
+    """One line per parameter the recordings do not excite (not written; the CLI prints them on stderr)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, Any]:
@@ -269,20 +271,36 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         return r if mask is None else r[mask]
 
     q2, q2s, res, noise = _fit_mixture(laser_res, np.array([1.0, 1.0, 0.0]), 3, COUPLED_GATE_M)
-    if not (q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA):
-        raise UserInputError(f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± "
-                             f"{q2s[1]:.2g}): the participant pushes and pulls on the armrest "
-                             "(protocols/calibration.toml)")
-
     travel = params.drive.travel_per_rev_m
     kd = params.magnet.energy_constant_n_per_m2
     result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
-    result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
+    if q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA:
+        result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
+    else:  # the others stand: the travel and the laser's noise do not need the push
+        result.refused.append(
+            f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± {q2s[1]:.2g} × the "
+            f"file's, {KD_MAX_REL_SIGMA:.0%} needed): not written; the participant pushes and pulls on the armrest "
+            "in more recordings (protocols/calibration.toml)")
+    _laser_noise(params, noise, float(len(x2c)), result)
     _fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
     result.laser_readings = len(res)
     result.extra.update({"laser_lag_s": float(q2[2]), **noise})
     return result
+
+
+def _laser_noise(params: PlatformParams, noise: dict[str, float], readings: float, result: CalibrationResult) -> None:
+    """The laser's own noise model, as the fit found it: what the estimator should weigh a reading by.
+
+    σ includes what the model leaves unexplained (mm rounding, the force's smoothing), which is what a
+    reading's error about the model is. The outlier fraction is of readings within the coupled gate.
+    """
+    lz = params.laser
+    sigma, frac = noise["laser_sigma_m"], noise["outlier_fraction"]
+    n = max(readings, 1.0)
+    result.parameters["laser.noise_m"] = Estimate(sigma, sigma / math.sqrt(2.0 * n), lz.noise_m)
+    result.parameters["laser.outlier_probability"] = Estimate(frac, math.sqrt(frac * (1.0 - frac) / n),
+                                                              lz.outlier_probability)
 
 
 FRICTION_MAX_REL_SIGMA = 0.15
@@ -329,7 +347,7 @@ def _fit_friction(preps: list[_Prepared], params: PlatformParams, result: Calibr
 
 # Parameters written to the overrides file: those a calibration may change in what magrehab believes.
 WRITTEN_KEYS = ("drive.travel_per_rev_m", "magnet.energy_constant_n_per_m2", "friction.top_kinetic_coeff",
-                "friction.top_static_coeff")
+                "friction.top_static_coeff", "laser.noise_m", "laser.outlier_probability")
 
 
 def write_overrides(result: CalibrationResult, out: Path) -> None:

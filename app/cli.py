@@ -163,6 +163,8 @@ def calibrate_cmd(
     params = load_platform(platform)
     result = calibrate(read_calibration_inputs(recordings), params)
     write_overrides(result, out)
+    for line in result.refused:
+        print(line, file=sys.stderr)
     if json_out:
         _emit_json(result.as_json())
     else:

@@ -108,6 +108,10 @@ def test_calibrate_identifies_kd_and_travel_and_the_calibration_fixes_estimation
     assert abs(travel["value"] / true_travel - 1) < 0.002, travel
     assert kd["nominal"] == params.magnet.energy_constant_n_per_m2 and kd["uncertainty"] > 0
     assert 0 < res["residual_rms_m"] < 0.005
+    # the laser's own noise model, for the estimator: the simulated VL53L0X's 2 mm and 3 % (platform file)
+    noise = res["parameters"]["laser.noise_m"]
+    assert abs(noise["value"] / params.laser.noise_m - 1) < 0.25, noise
+    assert 0.01 < res["parameters"]["laser.outlier_probability"]["value"] < 0.06, res["parameters"]
     overrides = load_calibration(out)
     assert overrides["drive.travel_per_rev_m"] == pytest.approx(travel["value"])
 
@@ -156,8 +160,16 @@ def test_evaluate_refuses_a_bad_calibration_file_in_one_line(tmp_path):
 
 def test_a_relaxed_participant_shows_friction_and_alone_is_refused_for_kd(session):
     params = session["params"]
-    with pytest.raises(UserInputError, match="Kd is not excited"):
-        calibrate(read_calibration_inputs([session["passive"]]), params)
+    passive = calibrate(read_calibration_inputs([session["passive"]]), params)
+    assert "magnet.energy_constant_n_per_m2" not in passive.parameters  # refused, in one line, not written
+    assert len(passive.refused) == 1 and "Kd is not excited" in passive.refused[0], passive.refused
+    true_travel = params.drive.travel_per_rev_m * TRAVEL_FACTOR  # what needs no push still stands
+    assert abs(passive.parameters["drive.travel_per_rev_m"].value / true_travel - 1) < 0.002
+    out = session["tmp"] / "passive-cal.toml"
+    p = subprocess.run([str(MAGREHAB), "calibrate", str(session["passive"]), "--out", str(out), "--json"],
+                       capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0 and p.stderr.strip().splitlines() == passive.refused, p.stderr
+    assert "magnet.energy_constant_n_per_m2" not in load_calibration(out)
     res = calibrate(read_calibration_inputs([session["rrd"], session["passive"]]), params)
     # eq. 3's coefficients times the normal load: the file's hand load (0.5 kg) stands for the participant's
     m = params.mass

@@ -177,6 +177,7 @@ SHIPPED = {
     "paper-15rpm.toml": (4.2, 241.6, 15),
     "paper-25rpm.toml": (4.2, 239.9, 25),
     "short-demo.toml": (0.6, 30.0, None),
+    "calibration.toml": (2.72, 122.2, None),
 }
 
 

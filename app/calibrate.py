@@ -30,16 +30,28 @@ gave M 9–28 % low against a simulated truth (friction by eq. 3's shape or binn
 0.2 m/s² the 0.36 N of inertia is below what the top magnet's stick-slip at the ramps leaves unexplained.
 The file's masses are kept and the text output says so.
 
-**What limits Kd** is the information, not the fit: Kd is read from the coupled offset, F/K ≈ 0.2–0.6 mm
-under a 3-N push against the laser's 2 mm per reading, so σ(Kd)/Kd ≈ σ_laser·K / (F_rms·√N) ≈ 4–7 % from
-one 2-minute session (N ≈ 3900; more for stiffer couplings and noisier lasers). The σ printed is that bound
-(errors over 10 unseen seeds and mismatches: rms 1.3 σ, one at −23 % = 2.9 σ; 3 of 13 sessions, a 2-N push
-on a stiff coupling or a 3.5–5 mm laser, refused at σ > 10 %); within 10 %
-at 2 σ needs σ ≤ 5 %: give ``calibrate`` more pushing recordings (σ falls as 1/√n). The text output says so.
-Travel comes out within 0.02 %; with the calibration, coupled x2 ≤ 0.1 mm.
+**The laser's noise model** (σ and outlier fraction of the same fit) is written too (``laser.noise_m``,
+``laser.outlier_probability``): the estimator weighs readings by it, and a 5 mm laser believed to be 2 mm
+pulls x2 about.
 
-A recording that does not excite a parameter is refused in one line (UserInputError → exit 2): no laser,
-too little motion, too small a range of transmitted force.
+**What limits Kd** is the information, not the fit: Kd is read from the coupled offset, F/K ≈ 0.2–0.6 mm
+under 2–3 N of friction and push against the laser's 2 mm per reading, so σ(Kd)/Kd ≈ σ_laser·K / (F_rms·√N)
+≈ 3–15 % from one 2-minute session (N ≈ 3900; more for stiffer couplings, weaker pushes, noisier lasers).
+Within the patient limits (0.05 m/s, 0.2 m/s²) the motor adds little: the transmitted force is the top
+magnet's friction (≈ its static level at every permitted speed) plus the push; inertia is < 0.6 N. What the
+protocol can do is keep that force there: strokes that never stop (a dwell's force was 0.8 N RMS against
+2 N in strokes), and speeds from 5 to 34 RPM so the laser's lag (τ·v1) is told from the friction-driven
+offset (τ free costs 15–25 % of σ). On the same participants that lowered σ by 0–30 %.
+Above 10 % Kd is not written and the one line saying so goes to stderr; the rest (travel, laser noise,
+friction) stands. Within 10 % at 2 σ needs σ ≤ 5 %: give ``calibrate`` more pushing recordings (σ falls as
+1/√n); the text output says how many.
+
+k is read as a stiffness (small offsets): a plate other than the file's ``magnet.separation_m`` changes the
+stiffness and the peak differently (d × 0.9: stiffness × 1.42, peak × 1.26), which a Kd cannot hold, and
+2 minutes of offsets ≤ 1 mm do not tell d from Kd. Measure the plate and set it in the platform file first.
+
+A recording that cannot be calibrated from is refused in one line (UserInputError → exit 2): no laser, too
+little motion, too few coupled readings. Too small a range of transmitted force refuses Kd alone.
 """
 
 from __future__ import annotations
@@ -257,10 +269,6 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     if len(x2c) < MIN_LASER_READINGS:
         raise UserInputError(f"{inputs[0].name}: {len(x2c)} laser readings while coupled, at least "
                              f"{MIN_LASER_READINGS} needed")
-    if float(np.std(fc)) < MIN_FORCE_SPREAD_N:
-        raise UserInputError(f"{inputs[0].name}: transmitted force spread {np.std(fc):.2f} N, at least "
-                             f"{MIN_FORCE_SPREAD_N} N is needed to identify Kd (the participant pushes and pulls "
-                             "on the armrest: protocols/calibration.toml)")
 
     def offset(force_n: np.ndarray, gain: float) -> np.ndarray:
         return np.interp(force_n / gain, f_grid, d_grid)
@@ -274,9 +282,13 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     travel = params.drive.travel_per_rev_m
     kd = params.magnet.energy_constant_n_per_m2
     result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
-    if q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA:
+    if float(np.std(fc)) < MIN_FORCE_SPREAD_N:  # the others stand: travel and laser noise need no push
+        result.refused.append(f"{inputs[0].name}: transmitted force spread {np.std(fc):.2f} N, at least "
+                              f"{MIN_FORCE_SPREAD_N} N is needed to identify Kd: not written (the participant "
+                              "pushes and pulls on the armrest: protocols/calibration.toml)")
+    elif q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA:
         result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
-    else:  # the others stand: the travel and the laser's noise do not need the push
+    else:
         result.refused.append(
             f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± {q2s[1]:.2g} × the "
             f"file's, {KD_MAX_REL_SIGMA:.0%} needed): not written; the participant pushes and pulls on the armrest "

@@ -291,8 +291,8 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     else:
         result.refused.append(
             f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± {q2s[1]:.2g} × the "
-            f"file's, {KD_MAX_REL_SIGMA:.0%} needed): not written; the participant pushes and pulls on the armrest "
-            "in more recordings (protocols/calibration.toml)")
+            f"file's, σ ≤ {KD_MAX_REL_SIGMA:.0%} needed): not written; give more recordings of "
+            "protocols/calibration.toml, the participant pushing and pulling on the armrest")
     _laser_noise(params, noise, float(len(x2c)), result)
     _fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))

@@ -30,9 +30,9 @@ gave M 9–28 % low against a simulated truth (friction by eq. 3's shape or binn
 0.2 m/s² the 0.36 N of inertia is below what the top magnet's stick-slip at the ramps leaves unexplained.
 The file's masses are kept and the text output says so.
 
-**The laser's noise model** (σ and outlier fraction of the same fit) is written too (``laser.noise_m``,
-``laser.outlier_probability``): the estimator weighs readings by it, and a 5 mm laser believed to be 2 mm
-pulls x2 about.
+**The laser's noise model** (σ and outlier fraction of the same fit, ``laser.noise_m`` and
+``laser.outlier_probability``) is reported, and written to FILE only as comments (REPORTED_ONLY_KEYS says
+why).
 
 **What limits Kd** is the information, not the fit: Kd is read from the coupled offset, F/K ≈ 0.2–0.6 mm
 under 2–3 N of friction and push against the laser's 2 mm per reading, so σ(Kd)/Kd ≈ σ_laser·K / (F_rms·√N)
@@ -359,7 +359,11 @@ def _fit_friction(preps: list[_Prepared], params: PlatformParams, result: Calibr
 
 # Parameters written to the overrides file: those a calibration may change in what magrehab believes.
 WRITTEN_KEYS = ("drive.travel_per_rev_m", "magnet.energy_constant_n_per_m2", "friction.top_kinetic_coeff",
-                "friction.top_static_coeff", "laser.noise_m", "laser.outlier_probability")
+                "friction.top_static_coeff")
+REPORTED_ONLY_KEYS = ("laser.noise_m", "laser.outlier_probability")
+"""Identified and written as comments, not applied: believing a 3.5–5 mm laser's own σ gave coupled x2 0.054–
+0.078 mm against 0.042–0.043 with the file's 2 mm on spasm scenarios (the filter follows a spasm's offset
+slower), and no better on quiet ones."""
 
 
 def write_overrides(result: CalibrationResult, out: Path) -> None:
@@ -373,6 +377,10 @@ def write_overrides(result: CalibrationResult, out: Path) -> None:
     text = "# magrehab calibrate: overrides of platform-file keys (use with --calibration)\n"
     for sec, lines in by_section.items():
         text += f"\n[{sec}]\n" + "\n".join(lines) + "\n"
+    seen = [k for k in REPORTED_ONLY_KEYS if k in result.parameters]
+    if seen:
+        text += "\n# identified, not applied (app/calibrate.py REPORTED_ONLY_KEYS):\n" + "".join(
+            f"# {k} = {result.parameters[k].value!r}  # ± {result.parameters[k].uncertainty:.3g}\n" for k in seen)
     try:
         out.write_text(text)
     except OSError as e:

@@ -112,6 +112,7 @@ def test_calibrate_identifies_kd_and_travel_and_the_calibration_fixes_estimation
     noise = res["parameters"]["laser.noise_m"]
     assert abs(noise["value"] / params.laser.noise_m - 1) < 0.25, noise
     assert 0.01 < res["parameters"]["laser.outlier_probability"]["value"] < 0.06, res["parameters"]
+    assert "laser.noise_m" not in load_calibration(out) and "# laser.noise_m = " in out.read_text()
     overrides = load_calibration(out)
     assert overrides["drive.travel_per_rev_m"] == pytest.approx(travel["value"])
 

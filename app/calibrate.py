@@ -43,7 +43,7 @@ protocol can do is keep that force there: strokes that never stop (a dwell's for
 2 N in strokes), and speeds from 5 to 34 RPM so the laser's lag (τ·v1) is told from the friction-driven
 offset (τ free costs 15–25 % of σ). On the same participants that lowered σ by 0–30 %.
 Unseen sessions of this protocol (write_mismatch_family seeds 2026, 8128; 120 s): Kd accepted in 5 of 10, 4 of
-them within 10 % (−2.4, −3.0, −5.5, −8.1 %; one −11.1 % = 1.7 σ), refused at σ 15–61 % in 5 (the 3.5–5 mm
+them within 10 % (−2.4, −3.0, −5.5, −8.1 %; one −11.1 % = 1.7 σ), refused at σ 10–42 % in 5 (the 3.5–5 mm
 lasers, a stiff Kd × 1.3 coupling); travel within 0.02 % in all; coupled x2 with the calibration ≤ 0.092 mm.
 Above 10 % Kd is not written and the one line saying so goes to stderr; the rest (travel, laser noise,
 friction) stands. Within 10 % at 2 σ needs σ ≤ 5 %: give ``calibrate`` more pushing recordings (σ falls as

@@ -318,6 +318,10 @@ def _laser_noise(params: PlatformParams, noise: dict[str, float], readings: floa
                                                               lz.outlier_probability)
 
 
+FRICTION_CORRELATION_S = 5.0
+"""How long a participant's push stays correlated with itself (components down to 0.1 Hz, the strokes last
+6-20 s): at 1 s, a pushing session's friction level (biased by a push that happened to follow the strokes)
+claimed σ ≈ 0.5 % and pulled a relaxed session's right level 10 % high in the combination."""
 FRICTION_MAX_REL_SIGMA = 0.15
 """The friction level is reported (and written) only when known to this relative standard error."""
 
@@ -347,9 +351,9 @@ def _fit_friction(preps: list[_Prepared], params: PlatformParams, result: Calibr
             return e if mask is None else e[mask]
 
         q, qs, _ = _fit(res, np.array([1.0, 0.0, 0.0]), 3)
-        # A slow push's residuals are correlated over ~1 s: the Jacobian's σ assumes independent samples.
+        # A slow push's residuals are correlated: the Jacobian's σ assumes independent samples.
         dt = float(np.median(np.diff(p.t)))
-        levels.append((float(q[0]), float(qs[0]) * math.sqrt(max(1.0, 1.0 / dt))))
+        levels.append((float(q[0]), float(qs[0]) * math.sqrt(max(1.0, FRICTION_CORRELATION_S / dt))))
     w = np.array([1.0 / max(sd, 1e-12) ** 2 for _, sd in levels])
     q = [float(np.sum(w * np.array([lv for lv, _ in levels])) / np.sum(w))]
     qs = [float(1.0 / math.sqrt(float(np.sum(w))))]

@@ -321,7 +321,7 @@ def _laser_noise(params: PlatformParams, noise: dict[str, float], readings: floa
 FRICTION_CORRELATION_S = 5.0
 """How long a participant's push stays correlated with itself (components down to 0.1 Hz, the strokes last
 6-20 s): at 1 s, a pushing session's friction level (biased by a push that happened to follow the strokes)
-claimed σ ≈ 0.5 % and pulled a relaxed session's right level 10 % high in the combination."""
+weighed enough to pull a relaxed session's right level (1 % off alone) 10 % high, at a claimed σ of 0.8 %."""
 FRICTION_MAX_REL_SIGMA = 0.15
 """The friction level is reported (and written) only when known to this relative standard error."""
 

@@ -322,6 +322,10 @@ FRICTION_CORRELATION_S = 5.0
 """How long a participant's push stays correlated with itself (components down to 0.1 Hz, the strokes last
 6-20 s): at 1 s, a pushing session's friction level (biased by a push that happened to follow the strokes)
 weighed enough to pull a relaxed session's right level (1 % off alone) 10 % high, at a claimed σ of 0.8 %."""
+FRICTION_RELAXED_RMS_N = 1.0
+"""Friction comes only from recordings whose force the friction model explains to this RMS (a relaxed
+participant): a pushing session's level is biased by whatever part of the push followed the strokes (with
+the non-stop protocol, +10 % pulled into a relaxed session's level that alone was 1 % off)."""
 FRICTION_MAX_REL_SIGMA = 0.15
 """The friction level is reported (and written) only when known to this relative standard error."""
 
@@ -350,15 +354,17 @@ def _fit_friction(preps: list[_Prepared], params: PlatformParams, result: Calibr
             e = q[0] * basis + q[1] * v + q[2] - y
             return e if mask is None else e[mask]
 
-        q, qs, _ = _fit(res, np.array([1.0, 0.0, 0.0]), 3)
+        q, qs, e = _fit(res, np.array([1.0, 0.0, 0.0]), 3)
         # A slow push's residuals are correlated: the Jacobian's σ assumes independent samples.
         dt = float(np.median(np.diff(p.t)))
-        levels.append((float(q[0]), float(qs[0]) * math.sqrt(max(1.0, FRICTION_CORRELATION_S / dt))))
-    w = np.array([1.0 / max(sd, 1e-12) ** 2 for _, sd in levels])
-    q = [float(np.sum(w * np.array([lv for lv, _ in levels])) / np.sum(w))]
+        rms = float(np.sqrt(np.mean(e * e))) if len(e) else math.inf
+        levels.append((float(q[0]), float(qs[0]) * math.sqrt(max(1.0, FRICTION_CORRELATION_S / dt)), rms))
+    relaxed = [lv for lv in levels if lv[2] < FRICTION_RELAXED_RMS_N]
+    w = np.array([1.0 / max(sd, 1e-12) ** 2 for _, sd, _ in relaxed or levels])
+    q = [float(np.sum(w * np.array([lv for lv, _, _ in relaxed or levels])) / np.sum(w))]
     qs = [float(1.0 / math.sqrt(float(np.sum(w))))]
     result.extra["friction_level"] = {"value": float(q[0]), "uncertainty": float(qs[0])}
-    if q[0] > 0 and qs[0] / q[0] < FRICTION_MAX_REL_SIGMA:
+    if relaxed and q[0] > 0 and qs[0] / q[0] < FRICTION_MAX_REL_SIGMA:
         for key in ("top_kinetic_coeff", "top_static_coeff"):
             nominal = getattr(fr, key)
             result.parameters[f"friction.{key}"] = Estimate(float(q[0] * nominal), float(qs[0] * nominal), nominal)

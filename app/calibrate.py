@@ -319,9 +319,8 @@ def _laser_noise(params: PlatformParams, noise: dict[str, float], readings: floa
 
 
 FRICTION_CORRELATION_S = 5.0
-"""How long a participant's push stays correlated with itself (components down to 0.1 Hz, the strokes last
-6-20 s): at 1 s, a pushing session's friction level (biased by a push that happened to follow the strokes)
-weighed enough to pull a relaxed session's right level (1 % off alone) 10 % high, at a claimed σ of 0.8 %."""
+"""How long a participant's push stays correlated with itself (components down to 0.1 Hz; strokes last
+6-20 s): the friction level's σ counts the samples as independent only this far apart."""
 FRICTION_RELAXED_RMS_N = 1.0
 """Friction comes only from recordings whose force the friction model explains to this RMS (a relaxed
 participant): a pushing session's level is biased by whatever part of the push followed the strokes (with

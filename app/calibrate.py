@@ -22,7 +22,9 @@ the noisy offset), so the laser's noise does not bias k.
 ``top_static_coeff`` together (below the Stribeck velocity they cannot be told apart; the file's hand load
 stands for the participant's normal load), ``b`` takes the arm's damping. Per-recording values are combined by
 inverse variance and reported only when known to 15 %: a pushing participant's push is noise here, so
-friction needs a recording with the participant relaxed (protocols/calibration.toml).
+friction needs a recording with the participant relaxed (protocols/calibration.toml). On the non-stop
+5-34 RPM protocol a simulated relaxed participant read 9.6 % high (1 % on the former 10-30 RPM one with
+dwells): not understood yet.
 
 Not identified: the masses. A push of a few N next to the inertia of 0.5 kg at 0.2 m/s² (0.1 N) hides them
 in a pushing session; in a relaxed one, the whole drive's balance ``f − b1·v1 = M·a1 + friction(v1) + b·v1``

@@ -325,8 +325,8 @@ FRICTION_CORRELATION_S = 5.0
 6-20 s): the friction level's σ counts the samples as independent only this far apart."""
 FRICTION_RELAXED_RMS_N = 1.0
 """Friction comes only from recordings whose force the friction model explains to this RMS (a relaxed
-participant): a pushing session's level is biased by whatever part of the push followed the strokes (with
-the non-stop protocol, +10 % pulled into a relaxed session's level that alone was 1 % off)."""
+participant): a pushing session's level is biased by whatever part of the push followed the strokes (3 N
+of push leaves ~3 N RMS; a relaxed session 0.04 N)."""
 FRICTION_MAX_REL_SIGMA = 0.15
 """The friction level is reported (and written) only when known to this relative standard error."""
 

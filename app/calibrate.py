@@ -22,7 +22,9 @@ the noisy offset), so the laser's noise does not bias k.
 ``top_static_coeff`` together (below the Stribeck velocity they cannot be told apart; the file's hand load
 stands for the participant's normal load), ``b`` takes the arm's damping. Per-recording values are combined by
 inverse variance and reported only when known to 15 %: a pushing participant's push is noise here, so
-friction needs a recording with the participant relaxed (protocols/calibration.toml).
+friction needs a recording with the participant relaxed (protocols/calibration.toml). On the non-stop
+5-34 RPM protocol a simulated relaxed participant read 9.6 % high (1 % on the former 10-30 RPM one with
+dwells): not understood yet.
 
 Not identified: the masses. A push of a few N next to the inertia of 0.5 kg at 0.2 m/s² (0.1 N) hides them
 in a pushing session; in a relaxed one, the whole drive's balance ``f − b1·v1 = M·a1 + friction(v1) + b·v1``
@@ -30,16 +32,31 @@ gave M 9–28 % low against a simulated truth (friction by eq. 3's shape or binn
 0.2 m/s² the 0.36 N of inertia is below what the top magnet's stick-slip at the ramps leaves unexplained.
 The file's masses are kept and the text output says so.
 
-**What limits Kd** is the information, not the fit: Kd is read from the coupled offset, F/K ≈ 0.2–0.6 mm
-under a 3-N push against the laser's 2 mm per reading, so σ(Kd)/Kd ≈ σ_laser·K / (F_rms·√N) ≈ 4–7 % from
-one 2-minute session (N ≈ 3900; more for stiffer couplings and noisier lasers). The σ printed is that bound
-(errors over 10 unseen seeds and mismatches: rms 1.3 σ, one at −23 % = 2.9 σ; 3 of 13 sessions, a 2-N push
-on a stiff coupling or a 3.5–5 mm laser, refused at σ > 10 %); within 10 %
-at 2 σ needs σ ≤ 5 %: give ``calibrate`` more pushing recordings (σ falls as 1/√n). The text output says so.
-Travel comes out within 0.02 %; with the calibration, coupled x2 ≤ 0.1 mm.
+**The laser's noise model** (σ and outlier fraction of the same fit, ``laser.noise_m`` and
+``laser.outlier_probability``) is reported, and written to FILE only as comments (REPORTED_ONLY_KEYS says
+why).
 
-A recording that does not excite a parameter is refused in one line (UserInputError → exit 2): no laser,
-too little motion, too small a range of transmitted force.
+**What limits Kd** is the information, not the fit: Kd is read from the coupled offset, F/K ≈ 0.2–0.6 mm
+under 2–3 N of friction and push against the laser's 2 mm per reading, so σ(Kd)/Kd ≈ σ_laser·K / (F_rms·√N)
+≈ 3–15 % from one 2-minute session (N ≈ 3900; more for stiffer couplings, weaker pushes, noisier lasers).
+Within the patient limits (0.05 m/s, 0.2 m/s²) the motor adds little: the transmitted force is the top
+magnet's friction (≈ its static level at every permitted speed) plus the push; inertia is < 0.6 N. What the
+protocol can do is keep that force there: strokes that never stop (a dwell's force was 0.8 N RMS against
+2 N in strokes), and speeds from 5 to 34 RPM so the laser's lag (τ·v1) is told from the friction-driven
+offset (τ free costs 15–25 % of σ). On the same participants that lowered σ by 0–30 %.
+Unseen sessions of this protocol (write_mismatch_family seeds 2026, 8128; 120 s): Kd accepted in 5 of 10, 4 of
+them within 10 % (−2.4, −3.0, −5.5, −8.1 %; one −11.1 % = 1.7 σ), refused at σ 10–42 % in 5 (the 3.5–5 mm
+lasers, a stiff Kd × 1.3 coupling); travel within 0.02 % in all; coupled x2 with the calibration ≤ 0.092 mm.
+Above 10 % Kd is not written and the one line saying so goes to stderr; the rest (travel, laser noise,
+friction) stands. Within 10 % at 2 σ needs σ ≤ 5 %: give ``calibrate`` more pushing recordings (σ falls as
+1/√n); the text output says how many.
+
+k is read as a stiffness (small offsets): a plate other than the file's ``magnet.separation_m`` changes the
+stiffness and the peak differently (d × 0.9: stiffness × 1.42, peak × 1.26), which a Kd cannot hold, and
+2 minutes of offsets ≤ 1 mm do not tell d from Kd. Measure the plate and set it in the platform file first.
+
+A recording that cannot be calibrated from is refused in one line (UserInputError → exit 2): no laser, too
+little motion, too few coupled readings. Too small a range of transmitted force refuses Kd alone.
 """
 
 from __future__ import annotations
@@ -72,9 +89,9 @@ MOVING_MPS = 0.005
 INLIER_SIGMA = 4.0
 MIXTURE_ITERATIONS = 6
 KD_MAX_REL_SIGMA = 0.1
+"""Kd known to less than this relative standard error: the recordings do not excite the coupling (not written)."""
 KD_WANTED_REL_SIGMA = 0.05
 """Kd's relative σ for "within 10 %" at 2 σ; above it the text output asks for more recordings."""
-"""Kd known to less than this relative standard error: the recordings do not excite the coupling."""
 
 
 @dataclass
@@ -97,6 +114,8 @@ class CalibrationResult:
     parameters: dict[str, Estimate] = field(default_factory=dict)
     residual_rms_m: float = 0.0
     laser_readings: int = 0
+    refused: list[str] = field(default_factory=list)
+    """One line per parameter the recordings do not excite (not written; the CLI prints them on stderr)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, Any]:
@@ -255,10 +274,6 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     if len(x2c) < MIN_LASER_READINGS:
         raise UserInputError(f"{inputs[0].name}: {len(x2c)} laser readings while coupled, at least "
                              f"{MIN_LASER_READINGS} needed")
-    if float(np.std(fc)) < MIN_FORCE_SPREAD_N:
-        raise UserInputError(f"{inputs[0].name}: transmitted force spread {np.std(fc):.2f} N, at least "
-                             f"{MIN_FORCE_SPREAD_N} N is needed to identify Kd (the participant pushes and pulls "
-                             "on the armrest: protocols/calibration.toml)")
 
     def offset(force_n: np.ndarray, gain: float) -> np.ndarray:
         return np.interp(force_n / gain, f_grid, d_grid)
@@ -269,15 +284,21 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         return r if mask is None else r[mask]
 
     q2, q2s, res, noise = _fit_mixture(laser_res, np.array([1.0, 1.0, 0.0]), 3, COUPLED_GATE_M)
-    if not (q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA):
-        raise UserInputError(f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± "
-                             f"{q2s[1]:.2g}): the participant pushes and pulls on the armrest "
-                             "(protocols/calibration.toml)")
-
     travel = params.drive.travel_per_rev_m
     kd = params.magnet.energy_constant_n_per_m2
     result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
-    result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
+    if float(np.std(fc)) < MIN_FORCE_SPREAD_N:  # the others stand: travel and laser noise need no push
+        result.refused.append(f"{inputs[0].name}: transmitted force spread {np.std(fc):.2f} N, at least "
+                              f"{MIN_FORCE_SPREAD_N} N is needed to identify Kd: not written (the participant "
+                              "pushes and pulls on the armrest: protocols/calibration.toml)")
+    elif q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA:
+        result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
+    else:
+        result.refused.append(
+            f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± {q2s[1]:.2g} × the "
+            f"file's, σ ≤ {KD_MAX_REL_SIGMA:.0%} needed): not written; give more recordings of "
+            "protocols/calibration.toml, the participant pushing and pulling on the armrest")
+    _laser_noise(params, noise, float(len(x2c)), result)
     _fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
     result.laser_readings = len(res)
@@ -285,6 +306,27 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     return result
 
 
+def _laser_noise(params: PlatformParams, noise: dict[str, float], readings: float, result: CalibrationResult) -> None:
+    """The laser's own noise model, as the fit found it: what the estimator should weigh a reading by.
+
+    σ includes what the model leaves unexplained (mm rounding, the force's smoothing), which is what a
+    reading's error about the model is. The outlier fraction is of readings within the coupled gate.
+    """
+    lz = params.laser
+    sigma, frac = noise["laser_sigma_m"], noise["outlier_fraction"]
+    n = max(readings, 1.0)
+    result.parameters["laser.noise_m"] = Estimate(sigma, sigma / math.sqrt(2.0 * n), lz.noise_m)
+    result.parameters["laser.outlier_probability"] = Estimate(frac, math.sqrt(frac * (1.0 - frac) / n),
+                                                              lz.outlier_probability)
+
+
+FRICTION_CORRELATION_S = 5.0
+"""How long a participant's push stays correlated with itself (components down to 0.1 Hz; strokes last
+6-20 s): the friction level's σ counts the samples as independent only this far apart."""
+FRICTION_RELAXED_RMS_N = 1.0
+"""Friction comes only from recordings whose force the friction model explains to this RMS (a relaxed
+participant): a pushing session's level is biased by whatever part of the push followed the strokes (3 N
+of push leaves ~3 N RMS; a relaxed session 0.04 N)."""
 FRICTION_MAX_REL_SIGMA = 0.15
 """The friction level is reported (and written) only when known to this relative standard error."""
 
@@ -313,15 +355,17 @@ def _fit_friction(preps: list[_Prepared], params: PlatformParams, result: Calibr
             e = q[0] * basis + q[1] * v + q[2] - y
             return e if mask is None else e[mask]
 
-        q, qs, _ = _fit(res, np.array([1.0, 0.0, 0.0]), 3)
-        # A slow push's residuals are correlated over ~1 s: the Jacobian's σ assumes independent samples.
+        q, qs, e = _fit(res, np.array([1.0, 0.0, 0.0]), 3)
+        # A slow push's residuals are correlated: the Jacobian's σ assumes independent samples.
         dt = float(np.median(np.diff(p.t)))
-        levels.append((float(q[0]), float(qs[0]) * math.sqrt(max(1.0, 1.0 / dt))))
-    w = np.array([1.0 / max(sd, 1e-12) ** 2 for _, sd in levels])
-    q = [float(np.sum(w * np.array([lv for lv, _ in levels])) / np.sum(w))]
+        rms = float(np.sqrt(np.mean(e * e))) if len(e) else math.inf
+        levels.append((float(q[0]), float(qs[0]) * math.sqrt(max(1.0, FRICTION_CORRELATION_S / dt)), rms))
+    relaxed = [lv for lv in levels if lv[2] < FRICTION_RELAXED_RMS_N]
+    w = np.array([1.0 / max(sd, 1e-12) ** 2 for _, sd, _ in relaxed or levels])
+    q = [float(np.sum(w * np.array([lv for lv, _, _ in relaxed or levels])) / np.sum(w))]
     qs = [float(1.0 / math.sqrt(float(np.sum(w))))]
     result.extra["friction_level"] = {"value": float(q[0]), "uncertainty": float(qs[0])}
-    if q[0] > 0 and qs[0] / q[0] < FRICTION_MAX_REL_SIGMA:
+    if relaxed and q[0] > 0 and qs[0] / q[0] < FRICTION_MAX_REL_SIGMA:
         for key in ("top_kinetic_coeff", "top_static_coeff"):
             nominal = getattr(fr, key)
             result.parameters[f"friction.{key}"] = Estimate(float(q[0] * nominal), float(qs[0] * nominal), nominal)
@@ -330,6 +374,10 @@ def _fit_friction(preps: list[_Prepared], params: PlatformParams, result: Calibr
 # Parameters written to the overrides file: those a calibration may change in what magrehab believes.
 WRITTEN_KEYS = ("drive.travel_per_rev_m", "magnet.energy_constant_n_per_m2", "friction.top_kinetic_coeff",
                 "friction.top_static_coeff")
+REPORTED_ONLY_KEYS = ("laser.noise_m", "laser.outlier_probability")
+"""Identified and written as comments, not applied: believing a 3.5–5 mm laser's own σ gave coupled x2 0.054–
+0.078 mm against 0.042–0.043 with the file's 2 mm on spasm scenarios (the filter follows a spasm's offset
+slower), and no better on quiet ones."""
 
 
 def write_overrides(result: CalibrationResult, out: Path) -> None:
@@ -343,6 +391,10 @@ def write_overrides(result: CalibrationResult, out: Path) -> None:
     text = "# magrehab calibrate: overrides of platform-file keys (use with --calibration)\n"
     for sec, lines in by_section.items():
         text += f"\n[{sec}]\n" + "\n".join(lines) + "\n"
+    seen = [k for k in REPORTED_ONLY_KEYS if k in result.parameters]
+    if seen:
+        text += "\n# identified, not applied (app/calibrate.py REPORTED_ONLY_KEYS):\n" + "".join(
+            f"# {k} = {result.parameters[k].value!r}  # ± {result.parameters[k].uncertainty:.3g}\n" for k in seen)
     try:
         out.write_text(text)
     except OSError as e:

@@ -102,11 +102,13 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     # in lists, as RmseAccumulator.add would, in the same order.
     whole_sums, coupled_sums = [0.0] * len(_ERROR_KEYS), [0.0] * len(_ERROR_KEYS)
     n_whole = n_coupled = 0
-    tick, estimate, schedule, supervise = fw.tick, estimator.step, scheduler.step, supervisor.step
+    advance, estimate, schedule, supervise = fw.advance, estimator.step, scheduler.step, supervisor.step
     handle, truth_of, coupled_step = fw.handle, fw.truth, tracker.step
     while ticks < cap_ticks and not (protocol_done and ticks >= n_ticks):
-        ticks += 1
-        for msg in tick():
+        # The ticks up to the next thing the firmware sends, in one call (the same as one tick() at a time).
+        ran, sent = advance((min(cap_ticks, n_ticks) if protocol_done else cap_ticks) - ticks)
+        ticks += ran
+        for msg in sent:
             if type(msg) is not Sample:
                 if isinstance(msg, Event) and msg.code == EVENT_END_STOP_HIT:
                     end_stop_hits += 1

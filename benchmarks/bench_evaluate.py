@@ -28,7 +28,7 @@ from magrehab.scheduler.protocol_file import load_protocol  # noqa: E402
 
 SCENARIO = ROOT / "scenarios" / "paper-12" / "participant-02.toml"
 PROTOCOL = ROOT / "protocols" / "paper-25rpm.toml"
-PARTS = {"firmware": (evaluation.SimulatedFirmware, ("tick", "handle")),
+PARTS = {"firmware": (evaluation.SimulatedFirmware, ("tick", "advance", "handle")),
          "estimator": (evaluation.DualEstimator, ("step",)),
          "supervisor": (evaluation.SupervisorCore, ("step",)),
          "scheduler": (evaluation.TrajectoryScheduler, ("step",))}

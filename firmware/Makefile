@@ -40,9 +40,9 @@ size: $(BUILD)/magrehab.elf
 
 host: $(BUILD)/host/libmagrehab_fw.so
 
-$(BUILD)/host/libmagrehab_fw.so: $(CORE_SRC) host/fw_host.c $(HDRS)
+$(BUILD)/host/libmagrehab_fw.so: $(CORE_SRC) host/fw_host.c host/sim_world.c $(HDRS)
 	@mkdir -p $(BUILD)/host
-	$(CC) $(HOST_CFLAGS) -fPIC -shared -o $@ $(CORE_SRC) host/fw_host.c
+	$(CC) $(HOST_CFLAGS) -ffp-contract=off -fno-builtin-pow -fPIC -shared -o $@ $(CORE_SRC) host/fw_host.c host/sim_world.c -lm
 
 $(BUILD)/host/test_core: $(CORE_SRC) tests/test_core.c $(HDRS)
 	@mkdir -p $(BUILD)/host

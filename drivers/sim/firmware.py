@@ -45,6 +45,7 @@ from magrehab.drivers.sim.patient import PatientModel
 from magrehab.drivers.sim.plant import SimulatedPlant
 from magrehab.drivers.sim.scenario import Scenario
 from magrehab.drivers.sim.sensors import SensorSuite
+from magrehab.drivers.sim.world_core import CompiledWorld, compiled_world_enabled
 
 US_PER_S = 1_000_000
 MS_PER_S = 1000
@@ -84,10 +85,12 @@ class SimulatedFirmware:
     ``params`` are the platform file's (the firmware's configuration: rates, timeout, limits; the compiled
     limits in firmware/config.h are ceilings over them); the world's true physics and sensor noise are
     ``scenario.world_params(params)``. ``library`` is the C core to run (default: the shipped sources).
+    ``compiled``: step the world in C (world_core.py; default unless ``MAGREHAB_JIT=0``), else in Python
+    (plant.py, patient.py, sensors.py): the same bytes and the same truth either way.
     """
 
     def __init__(self, params: PlatformParams, scenario: Scenario | None = None,
-                 library: FirmwareLibrary | None = None) -> None:
+                 library: FirmwareLibrary | None = None, compiled: bool | None = None) -> None:
         scenario = scenario or Scenario()
         self.params, self.scenario = params, scenario
         world = scenario.world_params(params)
@@ -121,6 +124,15 @@ class SimulatedFirmware:
         self._hand_force_n = 0.0
         self._tx = bytearray(self.core.take_tx())  # HELLO at boot
         self._truth: Truth | None = None
+        self._world: CompiledWorld | None = None
+        self._truth_laser_blocked: bool | None = None  # the compiled world's, at its last tick
+        if compiled is None:
+            compiled = compiled_world_enabled()
+        if compiled:
+            self._world = CompiledWorld(self.core.lib, self.core.state_buffer, self.plant, self.sensors, self.patient,
+                                        self._physics_rate_hz, PRUNE_PERIOD_TICKS)
+            self._world.set_spasms(self.patient._spasms)
+            self._world.set_laser_blocks(self._laser_blocks)
 
     # ---- incoming -------------------------------------------------------------------------------------
 
@@ -183,15 +195,28 @@ class SimulatedFirmware:
         now_s = self.now_us / US_PER_S
         self._laser_blocks.append((now_s, math.inf if duration_s is None else now_s + duration_s))
         self._laser_blocks.sort()
+        self._world_lists_changed()
 
     def unblock_laser(self) -> None:
         """End every blockage in progress now (scenario ones included); future ones still happen."""
         now_s = self.now_us / US_PER_S
         self._laser_blocks = [(a, now_s if a <= now_s < b else b) for a, b in self._laser_blocks]
+        self._world_lists_changed()
 
     def spasm(self, force_n: float, duration_s: float) -> None:
         """A half-sine force pulse on the top magnet starting now (sign = direction)."""
         self.patient.spasm(self.now_us / US_PER_S, force_n, duration_s)
+        self._world_lists_changed()
+
+    def _world_lists_changed(self) -> None:
+        """Hand the changed lists to the compiled world, pruned as the ticks would have (nothing ended counts)."""
+        if self._world is None:
+            return
+        now_s = self.ticks / self._physics_rate_hz
+        self.patient.prune(now_s)
+        self._laser_blocks = [(a, b) for a, b in self._laser_blocks if b > now_s]
+        self._world.set_spasms(self.patient._spasms)
+        self._world.set_laser_blocks(self._laser_blocks)
 
     def laser_blocked(self, t_s: float | None = None) -> bool:
         t = self.now_us / US_PER_S if t_s is None else t_s
@@ -211,8 +236,35 @@ class SimulatedFirmware:
         return [msgspec.structs.replace(msg, motor_force_n=self._force_reading_n) if isinstance(msg, Sample)
                 else msg for _, msg in frames]
 
+    def advance(self, max_ticks: int) -> tuple[int, list[Message]]:
+        """Physics steps until the firmware sends something, at most ``max_ticks`` (≥ 1): (steps run, what it
+        sent in the last one, as ``tick()`` gives it). The same as calling ``tick()`` that many times, for one
+        call into C per SAMPLE with the compiled world."""
+        if self._world is None or self._tx:  # bytes already waiting go out with the next tick
+            return 1, self.tick()
+        ran = self._world_run(max_ticks)
+        frames = self._frames()
+        if not frames:
+            return ran, []
+        return ran, [msgspec.structs.replace(msg, motor_force_n=self._force_reading_n) if isinstance(msg, Sample)
+                     else msg for _, msg in frames]
+
+    def _world_run(self, max_ticks: int) -> int:
+        world = self._world
+        assert world is not None
+        sent, self._truth_laser_blocked = world.run(max_ticks)
+        self.ticks, self.now_us = world.ticks, world.now_us
+        self._hand_force_n, self._force_reading_n = world.hand_force_n, world.force_reading_n
+        self._next_laser_s, self._next_force_s = world.next_laser_s, world.next_force_s
+        if sent:
+            self._tx += sent
+        return world.ran
+
     def tick_frames(self) -> list[tuple[bytes, Message]]:
         """One physics step; (frame bytes as sent, decoded message) for everything the firmware sends."""
+        if self._world is not None:
+            self._world_run(1)
+            return self._frames()
         plant, core, sensors = self.plant, self.core, self.sensors
         rate_hz = self._physics_rate_hz
         state = plant.state
@@ -237,6 +289,10 @@ class SimulatedFirmware:
         self.now_us = core.last.now_us
         if waiting:
             self._tx += core.take_tx()
+        return self._frames()
+
+    def _frames(self) -> list[tuple[bytes, Message]]:
+        """The bytes waiting, decoded; a SAMPLE records the truth of the state just stepped."""
         if not self._tx:
             return []
         data, self._tx = bytes(self._tx), bytearray()
@@ -245,14 +301,15 @@ class SimulatedFirmware:
             msg = decode_packet(cobs.decode(part))
             if isinstance(msg, Sample):
                 self._samples += 1
-                self._record_truth(msg, state)
+                self._record_truth(msg, self.plant.state)
             out.append((part + DELIMITER, msg))
         return out
 
     def _record_truth(self, sample: Sample, state) -> None:
         offset = state.x1_m - state.x2_m
         self._truth = Truth(sample.device_time_us, sample.seq, state.x1_m, state.v1_mps, state.x2_m, state.v2_mps,
-                            offset, self._hand_force_n, self.plant.motor_force_n, self.laser_blocked(),
+                            offset, self._hand_force_n, self.plant.motor_force_n,
+                            self.laser_blocked() if self._world is None else self._truth_laser_blocked,
                             abs(offset) > self._critical_offset_m)
 
     def truth(self) -> Truth | None:

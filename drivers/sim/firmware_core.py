@@ -24,9 +24,11 @@ from functools import cache
 from importlib.resources import files
 from pathlib import Path
 
-SOURCES = ("core/fw_core.c", "core/fw_proto.c", "host/fw_host.c")
+SOURCES = ("core/fw_core.c", "core/fw_proto.c", "host/fw_host.c", "host/sim_world.c")
 HEADERS = ("config.h", "core/fw_core.h", "core/fw_proto.h")
-CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra")
+CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-ffp-contract=off", "-fno-builtin-pow")
+"""-ffp-contract=off and -fno-builtin-pow: sim_world.c computes what Python's float arithmetic and libm give."""
+LIBS = ("-lm",)
 BUILD_TIMEOUT_S = 120
 TX_READ_BYTES = 4096  # more than the core's 256-byte ring: one read empties it
 
@@ -85,7 +87,7 @@ def _build_key(src: Path, defines: tuple[tuple[str, str], ...]) -> str:
     h = hashlib.sha256()
     for rel in (*SOURCES, *HEADERS):
         h.update(rel.encode() + b"\0" + (src / rel).read_bytes())
-    h.update(repr((_compiler(), CFLAGS, defines)).encode())
+    h.update(repr((_compiler(), CFLAGS, LIBS, defines)).encode())
     return h.hexdigest()[:16]
 
 
@@ -121,7 +123,8 @@ def build_library(defines: dict[str, str] | None = None) -> Path:
             return target
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".so", dir=out_dir)
         os.close(fd)
-        cmd = [*_compiler(), *CFLAGS, *(f"-D{k}={v}" for k, v in defs), "-o", tmp, *(str(src / s) for s in SOURCES)]
+        cmd = [*_compiler(), *CFLAGS, *(f"-D{k}={v}" for k, v in defs), "-o", tmp, *(str(src / s) for s in SOURCES),
+               *LIBS]
         try:
             r = subprocess.run(cmd, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
         except (OSError, subprocess.TimeoutExpired) as e:
@@ -160,6 +163,7 @@ class FirmwareLibrary:
         lib.fwh_sense.argtypes, lib.fwh_sense.restype = lib.fwh_tick.argtypes, ctypes.c_int
         lib.fwh_command.argtypes = [p, ctypes.c_uint32, ctypes.c_double, ctypes.c_uint8]
         lib.fwh_command.restype = ctypes.c_int
+        lib.sw_sizeof.argtypes, lib.sw_sizeof.restype = [], ctypes.c_size_t
 
     def default_config(self) -> FwConfig:
         cfg = FwConfig()
@@ -174,8 +178,8 @@ class FirmwareCore:
     """One firmware instance: bytes in (``receive``), a tick with the sensors, bytes out (``take_tx``)."""
 
     def __init__(self, lib: ctypes.CDLL, state_bytes: int, cfg: FwConfig) -> None:
-        self._lib = lib
-        self._state = ctypes.create_string_buffer(state_bytes)
+        self._lib = self.lib = lib  # the library, for the compiled world (world_core.py) that ticks this core
+        self._state = self.state_buffer = ctypes.create_string_buffer(state_bytes)  # fw_state_t
         self._tick = lib.fwh_tick
         self._tx_read = lib.fwh_tx_read
         self._drive, self._sense, self._command = lib.fwh_drive, lib.fwh_sense, lib.fwh_command

@@ -137,12 +137,10 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
             errors = (sen.x1_m - tx1, sen.x2_m - tx2, sel.x1_m - tx1, sel.x2_m - tx2, fus.x1_m - tx1,
                       fus.x2_m - tx2, x1 - tx2)
             n_whole += 1
-            for i, err in enumerate(errors):
-                whole_sums[i] += err * err
+            whole_sums = [acc + err * err for acc, err in zip(whole_sums, errors)]  # noqa: B905 (7 and 7)
             if is_coupled:
                 n_coupled += 1
-                for i, err in enumerate(errors):
-                    coupled_sums[i] += err * err
+                coupled_sums = [acc + err * err for acc, err in zip(coupled_sums, errors)]  # noqa: B905
             if prev_mode is not None and est.mode != prev_mode:
                 # The jump a switch makes: the two filters' x2 on the same sample, in the new one's σ.
                 mode_switches += 1

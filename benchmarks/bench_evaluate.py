@@ -1,15 +1,19 @@
 """Speed of `magrehab evaluate` as a multiple of real time, for one paper scenario on one core.
 
-Prints ONE JSON line. Baseline in the same run: the simulated platform's firmware core alone over the same
-device time (the floor evaluate cannot go below), so the ratio says what the estimator, scheduler and the
-closed loop add. Then a second run with each part timed (``share``: where the CPU goes, in % of that run;
-the timing itself adds ~1 µs per call). CPU time (process_time). Target: evaluate ≥ 100× real time.
+Prints ONE JSON line. Baselines in the same run: the simulated platform alone over the same device time (the
+floor evaluate cannot go below: the world in C, ``firmware_only_speed_x``), so ``ratio_to_firmware_only`` says what
+the estimator, scheduler and the closed loop add; and the same scenario with the world in Python
+(``SimulatedFirmware(compiled=False)``, plant.py/patient.py/sensors.py: ``python_world_speed_x``,
+``python_world_firmware_only_speed_x``), so ``compiled_world_gain`` says what the compiled world gives. Then a run
+with each part timed (``share``: where the CPU goes, in % of that run; the timing itself adds ~1 µs per call). CPU
+time (process_time). Target: evaluate ≥ 100× real time.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -21,14 +25,14 @@ sys.path.insert(0, str(ROOT))
 from magrehab.app import evaluation  # noqa: E402
 from magrehab.app.evaluation import run_scenario  # noqa: E402
 from magrehab.contracts.config import load_platform  # noqa: E402
-from magrehab.drivers.protocol import Command  # noqa: E402
+from magrehab.drivers.protocol import Command, Sample  # noqa: E402
 from magrehab.drivers.sim.firmware import SimulatedFirmware  # noqa: E402
 from magrehab.drivers.sim.scenario import load_scenario  # noqa: E402
 from magrehab.scheduler.protocol_file import load_protocol  # noqa: E402
 
 SCENARIO = ROOT / "scenarios" / "paper-12" / "participant-02.toml"
 PROTOCOL = ROOT / "protocols" / "paper-25rpm.toml"
-PARTS = {"firmware": (evaluation.SimulatedFirmware, ("tick", "advance", "handle")),
+PARTS = {"firmware": (SimulatedFirmware, ("tick", "advance", "handle")),
          "estimator": (evaluation.DualEstimator, ("step",)),
          "supervisor": (evaluation.SupervisorCore, ("step",)),
          "scheduler": (evaluation.TrajectoryScheduler, ("step",))}
@@ -65,6 +69,33 @@ def _shares(params, scenario, protocol) -> dict[str, float]:
     return out
 
 
+def _firmware_only_cpu_s(params, scenario, device_s: float, compiled: bool) -> float:
+    """The world alone, commanded once per SAMPLE as evaluate does (a slow constant velocity)."""
+    fw = SimulatedFirmware(params, scenario, compiled=compiled)
+    n_ticks = round(device_s * params.firmware.physics_rate_hz)
+    ticks = seq = 0
+    t0 = time.process_time()
+    while ticks < n_ticks:
+        ran, sent = fw.advance(n_ticks - ticks)
+        ticks += ran
+        for msg in sent:
+            if isinstance(msg, Sample):
+                seq += 1
+                fw.handle(Command(seq, 0.02, True))
+    return time.process_time() - t0
+
+
+def _evaluate_cpu_s(params, scenario, protocol, compiled: bool) -> tuple[float, dict]:
+    saved = evaluation.SimulatedFirmware
+    evaluation.SimulatedFirmware = functools.partial(SimulatedFirmware, compiled=compiled)
+    try:
+        t0 = time.process_time()
+        result = run_scenario(params, scenario, protocol)
+        return time.process_time() - t0, result
+    finally:
+        evaluation.SimulatedFirmware = saved
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--device-seconds", type=float, default=60.0)
@@ -73,28 +104,26 @@ def main() -> None:
     scenario = dataclasses.replace(load_scenario(SCENARIO), duration_s=args.device_seconds)
     protocol = load_protocol(PROTOCOL, params)
 
-    t0 = time.process_time()
-    result = run_scenario(params, scenario, protocol)
-    evaluate_cpu_s = time.process_time() - t0
+    evaluate_cpu_s, result = _evaluate_cpu_s(params, scenario, protocol, compiled=True)
+    python_cpu_s, python_result = _evaluate_cpu_s(params, scenario, protocol, compiled=False)
+    if python_result != result:
+        raise SystemExit("the compiled and the Python world gave different figures")
+    firmware_cpu_s = _firmware_only_cpu_s(params, scenario, args.device_seconds, compiled=True)
+    python_firmware_cpu_s = _firmware_only_cpu_s(params, scenario, args.device_seconds, compiled=False)
 
-    fw = SimulatedFirmware(params, scenario)
-    t0 = time.process_time()
-    for i in range(round(args.device_seconds * params.firmware.physics_rate_hz)):
-        if i % 5 == 0:
-            fw.handle(Command(i, 0.02, True))
-        fw.tick()
-    firmware_cpu_s = time.process_time() - t0
-
-    speed = result["duration_s"] / evaluate_cpu_s
+    device_s = result["duration_s"]
     samples = result["samples"]
     print(json.dumps({
         "bench": "evaluate_speed",
         "scenario": SCENARIO.name,
-        "device_s": result["duration_s"],
-        "evaluate_speed_x": round(speed, 1),
+        "device_s": device_s,
+        "evaluate_speed_x": round(device_s / evaluate_cpu_s, 1),
         "evaluate_us_per_sample": round(evaluate_cpu_s / samples * 1e6, 1),
         "firmware_only_speed_x": round(args.device_seconds / firmware_cpu_s, 1),
         "ratio_to_firmware_only": round(firmware_cpu_s / evaluate_cpu_s, 3),
+        "python_world_speed_x": round(device_s / python_cpu_s, 1),
+        "python_world_firmware_only_speed_x": round(args.device_seconds / python_firmware_cpu_s, 1),
+        "compiled_world_gain": round(python_cpu_s / evaluate_cpu_s, 2),
         "share_pct": _shares(params, scenario, protocol),
         "target_x": 100,
     }))

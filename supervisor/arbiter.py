@@ -50,24 +50,36 @@ class CommandArbiter:
         enable = state in MOTION_STATES or state == State.PAUSED
         if not math.isfinite(want):
             want = 0.0
-        v = max(-self.max_speed_mps, min(self.max_speed_mps, want))
+        # min(a, b) and max(a, b) are written out per sample as the builtins define them: a unless b is
+        # smaller (larger), so the same values, signed zeros included.
+        vmax = self.max_speed_mps
+        v = want if want < vmax else vmax
+        v = v if v > -vmax else -vmax
         clamped = v != want
         # Travel: never further out past a soft limit; brake early enough to stop at it.
         if math.isfinite(x1_m):
             room_hi, room_lo = self.soft_hi_m - x1_m, x1_m - self.soft_lo_m
-            v_hi = math.sqrt(2 * self.max_accel_mps2 * max(room_hi, 0.0))
-            v_lo = math.sqrt(2 * self.max_accel_mps2 * max(room_lo, 0.0))
-            limited = max(-v_lo, min(v_hi, v))
+            v_hi = math.sqrt(2 * self.max_accel_mps2 * (0.0 if room_hi < 0.0 else room_hi))
+            v_lo = math.sqrt(2 * self.max_accel_mps2 * (0.0 if room_lo < 0.0 else room_lo))
+            limited = v if v < v_hi else v_hi
+            limited = limited if limited > -v_lo else -v_lo
             clamped = clamped or limited != v
             v = limited
-        dt = 0.0 if self._last_us is None else max(0.0, (device_time_us - self._last_us) * 1e-6)
+        last_us = self._last_us
+        if last_us is None:
+            dt = 0.0
+        else:
+            dt = (device_time_us - last_us) * 1e-6
+            dt = dt if dt > 0.0 else 0.0
         self._last_us = device_time_us
         if not enable:
             # Stops are immediate: the device and drive slew to zero at their own limits.
             self._last_v = 0.0
             return ArbitratedCommand(0.0, False, clamped)
         dv = self.max_accel_mps2 * dt
-        limited = max(self._last_v - dv, min(self._last_v + dv, v))
+        last_v = self._last_v
+        limited = v if v < last_v + dv else last_v + dv
+        limited = limited if limited > last_v - dv else last_v - dv
         clamped = clamped or abs(limited - v) > 1e-12
         self._last_v = limited
         return ArbitratedCommand(limited, True, clamped)

@@ -21,7 +21,7 @@ from magrehab.contracts.device import FLAG_END_STOP_LATCHED, FLAG_TIMEOUT_STOP
 from magrehab.supervisor.arbiter import ArbiterTuning, ArbitratedCommand, CommandArbiter
 from magrehab.supervisor.recovery import RecoveryController, RecoveryInput, RecoveryTuning
 from magrehab.supervisor.safety_states import LATCHED_STATES, SafetyStateMachine, State, Transition, Trigger
-from magrehab.supervisor.watchdog import DetachmentWatchdog, SafetyLimits, WatchdogInput, WatchdogTuning
+from magrehab.supervisor.watchdog import DetachmentWatchdog, SafetyLimits, WatchdogTuning
 
 DEVICE_LATCH_FAULTS = frozenset({"device_end_stop", "device_timeout_stop"})
 # Causes that are events, not conditions: nothing can "clear" them but the operator's reset itself (after a
@@ -200,8 +200,8 @@ class SupervisorCore:
                 self._recover(t_us, "start")
             elif self._fire(Trigger.START, t_us, "inputs fresh: starting the protocol"):
                 self._actions.append(("start", None))
-        verdict, why = self.watchdog.step(WatchdogInput(t_us, inp.coupling_force_n, inp.sensor_offset_m, laser_ok,
-                                                        inp.laser_health, inp.peak_force_n))
+        verdict, why = self.watchdog.check(t_us, inp.coupling_force_n, inp.sensor_offset_m, laser_ok,
+                                           inp.laser_health, inp.peak_force_n)
         if t_us < self._detect_after_us:
             verdict = None
         if verdict == "prealarm":
@@ -257,6 +257,9 @@ class SupervisorCore:
         return tr
 
     def _device_faults(self, inp: SupervisorInput) -> None:
+        if not inp.device_flags & DEVICE_LATCH_FLAGS and self._device_reset_at_us is None \
+                and "device_end_stop" not in self.active_faults and "device_timeout_stop" not in self.active_faults:
+            return  # the common case, per sample: nothing latched, nothing to clear
         if self._device_reset_at_us is not None:
             if inp.device_flags & DEVICE_LATCH_FLAGS and \
                     inp.device_time_us - self._device_reset_at_us <= DEVICE_RESET_GRACE_US:
@@ -271,8 +274,9 @@ class SupervisorCore:
                 self.clear_fault(key)
 
     def _estimator_health(self, inp: SupervisorInput) -> None:
-        values = (inp.x1_m, inp.coupling_force_n, inp.sensor_x2_m, inp.fused_offset_sigma_m)
-        bad = not all(math.isfinite(v) for v in values)
+        isfinite = math.isfinite
+        bad = not (isfinite(inp.x1_m) and isfinite(inp.coupling_force_n) and isfinite(inp.sensor_x2_m)
+                   and isfinite(inp.fused_offset_sigma_m))
         if not bad:
             uncertain = self.state != State.RECOVERING and inp.fused_offset_sigma_m > self.limits.critical_offset_m
             if not uncertain:

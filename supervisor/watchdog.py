@@ -73,11 +73,16 @@ class DetachmentWatchdog:
         self.evidence.reset()
 
     def step(self, w: WatchdogInput) -> tuple[str | None, str]:
-        f = abs(w.coupling_force_n)
-        self.evidence.set_limit(w.peak_force_n)
-        health = w.laser_health or ("ok" if w.laser_healthy else "stale")
-        ev = self.evidence.step(w.device_time_us, w.coupling_force_n, health,
-                                w.sensor_offset_m if w.laser_healthy else None)
+        return self.check(w.device_time_us, w.coupling_force_n, w.sensor_offset_m, w.laser_healthy, w.laser_health,
+                          w.peak_force_n)
+
+    def check(self, device_time_us: int, coupling_force_n: float, sensor_offset_m: float, laser_healthy: bool,
+              laser_health: str = "", peak_force_n: float = math.nan) -> tuple[str | None, str]:
+        """``step`` with the input's fields as arguments (the supervisor core's per-sample call: no record built)."""
+        f = abs(coupling_force_n)
+        self.evidence.set_limit(peak_force_n)
+        health = laser_health or ("ok" if laser_healthy else "stale")
+        ev = self.evidence.step(device_time_us, coupling_force_n, health, sensor_offset_m if laser_healthy else None)
         if ev.confirmed:
             self.detections += 1
             self.last_evidence = ev.confirmed

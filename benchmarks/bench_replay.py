@@ -14,7 +14,10 @@ launch to exit (``time`` as a user sees it: imports, reading the file, the repla
 
 ``replay_speed_x`` is the composed replay's own loop (its done line: first item to OUT closed), ``fixed_s`` what the
 end-to-end time adds to it (start-up, reading, imports), ``total_speed_x_60s`` the end-to-end speed scaled to 60 s
-of device time.
+of device time. ``startup_s``: the end-to-end time of a composed replay of the first 0.5 s only (imports, reading
+the whole file, a small OUT), what any replay costs before its first sample.
+
+Run it at ``nice -n -10`` on a machine others load at nice 15 (kernel autogroup off), or the wall figures are theirs.
 """
 
 from __future__ import annotations
@@ -92,6 +95,7 @@ def main() -> None:
         env = dict(os.environ, HOME=tmp)
         recording = args.recording or make_recording(folder, env)
         samples = read_replay_inputs(recording, REPLAYED_KINDS).sample_messages()
+        startup = replay_run(recording, folder, env, "--to", "0.5")
         composed = replay_run(recording, folder, env)
         isolated = replay_run(recording, folder, env, "--isolate")
         est_s = estimator_s(samples)
@@ -104,7 +108,7 @@ def main() -> None:
            "isolated_total_speed_x": round(isolated_x, 1), "isolated_total_wall_s": round(isolated["total_wall_s"], 2),
            "ratio": round(total_x / isolated_x, 2), "cpu_s": round(composed["cpu_s"], 2),
            "isolated_cpu_s": round(isolated["cpu_s"], 2), "cpu_ratio": round(isolated["cpu_s"] / composed["cpu_s"], 2),
-           "replay_speed_x": composed["speed_x"],
+           "replay_speed_x": composed["speed_x"], "startup_s": round(startup["total_wall_s"], 2),
            "isolated_replay_speed_x": isolated["speed_x"], "fixed_s": round(fixed_s, 2),
            "total_speed_x_60s": round(60.0 / (fixed_s + 60.0 / composed["speed_x"]), 1),
            "estimator_core_speed_x": round(device_s / est_s, 1),

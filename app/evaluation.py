@@ -102,11 +102,13 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     # in lists, as RmseAccumulator.add would, in the same order.
     whole_sums, coupled_sums = [0.0] * len(_ERROR_KEYS), [0.0] * len(_ERROR_KEYS)
     n_whole = n_coupled = 0
-    tick, estimate, schedule, supervise = fw.tick, estimator.step, scheduler.step, supervisor.step
+    advance, estimate, schedule, supervise = fw.advance, estimator.step, scheduler.step, supervisor.step
     handle, truth_of, coupled_step = fw.handle, fw.truth, tracker.step
     while ticks < cap_ticks and not (protocol_done and ticks >= n_ticks):
-        ticks += 1
-        for msg in tick():
+        # The ticks up to the next thing the firmware sends, in one call (the same as one tick() at a time).
+        ran, sent = advance((min(cap_ticks, n_ticks) if protocol_done else cap_ticks) - ticks)
+        ticks += ran
+        for msg in sent:
             if type(msg) is not Sample:
                 if isinstance(msg, Event) and msg.code == EVENT_END_STOP_HIT:
                     end_stop_hits += 1
@@ -135,12 +137,10 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
             errors = (sen.x1_m - tx1, sen.x2_m - tx2, sel.x1_m - tx1, sel.x2_m - tx2, fus.x1_m - tx1,
                       fus.x2_m - tx2, x1 - tx2)
             n_whole += 1
-            for i, err in enumerate(errors):
-                whole_sums[i] += err * err
+            whole_sums = [acc + err * err for acc, err in zip(whole_sums, errors)]  # noqa: B905 (7 and 7)
             if is_coupled:
                 n_coupled += 1
-                for i, err in enumerate(errors):
-                    coupled_sums[i] += err * err
+                coupled_sums = [acc + err * err for acc, err in zip(coupled_sums, errors)]  # noqa: B905
             if prev_mode is not None and est.mode != prev_mode:
                 # The jump a switch makes: the two filters' x2 on the same sample, in the new one's σ.
                 mode_switches += 1

@@ -11,6 +11,12 @@ RK4 sub-steps and set ``F`` (the discrete transition Jacobian, exp(J·dt) to RK4
 ``predict()`` uses it (../shared/STACK.md). The model's side of a step (RK4, ``Q``, the scalar update) is
 arithmetic on Python floats with one numpy array built per result: at 5×5, numpy's per-call cost is larger
 than the arithmetic.
+
+Where numba is available (``magrehab.estimation.jit``), ``propagate`` and the updates are instead one call
+each of a compiled kernel (``ekf_kernels``) writing into the same ``x``, ``P``, ``F`` and ``Q``: the same
+expressions, with ``F·P·Fᵀ`` summed in its own order (P's last bits). filterpy's ``predict``/``update`` and
+this file's Python path stay the reference; ``x_prior``/``P_prior`` are then not refreshed (nothing reads
+them).
 """
 
 from __future__ import annotations
@@ -19,10 +25,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from magrehab.estimation import jit
 from magrehab.estimation.filterpy_ekf import extended_kalman_filter
 from magrehab.estimation.model import PlatformModel
 
 ExtendedKalmanFilter = extended_kalman_filter()  # filterpy's, without its package's scipy imports
+jit_kernels = jit.kernels
 
 X1, V1, X2, V2, DIST = range(5)
 N_STATES = 5
@@ -69,11 +77,16 @@ class EkfTuning:
 
 
 class CouplingEKF(ExtendedKalmanFilter):
-    """The 5-state EKF. ``propagate(dt_s, motor_force_n)`` then ``update_encoder`` / ``update_laser``."""
+    """The 5-state EKF. ``propagate(dt_s, motor_force_n)`` then ``update_encoder`` / ``update_laser``.
 
-    def __init__(self, model: PlatformModel, tuning: EkfTuning, x1_m: float, x2_m: float | None = None) -> None:
+    ``jit=False`` keeps the pure-Python path even where the compiled kernels are available."""
+
+    def __init__(self, model: PlatformModel, tuning: EkfTuning, x1_m: float, x2_m: float | None = None,
+                 jit: bool = True) -> None:
         super().__init__(dim_x=N_STATES, dim_z=1)
         self.tuning = tuning
+        self._kernels = jit_kernels() if jit else None
+        self._constants = np.zeros(self._kernels.N_CONSTANTS) if self._kernels is not None else None
         self.model = model
         self.x = np.array([[x1_m], [0.0], [x1_m if x2_m is None else x2_m], [0.0], [0.0]])
         self.P = np.diag([tuning.initial_position_sigma_m**2, tuning.initial_velocity_sigma_mps**2,
@@ -95,6 +108,8 @@ class CouplingEKF(ExtendedKalmanFilter):
         # array); filterpy's ``predict`` only reads them.
         self.F, self.Q = np.eye(N_STATES), np.zeros((N_STATES, N_STATES))
         self._f_flat, self._q_flat = self.F.reshape(-1), self.Q.reshape(-1)
+        if self._kernels is not None:
+            self._kernels.set_tuning(self._constants, tuning, self._decay_per_s)
 
     @property
     def model(self) -> PlatformModel:
@@ -109,6 +124,8 @@ class CouplingEKF(ExtendedKalmanFilter):
         self._step, self._transition_fn = dyn.step, dyn.transition
         self._critical_m = model.critical_offset_m
         self._dist_gain = 1.0 / model.m2_kg
+        if self._kernels is not None:
+            self._kernels.set_model(self._constants, model)
 
     # -- prediction ---------------------------------------------------------------------------------------
     def _transition(self, x1: float, x2: float, v2: float, dt: float) -> None:
@@ -157,6 +174,11 @@ class CouplingEKF(ExtendedKalmanFilter):
         """Predict over ``dt_s`` of device time with the measured motor force as the (held) input."""
         if dt_s <= 0:
             return
+        kernels = self._kernels
+        if kernels is not None:
+            self.detached = kernels.propagate(self.x, self.P, self.F, self.Q, self._constants, dt_s, motor_force_n,
+                                              self.detached)
+            return
         was_detached = self.detached
         x = self.x
         self.detached = abs(x.item(X1, 0) - x.item(X2, 0)) > self._critical_m
@@ -189,6 +211,9 @@ class CouplingEKF(ExtendedKalmanFilter):
         (``y``, ``S``, ``K``) are not kept: it returns the innovation and its variance (``innovation``'s, at the
         prior).
         """
+        kernels = self._kernels
+        if kernels is not None:
+            return kernels.update(self.x, self.P, index, z, r, self._vmax, self.detached)
         rows = self.P.tolist()
         (p00, p01, p02, p03, p04), (p10, p11, p12, p13, p14), (p20, p21, p22, p23, p24), \
             (p30, p31, p32, p33, p34), (p40, p41, p42, p43, p44) = rows

@@ -19,6 +19,7 @@ from magrehab.contracts.config import PlatformParams
 from magrehab.estimation.adaptation import AdaptationTuning, ParameterAdapter
 from magrehab.estimation.ekf import DIST, V1, V2, X1, X2, CouplingEKF, EkfTuning
 from magrehab.estimation.health import LASER_STATUS_VALID, LaserHealth, LaserHealthTuning
+from magrehab.estimation.jit import kernels as jit_kernels
 from magrehab.estimation.model import PlatformModel
 
 SENSOR, SENSORLESS = "sensor", "sensorless"
@@ -91,8 +92,8 @@ class EstimatorTuning:
 class _Filter:
     """One EKF plus the bookkeeping of its last innovations."""
 
-    def __init__(self, model: PlatformModel, tuning: EkfTuning, x1_m: float) -> None:
-        self.ekf = CouplingEKF(model, tuning, x1_m)
+    def __init__(self, model: PlatformModel, tuning: EkfTuning, x1_m: float, jit: bool) -> None:
+        self.ekf = CouplingEKF(model, tuning, x1_m, jit=jit)
         self.innovation = [0.0, 0.0]
         self.test_ratio = [0.0, 0.0]
 
@@ -104,11 +105,15 @@ class _Filter:
 
 
 class DualEstimator:
-    """Runs the sensor-based and sensorless filters and chooses the fused estimate by laser health."""
+    """Runs the sensor-based and sensorless filters and chooses the fused estimate by laser health.
+
+    ``jit``: use the compiled EKF kernels where numba is available (``magrehab.estimation.jit``); they are
+    loaded here, when the estimator is built, not at its first sample."""
 
     def __init__(self, params: PlatformParams, tuning: EstimatorTuning | None = None,
-                 hand_load_kg: float | None = None) -> None:
+                 hand_load_kg: float | None = None, jit: bool = True) -> None:
         self.params = params
+        self.jit = jit and jit_kernels() is not None
         self.tuning = tuning or EstimatorTuning()
         self.model = PlatformModel.from_params(params, hand_load_kg)
         self.health = LaserHealth(self.tuning.laser)
@@ -127,8 +132,8 @@ class DualEstimator:
 
     def _init(self, x1_m: float) -> None:
         # At session start the armrest sits on the bottom magnet: both filters start coupled (x2 = x1).
-        self.sensor = _Filter(self.model, self.tuning.ekf, x1_m)
-        self.sensorless = _Filter(self.model, self.tuning.ekf, x1_m)
+        self.sensor = _Filter(self.model, self.tuning.ekf, x1_m, self.jit)
+        self.sensorless = _Filter(self.model, self.tuning.ekf, x1_m, self.jit)
 
     def step(self, s: EstimatorInput) -> EstimatorOutput:
         if self.sensor is None or self._last_time_us is None:

@@ -1,0 +1,65 @@
+"""Whether the EKF runs its numba kernels (``ekf_kernels``) or the pure-Python path, decided once per process.
+
+numba is imported here, on the first ``kernels()`` call (``DualEstimator`` and ``CouplingEKF`` make it, when
+built, so before any loop starts), never at ``import magrehab.estimation``. The kernels are compiled for their
+signatures at that import, or loaded from numba's cache (``estimation/__pycache__``; numba's user cache when
+that folder is not writable). The pure-Python path is used, with the reason in ``status()``, when
+``MAGREHAB_JIT=0``, numba is not installed, or numba fails here (no writable cache, a compiler error).
+Both paths give the same estimates to the last bits of P (tests/unit/test_ekf_jit.py).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from types import ModuleType
+
+JIT_ENV = "MAGREHAB_JIT"
+
+
+@dataclass(frozen=True)
+class JitStatus:
+    enabled: bool
+    reason: str  # why not, or "numba <version>"
+    load_s: float  # wall time of the first kernels() call: numba's import and the kernels' load (or compile)
+
+
+_loaded: tuple[ModuleType | None, JitStatus] | None = None
+
+
+def _load() -> tuple[ModuleType | None, str]:
+    if os.environ.get(JIT_ENV, "1").strip() == "0":
+        return None, f"{JIT_ENV}=0"
+    try:
+        import numba
+    except ImportError:
+        return None, "numba is not installed"
+    try:
+        import numpy as np
+        from magrehab.estimation import ekf_kernels as k
+
+        x, p = np.zeros((5, 1)), np.eye(5)
+        consts = np.ones(k.N_CONSTANTS)
+        k.propagate(x, p, np.eye(5), np.zeros((5, 5)), consts, 1e-3, 0.0, False)  # runs: the cache was sound
+        k.update(x, p, 0, 0.0, 1.0, 1.0, False)
+    except Exception as exc:  # any numba failure here: the pure-Python path, which is always correct
+        first = (str(exc).strip().splitlines() or [""])[0]
+        return None, f"numba failed: {type(exc).__name__}: {first[:160]}"
+    return k, f"numba {numba.__version__}"
+
+
+def kernels() -> ModuleType | None:
+    """The compiled ``ekf_kernels`` module, or None for the pure-Python path (see ``status()`` for why)."""
+    global _loaded
+    if _loaded is None:
+        t0 = time.perf_counter()
+        module, reason = _load()
+        _loaded = module, JitStatus(module is not None, reason, time.perf_counter() - t0)
+    return _loaded[0]
+
+
+def status() -> JitStatus:
+    kernels()
+    assert _loaded is not None
+    return _loaded[1]

@@ -11,6 +11,7 @@ Both paths give the same estimates to the last bits of P (tests/unit/test_ekf_ji
 from __future__ import annotations
 
 import os
+import sys
 import time
 from dataclasses import dataclass
 from types import ModuleType
@@ -31,6 +32,21 @@ _loaded: tuple[ModuleType | None, JitStatus] | None = None
 def _load() -> tuple[ModuleType | None, str]:
     if os.environ.get(JIT_ENV, "1").strip() == "0":
         return None, f"{JIT_ENV}=0"
+    # numba's first compile or cache load imports numba.np.arraymath, which probes scipy's BLAS at import:
+    # scipy.linalg, most of the start-up cost where scipy is not yet imported. The kernels use no BLAS, so the
+    # probe is made to fail for the duration (numba then sums np.convolve/np.correlate in a loop of its own in
+    # this process; every other BLAS use imports scipy when it is compiled, as usual).
+    block_scipy = "scipy" not in sys.modules
+    if block_scipy:
+        sys.modules["scipy"] = None  # type: ignore[assignment]  # ``import scipy…`` raises ImportError
+    try:
+        return _import_kernels()
+    finally:
+        if block_scipy and "scipy" in sys.modules and sys.modules["scipy"] is None:
+            del sys.modules["scipy"]
+
+
+def _import_kernels() -> tuple[ModuleType | None, str]:
     try:
         import numba
     except ImportError:

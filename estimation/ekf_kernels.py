@@ -160,6 +160,24 @@ def _transition(fm, c, x1, x2, v2, h, decay, dist_gain):
 
 
 @njit(**_OPTIONS)
+def _dot_col(a, i, b, j):
+    """``(a·b)[i, j]`` summed over k in order with fused multiply-adds: numpy's 5×5 dot on an FMA machine."""
+    acc = 0.0
+    for k in range(5):
+        acc = _fma(a[i, k], b[k, j], acc)
+    return acc
+
+
+@njit(**_OPTIONS)
+def _dot_row(a, i, b, j):
+    """``(a·bᵀ)[i, j]``, summed as ``_dot_col``."""
+    acc = 0.0
+    for k in range(5):
+        acc = _fma(a[i, k], b[j, k], acc)
+    return acc
+
+
+@njit(**_OPTIONS)
 def _process_noise(qm, c, dt, u, detached):
     """``CouplingEKF._process_noise``: only the two 2×2 blocks and the disturbance's variance are non-zero."""
     force_sigma_n = c[C_FORCE_NOISE] + c[C_FORCE_FRACTION] * abs(u)
@@ -202,20 +220,17 @@ def propagate(x, p, fm, qm, c, dt, u, detached):
     if v2 > vmax or v2 < -vmax:
         v2 = vmax if v2 > 0 else -vmax
     x[0, 0], x[1, 0], x[2, 0], x[3, 0] = x1, v1, x2, v2
-    # P = F·P·Fᵀ + Q, each product summed over k in order with fused multiply-adds: numpy's dot here
-    fp = np.empty((5, 5))
+    # P = F·P·Fᵀ + Q in place, no allocation: M = F·P column by column (a column of M needs only that column
+    # of P), then M·Fᵀ row by row (a row needs only that row of M)
+    for j in range(5):
+        t0, t1, t2 = _dot_col(fm, 0, p, j), _dot_col(fm, 1, p, j), _dot_col(fm, 2, p, j)
+        t3, t4 = _dot_col(fm, 3, p, j), _dot_col(fm, 4, p, j)
+        p[0, j], p[1, j], p[2, j], p[3, j], p[4, j] = t0, t1, t2, t3, t4
     for i in range(5):
-        for j in range(5):
-            acc = 0.0
-            for k in range(5):
-                acc = _fma(fm[i, k], p[k, j], acc)
-            fp[i, j] = acc
-    for i in range(5):
-        for j in range(5):
-            acc = 0.0
-            for k in range(5):
-                acc = _fma(fp[i, k], fm[j, k], acc)
-            p[i, j] = acc + qm[i, j]
+        t0, t1, t2 = _dot_row(p, i, fm, 0), _dot_row(p, i, fm, 1), _dot_row(p, i, fm, 2)
+        t3, t4 = _dot_row(p, i, fm, 3), _dot_row(p, i, fm, 4)
+        p[i, 0], p[i, 1], p[i, 2] = t0 + qm[i, 0], t1 + qm[i, 1], t2 + qm[i, 2]
+        p[i, 3], p[i, 4] = t3 + qm[i, 3], t4 + qm[i, 4]
     if now_detached:  # frozen: the disturbance neither moves nor correlates with the rest
         for i in range(4):
             p[4, i] = 0.0

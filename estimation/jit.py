@@ -13,10 +13,14 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from types import ModuleType
+from typing import Any
 
 JIT_ENV = "MAGREHAB_JIT"
+_REFRESH_SKIP_TESTED = "0.68."
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,34 @@ def _load() -> tuple[ModuleType | None, str]:
             del sys.modules["scipy"]
 
 
+@contextmanager
+def _cache_loads_without_context_refresh(numba: ModuleType) -> Iterator[None]:
+    """numba refreshes its whole typing and lowering context (hundreds of registries) before loading anything
+    from its cache, which is half the cost of a cached load. A loaded kernel needs only numba's runtime (NRT,
+    for its array arguments): that is initialised, and the refresh skipped, for the version this was tested
+    with (pyproject.toml's range; tests/unit/test_ekf_jit.py loads and runs the kernels this way). A cache
+    miss still compiles with the full refresh (numba's compiler does its own)."""
+    if not numba.__version__.startswith(_REFRESH_SKIP_TESTED):
+        yield
+        return
+    from numba.core import caching
+    from numba.core.registry import cpu_target
+    from numba.core.runtime import rtsys
+
+    rtsys.initialize(cpu_target.target_context)
+    original = caching.Cache.load_overload
+
+    def load_overload(self: Any, sig: Any, target_context: Any) -> Any:
+        with self._guard_against_spurious_io_errors():
+            return self._load_overload(sig, target_context)
+
+    caching.Cache.load_overload = load_overload
+    try:
+        yield
+    finally:
+        caching.Cache.load_overload = original
+
+
 def _import_kernels() -> tuple[ModuleType | None, str]:
     try:
         import numba
@@ -53,7 +85,9 @@ def _import_kernels() -> tuple[ModuleType | None, str]:
         return None, "numba is not installed"
     try:
         import numpy as np
-        from magrehab.estimation import ekf_kernels as k
+
+        with _cache_loads_without_context_refresh(numba):
+            from magrehab.estimation import ekf_kernels as k
 
         x, p = np.zeros((5, 1)), np.eye(5)
         consts = np.ones(k.N_CONSTANTS)

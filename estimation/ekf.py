@@ -14,7 +14,7 @@ than the arithmetic.
 
 Where numba is available (``magrehab.estimation.jit``), ``propagate`` and the updates are instead one call
 each of a compiled kernel (``ekf_kernels``) writing into the same ``x``, ``P``, ``F`` and ``Q``: the same
-expressions, with ``F·P·Fᵀ`` summed in its own order (P's last bits). filterpy's ``predict``/``update`` and
+expressions and, where numpy's BLAS sums with FMA as here, the same bits. filterpy's ``predict``/``update`` and
 this file's Python path stay the reference; ``x_prior``/``P_prior`` are then not refreshed (nothing reads
 them).
 """

@@ -4,8 +4,9 @@ position. Imported only through ``magrehab.estimation.jit`` (it imports numba, ~
 Each kernel writes in place into the filter's own filterpy arrays (``x``, ``P``, ``F``, ``Q``) and is the same
 expressions, in the same order, as the pure-Python path (``ekf.py``'s ``predict_x`` / ``_process_noise`` /
 ``_update`` and ``dynamics.SmoothedDynamics``); ``**`` is ``math.pow``, as CPython's float power is. So x, F,
-Q and the update are the same bits. ``F·P·Fᵀ`` is summed in index order where numpy's BLAS uses its own order:
-P differs in its last bits (tests/unit/test_ekf_jit.py holds both paths together).
+Q and the update are the same bits. ``F·P·Fᵀ`` is summed over k in order with fused multiply-adds, as numpy's
+BLAS does on this machine's CPUs: P too is the same bits there, and within its last bits where a BLAS sums
+otherwise (tests/unit/test_ekf_jit.py checks which, and holds both paths together). No kernel allocates.
 
 The model and the tuning reach the kernels as one float64 vector (``constants``; indices ``C_*``), rebuilt
 when the adaptation hands the filter a new model. ``cache=True``: compiled once per source version into

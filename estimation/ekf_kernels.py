@@ -3,7 +3,7 @@ position. Imported only through ``magrehab.estimation.jit`` (it imports numba, ~
 
 Each kernel writes in place into the filter's own filterpy arrays (``x``, ``P``, ``F``, ``Q``) and is the same
 expressions, in the same order, as the pure-Python path (``ekf.py``'s ``predict_x`` / ``_process_noise`` /
-``_update`` and ``dynamics.SmoothedDynamics``); ``**`` is ``math.pow``, as CPython's float power is. So x, F,
+``_update`` and ``dynamics.SmoothedDynamics``); ``**`` is libm's pow, as CPython's float power is. So x, F,
 Q and the update are the same bits. ``F·P·Fᵀ`` is summed over k in order with fused multiply-adds, as numpy's
 BLAS does on this machine's CPUs: P too is the same bits there, and within its last bits where a BLAS sums
 otherwise (tests/unit/test_ekf_jit.py checks which, and holds both paths together). No kernel allocates.
@@ -26,8 +26,9 @@ from numba.extending import intrinsic
  C_FK, C_DFS, C_VS, C_KV, C_SMOOTH,  # smoothed Stribeck friction of the top magnet, eq. 3
  C_VISC1, C_M1, C_M2, C_INV_M1, C_INV_M2, C_CRITICAL,  # masses, bottom drag, critical offset
  C_MAX_SUBSTEP, C_DECAY, C_FORCE_NOISE, C_FORCE_FRACTION, C_Q_BOTTOM, C_Q_TOP, C_Q_TOP_DETACHED, C_Q_DIST,
- C_VMAX, C_CAP, C_DIST_VAR0) = range(28)  # EkfTuning's
-N_CONSTANTS = 28
+ C_VMAX, C_CAP, C_DIST_VAR0,  # EkfTuning's
+ C_TWO, C_THREE) = range(30)  # exponents, read at run time: see _pow
+N_CONSTANTS = 30
 
 _OPTIONS = {"cache": True, "nogil": True, "error_model": "numpy"}
 _MATRIX = "float64[:, :]"
@@ -56,7 +57,7 @@ def _force(c, offset):
     if ad <= c[C_DP]:
         return c[C_GAIN] * (1.0 - 1.5 * offset * offset * c[C_A]) * math.atan(offset / c[C_D])
     u = (ad - c[C_DP]) / c[C_TAIL]
-    f = c[C_FP] / math.pow(1.0 + u * u, 2.0)
+    f = c[C_FP] / math.pow(1.0 + u * u, c[C_TWO])
     return f if offset > 0 else -f
 
 
@@ -69,7 +70,7 @@ def _slope(c, offset):
         return gain * (-3.0 * a * x * math.atan(x / d) + g * d / (d * d + x * x))
     tail = c[C_TAIL]
     u = (ad - c[C_DP]) / tail
-    return -4.0 * c[C_FP] * u / (tail * math.pow(1.0 + u * u, 3.0))
+    return -4.0 * c[C_FP] * u / (tail * math.pow(1.0 + u * u, c[C_THREE]))
 
 
 @njit(**_OPTIONS)
@@ -182,7 +183,7 @@ def _dot_row(a, i, b, j):
 def _process_noise(qm, c, dt, u, detached):
     """``CouplingEKF._process_noise``: only the two 2×2 blocks and the disturbance's variance are non-zero."""
     force_sigma_n = c[C_FORCE_NOISE] + c[C_FORCE_FRACTION] * abs(u)
-    q_v1 = math.pow(force_sigma_n * dt / c[C_M1], 2.0) + c[C_Q_BOTTOM] * dt
+    q_v1 = math.pow(force_sigma_n * dt / c[C_M1], c[C_TWO]) + c[C_Q_BOTTOM] * dt
     q_v2 = (c[C_Q_TOP_DETACHED] if detached else c[C_Q_TOP]) * dt
     q_dist = 0.0 if detached else c[C_Q_DIST] * dt
     x1v1, x2v2 = q_v1 * dt / 2, q_v2 * dt / 2
@@ -299,6 +300,9 @@ def set_tuning(c: np.ndarray, tuning, decay_per_s: float) -> None:
     c[C_VMAX], c[C_CAP] = tuning.max_top_speed_mps, tuning.max_position_sigma_m**2
     c[C_DIST_VAR0] = tuning.initial_disturbance_sigma_n**2
     c[C_SMOOTH] = tuning.friction_smoothing_mps
+    # CPython's ``x ** 2`` calls libm's pow, which is not always x·x rounded; with a constant exponent LLVM
+    # would turn pow into multiplications, so the exponents are data.
+    c[C_TWO], c[C_THREE] = 2.0, 3.0
 
 
 def set_model(c: np.ndarray, model) -> None:

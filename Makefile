@@ -12,6 +12,8 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	# compile the EKF's numba kernels into their cache once (7 CPU-s), not inside a first session's start-up
+	$(BIN)/python -c "from magrehab.estimation import jit; jit.kernels()"
 	touch $(STAMP)
 
 # A simulated session: the composed control loop, viz and the simulator; live status; Ctrl-C stops the motor first.

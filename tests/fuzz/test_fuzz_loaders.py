@@ -188,10 +188,13 @@ def test_directory_missing_and_unreadable_paths(kind, tmp_path):
 
 
 def _with(kind: str, edit: Callable[[str], str]) -> bytes:
-    text = TEXTS[kind][0][1].decode()
-    out = edit(text)
-    assert out != text, "the edit did not apply"
-    return out.encode()
+    """The edit applied to the first shipped file of this kind that it changes."""
+    for _, raw in TEXTS[kind]:
+        text = raw.decode()
+        out = edit(text)
+        if out != text:
+            return out.encode()
+    raise AssertionError(f"the edit applies to no shipped {kind} file")
 
 
 # Bugs this fuzzing found (each raised something other than UserInputError, or printed several lines).

@@ -141,16 +141,22 @@ def test_sim_and_port_together_is_refused(tmp_path: Path) -> None:
 
 
 def test_a_scenario_shorter_than_the_session_ends_it_normally(tmp_path: Path) -> None:
-    """The simulator stops at its scenario's ``duration_s``: that ends the session (exit 0), not a failure."""
+    """Without ``--duration`` the simulator stops at its scenario's ``duration_s``: that ends the session (exit 0),
+    not a failure. With ``--duration`` the operator's seconds win: the simulated participant stays on past the
+    scenario's own end (a 30 s mismatch scenario can be a 2-minute calibration session)."""
     scenario = tmp_path / "short.toml"
     scenario.write_text((ROOT / "scenarios" / "nominal.toml").read_text().replace(
-        'name = "nominal"', 'name = "short"\nduration_s = 12.0', 1))
-    r = subprocess.run([str(MAGREHAB), "session", "start", "--sim", "--scenario", str(scenario), "--duration", "60",
-                        "--no-status", "--run-dir", str(tmp_path / "run"), "--viewer", "none",
+        'name = "nominal"', 'name = "short"\nduration_s = 8.0', 1))
+    common = ["session", "start", "--sim", "--scenario", str(scenario), "--no-status", "--viewer", "none"]
+    r = subprocess.run([str(MAGREHAB), *common, "--run-dir", str(tmp_path / "run"),
                         "--record", str(tmp_path / "s.rrd")], capture_output=True, text=True, timeout=90)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "ended: the scenario ended (magrehab-sim: stopped at device time 12.000 s" in r.stdout, r.stdout[-2000:]
+    assert "ended: the scenario ended (magrehab-sim: stopped at device time 8.000 s" in r.stdout, r.stdout[-2000:]
     assert "died unexpectedly" not in r.stdout + r.stderr
+    r = subprocess.run([str(MAGREHAB), *common, "--duration", "14", "--run-dir", str(tmp_path / "run2"),
+                        "--record", str(tmp_path / "s2.rrd")], capture_output=True, text=True, timeout=90)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "ended: --duration 14 s reached" in r.stdout, r.stdout[-2000:]
 
 
 def test_a_node_that_never_joins_the_bus_is_started_again(tmp_path: Path, deployment: tuple[str, tuple[str, ...]]

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from support.session_harness import MAGREHAB, SLOW_STROKES, LiveSession
+from support.session_harness import MAGREHAB, LiveSession, slow_strokes
 
 pytestmark = pytest.mark.integration
 
@@ -23,13 +23,14 @@ SESSION_S = float(os.environ.get("MAGREHAB_UNDER_LOAD_S", "24"))
 STATUS_EVERY_S = 4.0 if SESSION_S < 60 else 5.0
 STATUS_TIMEOUT_S = 30.0
 BUSY = "while True:\n    pass\n"
+STROKES = slow_strokes(max(20, int(SESSION_S / 16) + 4))  # one stroke out and back is ~17 s: moving throughout
 
 
 @pytest.mark.timeout(max(600, int(3 * SESSION_S) + 120))
 def test_a_200hz_session_with_status_queries_and_a_busy_process_latches_nothing(tmp_path: Path) -> None:
     busy = subprocess.Popen([sys.executable, "-c", BUSY])
     try:  # the busy process goes however the session fails, even before it is up
-        live = LiveSession(tmp_path, "load", SLOW_STROKES, rate_hz=200,
+        live = LiveSession(tmp_path, "load", STROKES, rate_hz=200,
                            duration_s=max(600.0, 2 * SESSION_S), keep_samples=False)
         statuses: list[int] = []
         try:

@@ -22,6 +22,28 @@ from magrehab.nodes.realtime import thread_fifo
 WATCHDOG_PERIOD_S = 0.005
 WATCHDOG_MAX_GAP_S = 0.020
 """The watchdog's own awake clock: a sleep of its own longer than this is a host stall, not the loop's fault."""
+ALL_THREADS_AFTER_S = 2 * WATCHDOG_PERIOD_S
+"""From this long a stall on, every thread of the process is read too: a Zenoh thread running a Python callback
+holds the GIL like any other, and when the busy host preempts it the loop waits for it (seen: a 54 ms false
+``loop_deadline`` beside a busy process at the same priority, the loop parked in ``select``'s GIL re-take)."""
+
+
+def process_thread_ids(own_tid: int, known: dict[int, ThreadSched]) -> list[int]:
+    """The process's other threads now (``/proc/self/task``); gone ones' readers in ``known`` are closed."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except (OSError, ValueError):
+        return []
+    alive = set(tids)
+    for gone in [t for t in known if t not in alive]:
+        known.pop(gone).close()
+    return [t for t in tids if t != own_tid]
+
+
+def waiting_for_a_cpu(ran_before: dict[object, int], reads: dict[object, tuple[str, int]]) -> bool:
+    """Whether a thread read before is runnable (R) yet got no CPU since (run time unchanged): the host's stall.
+    A thread read for the first time says nothing yet (the kernel counts a wait only once the thread runs)."""
+    return any(state == "R" and key in ran_before and ran == ran_before[key] for key, (state, ran) in reads.items())
 
 
 class LoopWatchdog:
@@ -30,7 +52,8 @@ class LoopWatchdog:
     It writes the frame itself (the loop may be stuck anywhere), once per missed deadline, counts it in
     ``loop.watchdog_stops`` and publishes ``loop_deadline_missed`` (with where the loop is); the loop latches the
     fault when it runs again. Awake time here also leaves out steps in which the loop thread, or a thread that may
-    hold the GIL it needs (publisher, main), waited for a CPU (``ThreadSched``): on a loaded host a runnable thread
+    hold the GIL it needs (publisher, main; once a stall passes ``ALL_THREADS_AFTER_S``, any thread of the
+    process), waited for a CPU (``ThreadSched``): on a loaded host a runnable thread
     the scheduler does not run is the host's stall, as a frozen VM is; a loop stuck in code or blocked in a call
     is caught. The statistics are read only while the beat stands still (six system calls a step, each a GIL
     hand-over the loop would wait for). It needs the GIL like any Python thread: a loop stuck in C code holding it
@@ -53,24 +76,27 @@ class LoopWatchdog:
                    "publisher": lambda: getattr(outbox, "native_id", None),
                    "main": lambda: threading.main_thread().native_id}
         sched = {name: ThreadSched() for name in threads}
-        ran_before = dict.fromkeys(threads, 0)
+        others: dict[int, ThreadSched] = {}  # every other thread of the process (Zenoh's, calling back into Python)
+        ran_before: dict[object, int] = {}
+        own_tid = threading.get_native_id()
         last_beat, last_s = loop.beat, self.clock.now(time.monotonic())
         stuck_s = queued_s = 0.0
-        fired = known = False
+        fired = False
         frame = proto.encode(proto.Command(0, 0.0, False))
         while not self._stop.wait(WATCHDOG_PERIOD_S):
             now = self.clock.now(time.monotonic())
             step_s, last_s = now - last_s, now
             beat = loop.beat
             if beat != last_beat:  # the common case: no system call, the GIL held for a few µs
-                last_beat, stuck_s, queued_s, fired, known = beat, 0.0, 0.0, False, False
+                last_beat, stuck_s, queued_s, fired = beat, 0.0, 0.0, False
+                ran_before.clear()
                 continue
-            waiting = False  # a thread the loop may need is runnable but got no CPU this step: the host's stall
-            for name, tid in threads.items():
-                state, ran = sched[name].read(tid())
-                waiting = waiting or (known and state == "R" and ran == ran_before[name])
-                ran_before[name] = ran
-            known = True  # run times are read from the first step without a beat on (that step counts as stuck)
+            reads = {name: sched[name].read(tid()) for name, tid in threads.items()}
+            if stuck_s + queued_s >= ALL_THREADS_AFTER_S:  # a stall, not jitter: any thread may hold the GIL
+                for tid in process_thread_ids(own_tid, others):
+                    reads[tid] = others.setdefault(tid, ThreadSched()).read(tid)
+            waiting = waiting_for_a_cpu(ran_before, reads)  # the host's stall, not the loop's
+            ran_before.update((key, ran) for key, (_, ran) in reads.items())
             if waiting:
                 queued_s += step_s
             else:
@@ -81,7 +107,7 @@ class LoopWatchdog:
                 fired = True
                 loop.watchdog_stops += 1
                 self._report(stuck_s, queued_s)
-        for q in sched.values():
+        for q in (*sched.values(), *others.values()):
             q.close()
 
     def _report(self, stuck_s: float, queued_s: float) -> None:

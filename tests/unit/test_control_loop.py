@@ -20,7 +20,7 @@ from magrehab.drivers.driver_core import DriverCore, DriverLimits
 from magrehab.estimation.estimator import DualEstimator
 from magrehab.nodes.control_loop import ControlLoop
 from magrehab.nodes.loop_outbox import Outbox
-from magrehab.nodes.loop_watchdog import LoopWatchdog, ThreadSched
+from magrehab.nodes.loop_watchdog import LoopWatchdog, ThreadSched, process_thread_ids, waiting_for_a_cpu
 from magrehab.scheduler.protocol_file import load_protocol
 from magrehab.scheduler.trajectory import TrajectoryScheduler
 from magrehab.supervisor.supervisor_core import LOOP_DEADLINE, SupervisorCore
@@ -159,6 +159,32 @@ def test_thread_sched_reads_the_state_and_run_time_of_a_thread() -> None:
     assert state == state2 == "R" and 0 < ran <= ran2
     assert sched.read(None) == ("?", 0) and sched.read(2**22 + 12345) == ("?", 0)
     sched.close()
+
+
+def test_a_runnable_thread_that_got_no_cpu_is_the_hosts_stall_whichever_thread_it_is() -> None:
+    """Any thread of the process may hold the GIL the loop waits for (a Zenoh callback's too): runnable with its
+    run time unchanged since the last read is a wait for a CPU; running, sleeping, or read for the first time is not."""
+    before = {"loop": 100, 4242: 500}
+    assert waiting_for_a_cpu(before, {"loop": ("S", 100), 4242: ("R", 500)})  # a Zenoh thread, preempted
+    assert not waiting_for_a_cpu(before, {"loop": ("S", 100), 4242: ("R", 900)})  # it ran: the loop's own stall
+    assert not waiting_for_a_cpu(before, {"loop": ("S", 100), 4242: ("S", 500)})
+    assert not waiting_for_a_cpu(before, {"loop": ("S", 100), 777: ("R", 1)})  # first read: says nothing yet
+    assert waiting_for_a_cpu(before, {"loop": ("R", 100)})
+
+
+def test_the_watchdog_sees_every_other_thread_of_the_process_and_forgets_gone_ones() -> None:
+    started, done = threading.Event(), threading.Event()
+    worker = threading.Thread(target=lambda: (started.set(), done.wait(5)))
+    worker.start()
+    started.wait(5)
+    known = {2**22 + 12345: ThreadSched()}  # a thread that is gone
+    try:
+        tids = process_thread_ids(threading.get_native_id(), known)
+        assert worker.native_id in tids and threading.get_native_id() not in tids
+        assert known == {}
+    finally:
+        done.set()
+        worker.join()
 
 
 def _frames(port: _Port) -> list[proto.Command]:

@@ -79,6 +79,8 @@ class LoopWatchdog:
         others: dict[int, ThreadSched] = {}  # every other thread of the process (Zenoh's, calling back into Python)
         ran_before: dict[object, int] = {}
         own_tid = threading.get_native_id()
+        first_ran: dict[object, int] = {}  # each thread's run time when this stall was first seen (the report's)
+        steal_at_start = 0
         last_beat, last_s = loop.beat, self.clock.now(time.monotonic())
         stuck_s = queued_s = 0.0
         fired = False
@@ -90,13 +92,18 @@ class LoopWatchdog:
             if beat != last_beat:  # the common case: no system call, the GIL held for a few µs
                 last_beat, stuck_s, queued_s, fired = beat, 0.0, 0.0, False
                 ran_before.clear()
+                first_ran.clear()
                 continue
+            if not ran_before:
+                steal_at_start = host_steal_ticks()
             reads = {name: sched[name].read(tid()) for name, tid in threads.items()}
             if stuck_s + queued_s >= ALL_THREADS_AFTER_S:  # a stall, not jitter: any thread may hold the GIL
                 for tid in process_thread_ids(own_tid, others):
                     reads[tid] = others.setdefault(tid, ThreadSched()).read(tid)
             waiting = waiting_for_a_cpu(ran_before, reads)  # the host's stall, not the loop's
             ran_before.update((key, ran) for key, (_, ran) in reads.items())
+            for key, (_, ran) in reads.items():
+                first_ran.setdefault(key, ran)
             if waiting:
                 queued_s += step_s
             else:
@@ -106,13 +113,16 @@ class LoopWatchdog:
                     loop.port.write(frame)
                 fired = True
                 loop.watchdog_stops += 1
-                self._report(stuck_s, queued_s)
+                self._report(stuck_s, queued_s, stall_threads(first_ran, ran_before, reads, threads),
+                             (host_steal_ticks() - steal_at_start) * 1000 // CLOCK_TICKS_PER_S)
         for q in (*sched.values(), *others.values()):
             q.close()
 
-    def _report(self, stuck_s: float, queued_s: float) -> None:
+    def _report(self, stuck_s: float, queued_s: float, threads: dict[str, str], steal_ms: int) -> None:
         """Onto the bus now, from this thread (a deque append is atomic): recorded even if the loop never returns;
-        with where the loop is (its innermost frames) and how long it waited for a CPU meanwhile."""
+        with where the loop is (its innermost frames), how long it waited for a CPU meanwhile, what each thread did
+        during the stall and the hypervisor's steal from this machine's CPUs (what an engineer needs to tell a
+        GIL held elsewhere from a stolen virtual CPU)."""
         outbox = getattr(self.loop, "outbox", None)
         if outbox is None:
             return
@@ -125,12 +135,57 @@ class LoopWatchdog:
             kind="loop_deadline_missed", level="error", text=f"the control loop completed no cycle for "
             f"{stuck_s * 1000:.0f} ms of awake time: the watchdog stopped the motor",
             data={"watchdog_stops": self.loop.watchdog_stops, "stuck_ms": round(stuck_s * 1000, 1),
-                  "queued_ms": round(queued_s * 1000, 1), "where": where}))
+                  "queued_ms": round(queued_s * 1000, 1), "where": where, "threads": threads,
+                  "host_steal_ms": steal_ms}))
         outbox.wake()
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(1.0)
+
+
+CLOCK_TICKS_PER_S = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def host_steal_ticks() -> int:
+    """The hypervisor's steal from all of this machine's CPUs so far (``/proc/stat``, clock ticks); 0 unknown."""
+    try:
+        with open("/proc/stat", "rb") as f:
+            return int(f.readline().split()[8])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def thread_name(key: object, names: dict[str, Any]) -> str:
+    """A watched thread's role, or another thread's kernel name (``comm``) and id."""
+    if isinstance(key, str):
+        return key
+    try:
+        with open(f"/proc/self/task/{key}/comm") as f:
+            return f"{f.read().strip()}/{key}"
+    except OSError:
+        return str(key)
+
+
+def stall_threads(first_ran: dict[object, int], last_ran: dict[object, int], reads: dict[object, tuple[str, int]],
+                  names: dict[str, Any]) -> dict[str, str]:
+    """Each thread read during the stall that ran in it: its state now and its CPU ms since the stall began, and
+    for a Python thread its innermost frame (the GIL holder shows here)."""
+    frames = sys._current_frames()
+    py_ident = {t.native_id: t.ident for t in threading.enumerate()}
+    out: dict[str, str] = {}
+    for key, ran in last_ran.items():
+        ran_ms = (ran - first_ran.get(key, ran)) / 1e6
+        if ran_ms < 1.0:
+            continue
+        state = reads.get(key, ("?", 0))[0]
+        tid = names[key]() if isinstance(key, str) and key in names else key
+        frame = frames.get(py_ident.get(tid, -1) or -1)
+        top = ""
+        if frame is not None:
+            top = " at " + " < ".join(f"{f.name}:{f.lineno}" for f in reversed(traceback.extract_stack(frame)[-2:]))
+        out[thread_name(key, names)] = f"{state} ran {ran_ms:.1f} ms{top}"
+    return out
 
 
 class ThreadSched:

@@ -20,7 +20,14 @@ from magrehab.drivers.driver_core import DriverCore, DriverLimits
 from magrehab.estimation.estimator import DualEstimator
 from magrehab.nodes.control_loop import ControlLoop
 from magrehab.nodes.loop_outbox import Outbox
-from magrehab.nodes.loop_watchdog import LoopWatchdog, ThreadSched, process_thread_ids, waiting_for_a_cpu
+from magrehab.nodes.loop_watchdog import (
+    LoopWatchdog,
+    ThreadSched,
+    host_steal_ticks,
+    process_thread_ids,
+    stall_threads,
+    waiting_for_a_cpu,
+)
 from magrehab.scheduler.protocol_file import load_protocol
 from magrehab.scheduler.trajectory import TrajectoryScheduler
 from magrehab.supervisor.supervisor_core import LOOP_DEADLINE, SupervisorCore
@@ -149,6 +156,18 @@ def test_the_watchdog_stops_the_motor_once_when_the_loop_stops_beating_and_rearm
         dog.stop()
 
 
+def test_a_stall_report_names_the_threads_that_ran_in_it_with_a_python_thread_s_frame() -> None:
+    """The one that ran 40 ms (this thread) is named with its CPU time and frame; one that did not run is left out."""
+    me = threading.get_native_id()
+    first = {"loop": 5_000_000, me: 1_000_000}
+    last = {"loop": 5_000_000, me: 41_000_000}
+    out = stall_threads(first, last, {"loop": ("S", 5_000_000), me: ("R", 41_000_000)}, {"loop": lambda: 1})
+    ((name, text),) = out.items()
+    assert name.endswith(f"/{me}")
+    assert text.startswith("R ran 40.0 ms at ") and "test_a_stall_report" in text
+    assert host_steal_ticks() >= 0
+
+
 def test_thread_sched_reads_the_state_and_run_time_of_a_thread() -> None:
     """This thread: running (R) and its run time advancing; nothing for no thread or one that is gone."""
     sched = ThreadSched()
@@ -224,6 +243,7 @@ def test_a_missed_loop_deadline_stops_the_motor_and_latches_a_fault_until_an_ope
     assert not stop.enable and stop.velocity_mps == 0.0
     missed = [m for _, m in loop.outbox.items if isinstance(m, bus.Event) and m.kind == "loop_deadline_missed"]
     assert len(missed) == 1 and missed[0].level == "error"
+    assert isinstance(missed[0].data["threads"], dict) and missed[0].data["host_steal_ms"] >= 0
     sample(60)  # the loop runs again
     after = _frames(port)[written + 1:]
     assert after and all(not c.enable and c.velocity_mps == 0.0 for c in after)

@@ -21,7 +21,9 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from magrehab.contracts import messages as bus
 from magrehab.contracts.bus import Node
@@ -95,7 +97,7 @@ def main(argv: list[str]) -> int:
         node.publisher(key, type_)  # declared here: the publisher thread never races a declaration
     node.subscribe(k.control, bus.Control, loop.inbox.put)
     node.subscribe(k.inject, bus.Inject, loop.inbox.put)
-    node.every(NODE_STATUS_PERIOD_S, lambda: publish_statuses(node, loop))
+    node.every(NODE_STATUS_PERIOD_S, lambda: publish_statuses(node, loop, loop.outbox.put))
     for note in realtime_setup(ns.cpu, ns.nice):
         sys.stderr.write(f"magrehab-control: note: {note}\n")
     sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -130,9 +132,12 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def publish_statuses(node: Node, loop: ControlLoop) -> None:
+def publish_statuses(node: Node, loop: ControlLoop, send: Callable[[str, Any], None] | None = None) -> None:
     """The ``control`` node status, and one per hosted component with the counters the isolated nodes report
-    (``received.sample`` at the estimator and scheduler, ``received.estimate`` at the supervisor)."""
+    (``received.sample`` at the estimator and scheduler, ``received.estimate`` at the supervisor).
+
+    ``send``: while the loop runs, its outbox's ``put`` (queued; the loop's end of cycle wakes the publisher), so
+    no thread but the publisher calls into Zenoh for the loop's messages; at shutdown, straight onto the bus."""
     k = node.keys
     own = {**status_data(node), **loop.counters()}
     per = {"control": own, "driver": {"composed": 1},
@@ -140,9 +145,10 @@ def publish_statuses(node: Node, loop: ControlLoop) -> None:
            "scheduler": {"received.sample": loop.cycle.samples, "composed": 1},
            "supervisor": {"received.estimate": loop.cycle.samples, "commands": loop.cycle.commands,
                           "composed": 1}}
+    publish = send or node.publish
     for source, data in per.items():
         with contextlib.suppress(Exception):
-            node.publish(k.events, bus.Event(device_time_us=bus.NO_DEVICE_TIME_US, wall_ns=time.time_ns(),
+            publish(k.events, bus.Event(device_time_us=bus.NO_DEVICE_TIME_US, wall_ns=time.time_ns(),
                                              source=source, kind=STATUS_KIND, level="info", text="", data=data))
 
 

@@ -135,7 +135,8 @@ class LoopWatchdog:
             kind="loop_deadline_missed", level="error", text=f"the control loop completed no cycle for "
             f"{stuck_s * 1000:.0f} ms of awake time: the watchdog stopped the motor",
             data={"watchdog_stops": self.loop.watchdog_stops, "stuck_ms": round(stuck_s * 1000, 1),
-                  "queued_ms": round(queued_s * 1000, 1), "where": where, "threads": threads,
+                  "queued_ms": round(queued_s * 1000, 1), "where": where,
+                  "threads": "; ".join(f"{name}: {what}" for name, what in threads.items()),
                   "host_steal_ms": steal_ms}))
         outbox.wake()
 

@@ -243,7 +243,8 @@ def test_a_missed_loop_deadline_stops_the_motor_and_latches_a_fault_until_an_ope
     assert not stop.enable and stop.velocity_mps == 0.0
     missed = [m for _, m in loop.outbox.items if isinstance(m, bus.Event) and m.kind == "loop_deadline_missed"]
     assert len(missed) == 1 and missed[0].level == "error"
-    assert isinstance(missed[0].data["threads"], dict) and missed[0].data["host_steal_ms"] >= 0
+    assert isinstance(missed[0].data["threads"], str) and missed[0].data["host_steal_ms"] >= 0
+    assert bus.decode(bus.encode(missed[0]), bus.Event) == missed[0]  # what viz decodes (flat data)
     sample(60)  # the loop runs again
     after = _frames(port)[written + 1:]
     assert after and all(not c.enable and c.velocity_mps == 0.0 for c in after)

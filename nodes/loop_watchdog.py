@@ -53,11 +53,13 @@ class LoopWatchdog:
     ``loop.watchdog_stops`` and publishes ``loop_deadline_missed`` (with where the loop is); the loop latches the
     fault when it runs again. Awake time here also leaves out steps in which the loop thread, or a thread that may
     hold the GIL it needs (publisher, main; once a stall passes ``ALL_THREADS_AFTER_S``, any thread of the
-    process), waited for a CPU (``ThreadSched``): on a loaded host a runnable thread
-    the scheduler does not run is the host's stall, as a frozen VM is; a loop stuck in code or blocked in a call
-    is caught. The statistics are read only while the beat stands still (six system calls a step, each a GIL
-    hand-over the loop would wait for). It needs the GIL like any Python thread: a loop stuck in C code holding it
-    stalls this too, and the firmware's command timeout is the stop below (docs/control-loop.md)."""
+    process), waited for a CPU (``ThreadSched``): on a loaded host a runnable thread the scheduler does not run is
+    the host's stall, as a frozen VM is, and so is the hypervisor's steal from the loop thread's CPU meanwhile (a
+    thread asleep on a stolen virtual CPU cannot wake; seen beside a busy VM: 60 ms, no thread of the process
+    ran); a loop stuck in code or blocked in a call is caught. The statistics are read only while the beat stands
+    still (a few system calls a step, each a GIL hand-over the loop would wait for). It needs the GIL like any
+    Python thread: a loop stuck in C code holding it stalls this too, and the firmware's command timeout is the
+    stop below (docs/control-loop.md)."""
 
     def __init__(self, loop: Any, deadline_s: float, fifo_priority: int | None = None) -> None:
         self.loop, self.deadline_s, self.fifo_priority = loop, deadline_s, fifo_priority
@@ -80,7 +82,9 @@ class LoopWatchdog:
         ran_before: dict[object, int] = {}
         own_tid = threading.get_native_id()
         first_ran: dict[object, int] = {}  # each thread's run time when this stall was first seen (the report's)
-        steal_at_start = 0
+        steal_at_start: list[int] = []
+        steal_before: list[int] = []
+        stolen_s = 0.0  # the hypervisor's steal from the loop thread's CPU during this stall
         last_beat, last_s = loop.beat, self.clock.now(time.monotonic())
         stuck_s = queued_s = 0.0
         fired = False
@@ -93,10 +97,14 @@ class LoopWatchdog:
                 last_beat, stuck_s, queued_s, fired = beat, 0.0, 0.0, False
                 ran_before.clear()
                 first_ran.clear()
+                stolen_s, steal_before = 0.0, []
                 continue
+            steal = cpu_steal_ticks()
             if not ran_before:
-                steal_at_start = host_steal_ticks()
+                steal_at_start = steal_before = steal
             reads = {name: sched[name].read(tid()) for name, tid in threads.items()}
+            stolen_s += stolen_from(sched["loop"].cpu, steal_before, steal)
+            steal_before = steal
             if stuck_s + queued_s >= ALL_THREADS_AFTER_S:  # a stall, not jitter: any thread may hold the GIL
                 for tid in process_thread_ids(own_tid, others):
                     reads[tid] = others.setdefault(tid, ThreadSched()).read(tid)
@@ -108,17 +116,18 @@ class LoopWatchdog:
                 queued_s += step_s
             else:
                 stuck_s += step_s
-            if not fired and stuck_s > self.deadline_s and not loop.stop_requested:
+            if not fired and stuck_s - min(stolen_s, stuck_s) > self.deadline_s and not loop.stop_requested:
                 if loop.port.is_open:
                     loop.port.write(frame)
                 fired = True
                 loop.watchdog_stops += 1
                 self._report(stuck_s, queued_s, stall_threads(first_ran, ran_before, reads, threads),
-                             (host_steal_ticks() - steal_at_start) * 1000 // CLOCK_TICKS_PER_S)
+                             (sum(steal) - sum(steal_at_start)) * 1000 // CLOCK_TICKS_PER_S, stolen_s)
         for q in (*sched.values(), *others.values()):
             q.close()
 
-    def _report(self, stuck_s: float, queued_s: float, threads: dict[str, str], steal_ms: int) -> None:
+    def _report(self, stuck_s: float, queued_s: float, threads: dict[str, str], steal_ms: int,
+                loop_cpu_stolen_s: float) -> None:
         """Onto the bus now, from this thread (a deque append is atomic): recorded even if the loop never returns;
         with where the loop is (its innermost frames), how long it waited for a CPU meanwhile, what each thread did
         during the stall and the hypervisor's steal from this machine's CPUs (what an engineer needs to tell a
@@ -137,7 +146,7 @@ class LoopWatchdog:
             data={"watchdog_stops": self.loop.watchdog_stops, "stuck_ms": round(stuck_s * 1000, 1),
                   "queued_ms": round(queued_s * 1000, 1), "where": where,
                   "threads": "; ".join(f"{name}: {what}" for name, what in threads.items()),
-                  "host_steal_ms": steal_ms}))
+                  "host_steal_ms": steal_ms, "loop_cpu_steal_ms": round(loop_cpu_stolen_s * 1000)}))
         outbox.wake()
 
     def stop(self) -> None:
@@ -148,13 +157,21 @@ class LoopWatchdog:
 CLOCK_TICKS_PER_S = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
-def host_steal_ticks() -> int:
-    """The hypervisor's steal from all of this machine's CPUs so far (``/proc/stat``, clock ticks); 0 unknown."""
+def cpu_steal_ticks() -> list[int]:
+    """The hypervisor's steal from each of this machine's CPUs so far (``/proc/stat``, clock ticks); [] unknown."""
     try:
         with open("/proc/stat", "rb") as f:
-            return int(f.readline().split()[8])
+            lines = f.read().split(b"\n")
+        return [int(line.split()[8]) for line in lines[1:] if line[:3] == b"cpu"]
     except (OSError, ValueError, IndexError):
-        return 0
+        return []
+
+
+def stolen_from(cpu: int | None, before: list[int], now: list[int]) -> float:
+    """Seconds the hypervisor stole from ``cpu`` between two ``cpu_steal_ticks`` readings (0 where unknown)."""
+    if cpu is None or cpu >= len(before) or cpu >= len(now):
+        return 0.0
+    return max(0, now[cpu] - before[cpu]) / CLOCK_TICKS_PER_S
 
 
 def thread_name(key: object, names: dict[str, Any]) -> str:
@@ -197,6 +214,8 @@ class ThreadSched:
     def __init__(self) -> None:
         self._fds: tuple[int, int] | None = None
         self._tid: int | None = None
+        self.cpu: int | None = None
+        """The CPU the thread last ran on (at the last ``read``): a stolen virtual CPU stalls a thread asleep on it."""
 
     def read(self, tid: int | None) -> tuple[str, int]:
         """(state letter, nanoseconds on a CPU) of thread ``tid``; ("?", 0) where the kernel does not say."""
@@ -215,7 +234,9 @@ class ThreadSched:
         try:
             stat = os.pread(self._fds[0], 512, 0)
             ran = os.pread(self._fds[1], 64, 0).split()[0]
-            return stat[stat.rindex(b")") + 2:][:1].decode(), int(ran)
+            fields = stat[stat.rindex(b")") + 2:].split()
+            self.cpu = int(fields[36]) if len(fields) > 36 else None
+            return fields[0].decode(), int(ran)
         except (OSError, ValueError, IndexError):
             return "?", 0
 

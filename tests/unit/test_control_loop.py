@@ -5,11 +5,13 @@ tests/integration/test_session.py and others.)"""
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import pytest
 from magrehab.app.session import SessionLauncher, SessionOptions
 from magrehab.contracts import messages as bus
 from magrehab.contracts.keys import SessionKeys
@@ -21,11 +23,13 @@ from magrehab.estimation.estimator import DualEstimator
 from magrehab.nodes.control_loop import ControlLoop
 from magrehab.nodes.loop_outbox import Outbox
 from magrehab.nodes.loop_watchdog import (
+    CLOCK_TICKS_PER_S,
     LoopWatchdog,
     ThreadSched,
-    host_steal_ticks,
+    cpu_steal_ticks,
     process_thread_ids,
     stall_threads,
+    stolen_from,
     waiting_for_a_cpu,
 )
 from magrehab.scheduler.protocol_file import load_protocol
@@ -165,7 +169,16 @@ def test_a_stall_report_names_the_threads_that_ran_in_it_with_a_python_thread_s_
     ((name, text),) = out.items()
     assert name.endswith(f"/{me}")
     assert text.startswith("R ran 40.0 ms at ") and "test_a_stall_report" in text
-    assert host_steal_ticks() >= 0
+
+
+def test_steal_is_read_per_cpu_and_only_the_loop_cpu_s_counts() -> None:
+    """A stolen virtual CPU stalls a thread asleep on it (its timer cannot fire): the watchdog leaves that out."""
+    steal = cpu_steal_ticks()
+    assert len(steal) == os.cpu_count() and all(t >= 0 for t in steal)
+    tick = 1 / CLOCK_TICKS_PER_S
+    assert stolen_from(1, [5, 7], [5, 12]) == pytest.approx(5 * tick)
+    assert stolen_from(0, [5, 7], [5, 12]) == 0.0  # another CPU's steal says nothing of the loop's
+    assert stolen_from(None, [5, 7], [5, 12]) == stolen_from(3, [5, 7], [5, 12]) == stolen_from(0, [], [1]) == 0.0
 
 
 def test_thread_sched_reads_the_state_and_run_time_of_a_thread() -> None:
@@ -176,6 +189,7 @@ def test_thread_sched_reads_the_state_and_run_time_of_a_thread() -> None:
     sum(range(2_000_000))
     state2, ran2 = sched.read(tid)
     assert state == state2 == "R" and 0 < ran <= ran2
+    assert sched.cpu is not None and 0 <= sched.cpu < (os.cpu_count() or 1)
     assert sched.read(None) == ("?", 0) and sched.read(2**22 + 12345) == ("?", 0)
     sched.close()
 

@@ -128,9 +128,23 @@ class LoopPort:
         return data
 
     def write(self, frame: bytes) -> bool:
+        """Write one frame: one ``os.write`` on the port's descriptor when it takes the whole frame (the common
+        case: a frame is ~20 bytes), else ``write_all``'s waiting for room; False (and ``broken``) on failure."""
         port = self.port
         if port is None or self.broken:
             return False
+        fd = self.fd
+        if fd is not None:
+            try:
+                n = os.write(fd, frame)
+            except BlockingIOError:
+                n = 0
+            except OSError as e:
+                self.broken = f"write failed: {e}"
+                return False
+            if n == len(frame):
+                return True
+            frame = frame[n:]
         self.broken = try_write(port, frame)
         return not self.broken
 

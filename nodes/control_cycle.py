@@ -133,13 +133,12 @@ class ControlCycle:
         keys, put, sup = self.keys, self.put, self.supervisor
         est = estimate_message(self.estimator.step(estimator_input(self.params, s)))
         out = self.scheduler.step(s.device_time_us * 1e-6, s.x1_m)
-        sp = setpoint_message(s, out)
         step = sup.step(supervisor_input(est, s.flags), SetpointInput(out.velocity_mps, out.done))
         self._last_est = est
         cmd = step.command
         self._command(s.seq, s.device_time_us, cmd.velocity_mps, cmd.enable, now_s)
         put(keys.estimate, est)
-        put(keys.setpoint, sp)
+        put(keys.setpoint, setpoint_message(s, out))  # only the bus needs it: built after the command went out
         for action, from_m in step.scheduler_actions:
             ctl = bus.Control(action=action, from_m=from_m, wall_ns=self._wall_ns(), origin=ORIGIN)  # type: ignore
             self._stopped = self._stopped or action == "stop"

@@ -50,6 +50,9 @@ def summary(results: dict[str, dict]) -> dict[str, object]:
         "closed_loop_latency_ms": {r: _ms(loop.get(r, {}).get("closed_loop")) for r in ("200hz", "1000hz")},
         "closed_loop_latency_isolated_ms": {r: _ms(loop.get(r, {}).get("isolated", {}).get("closed_loop"))
                                             for r in ("200hz", "1000hz")},
+        # The loop's per-sample work paced at the sample period against back to back (what the host adds).
+        "loop_cycle_us": {k: results.get("bench_loop_cycle", {}).get(k) for k in ("back_to_back", "paced_5ms",
+                                                                                   "paced_1ms")},
         "session_cpu_cores": {f"{d}_{r}": loop.get(r, {}).get(d, {}).get("cpu_cores")
                               for r in ("200hz", "1000hz") for d in ("composed", "isolated")},
         "zenoh_roundtrip_ms": {r: _ms(loop.get(r, {}).get("raw_zenoh_3hop")) for r in ("200hz", "1000hz")},

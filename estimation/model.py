@@ -71,11 +71,16 @@ class CouplingForce:
             return None
         target = abs(force_n)
         lo, hi = 0.0, self.peak_offset_m
+        force = self.force
         for _ in range(_PEAK_SEARCH_ITERATIONS):
             mid = 0.5 * (lo + hi)
-            if self.force(mid) < target:
+            if force(mid) < target:
+                if mid == lo:  # a fixed point (~60 halvings): the remaining ones change nothing
+                    break
                 lo = mid
             else:
+                if mid == hi:
+                    break
                 hi = mid
         d = 0.5 * (lo + hi)
         return d if force_n >= 0 else -d

@@ -125,6 +125,8 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
             sp = schedule(t_s, x1)
             protocol_done = protocol_done or sp.done
             step = supervise(supervisor_input(est, msg.flags), SetpointInput(sp.velocity_mps, sp.done))
+            if any(tr.trigger == Trigger.REATTACHED for tr in step.transitions):
+                tracker.reattached(t_s)  # a crossing after this is a new detachment
             for action, from_m in step.scheduler_actions:
                 apply_action(scheduler, action, from_m)  # as the scheduler node does
             command_seq += 1

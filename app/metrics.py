@@ -7,7 +7,7 @@ a simulation run in one process or from a recorded session's truth, so both use 
   last above (a detachment and its recapture are not what an estimator of a coupled platform is judged on);
 * **a true detachment** (episode): from the first sample past the critical offset until the magnets have been
   together again for ``COUPLED_SETTLE_S`` (the armrest swinging over the bottom magnet while recaptured is
-  the same one);
+  the same one), or until the supervisor declared them re-attached: a crossing after that is a new one;
 * **a detection** counts for an episode if it comes at most ``DETECTION_EARLY_S`` before the true crossing
   or at most ``DETECTION_LATE_S`` after the magnets are back together; any other detection is false.
 """
@@ -48,14 +48,20 @@ class CoupledTracker:
     """Feed the truth sample by sample: whether it counts as coupled, and the true detachment episodes."""
 
     critical_offset_m: float
+    reattachments_s: list[float] = field(default_factory=list)
+    """Device times the supervisor declared the magnets re-attached (``reattached`` adds one as it happens)."""
     episodes: list[list] = field(default_factory=list)
     """[true crossing s, last sample past the critical offset s, laser blocked at any time] per episode."""
     last_detached_s: float = -math.inf
 
+    def reattached(self, t_s: float) -> None:
+        self.reattachments_s.append(t_s)
+
     def step(self, t_s: float, true_offset_m: float, laser_blocked: bool) -> bool:
         """True if this sample is a coupled one (counts in ``rmse_coupled_m``)."""
         if abs(true_offset_m) >= self.critical_offset_m:
-            if not self.episodes or self.episodes[-1][1] < t_s - COUPLED_SETTLE_S:
+            last = self.episodes[-1][1] if self.episodes else -math.inf
+            if last < t_s - COUPLED_SETTLE_S or any(last < r < t_s for r in self.reattachments_s):
                 self.episodes.append([t_s, t_s, False])
             self.episodes[-1][1] = t_s
             self.episodes[-1][2] = self.episodes[-1][2] or laser_blocked

@@ -162,7 +162,7 @@ def _estimation(rec: Recording, s: dict[str, np.ndarray], e: dict[str, np.ndarra
     blocked = truth["laser_blocked"][order][pos]
     enc_x1 = s["x1_m"][s_pos]
     t_s = e["device_time_us"] * 1e-6
-    tracker = CoupledTracker(critical_m)
+    tracker = CoupledTracker(critical_m, reattachments_s=list(reattach))
     whole, coupled = RmseAccumulator(), RmseAccumulator()
     coupled_mask = np.zeros(n_est, dtype=bool)
     cols = {f"{f}.{a}": e[f"{f}.{a}_m"] for f in FILTERS for a in ("x1", "x2")}

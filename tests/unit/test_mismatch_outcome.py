@@ -29,3 +29,17 @@ def test_each_episode_gets_the_first_fault_in_its_window() -> None:
     assert first["fault_s"] == 10.01 and first["detected_s"] == 10.3
     assert second["fault_s"] is None and second["detected_s"] is None
     assert match_detachments([[1.0, 1.1, False]], [], [])["detachments"][0]["fault_s"] is None
+
+
+def test_a_crossing_after_a_declared_reattachment_is_a_new_detachment() -> None:
+    from magrehab.app.metrics import CoupledTracker
+
+    def episodes(reattachments_s):
+        tracker = CoupledTracker(0.0035, reattachments_s=list(reattachments_s))
+        for i in range(300):  # apart 1.0-1.2 s and again 1.8-1.9 s: within COUPLED_SETTLE_S of each other
+            t = i * 0.01
+            tracker.step(t, 0.01 if 1.0 <= t < 1.2 or 1.8 <= t < 1.9 else 0.0, False)
+        return [round(e[0], 2) for e in tracker.episodes]
+
+    assert episodes([]) == [1.0]  # recaptured and swinging back over the magnet: the same one
+    assert episodes([1.5]) == [1.0, 1.8]  # re-attached, then parted again: two

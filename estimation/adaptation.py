@@ -8,7 +8,7 @@ four slow parameters matter to the estimates:
 - coupling strength (a gain on the force law, so on the peak force): the laser's offset against the bottom
   magnet's force balance (reverse regression, offset on force: unbiased by the laser's noise); while coupled,
   moving and the force below half the peak; and never below what the coupling has been seen to hold (the
-  peak is at least the largest force transmitted while coupled, less the read-out noise); bounds 0.6–1.4 ×.
+  peak is at least the largest force held); bounds 0.6–1.4 ×.
 - friction level (Coulomb + Stribeck magnitude, the hand's normal load included): the sensorless filter's
   disturbance force against the direction of motion; while coupled and moving; bounds 0.3–3 ×.
 - hand load (top mass): from the friction level, read as the normal load (the friction coefficients taken
@@ -58,9 +58,12 @@ class AdaptationTuning:
     gain_prior_readings: float = 50.0  # the prior's worth, in laser readings at 1 N of force
     # The small-offset regression only holds below this fraction of the model's peak force.
     gain_force_fraction: float = 0.5
-    # A held force counts for this much of the peak (the force balance's read-out noise is ~5 %), and only the
-    # least of it over this window counts (a single noisy reading is not a held force; a spasm rises in ~70 ms).
-    held_force_margin: float = 0.95
+    # The peak is at least the force held, and only the least of it over this window counts (a single noisy
+    # reading is not a held force; a spasm rises in ~70 ms). That least of 3 reads ~5 % low (the force
+    # balance's read-out noise), so it counts × 1.05: the force held itself. At 0.95 the believed peak sat
+    # below the force a stronger coupling held, and the sensorless filter slid past its peak onto the parted
+    # branch (plate × 0.9 holding a 19 N spasm: 5.6 mm of x2 error, coupled x2 0.66 × the follow baseline).
+    held_force_margin: float = 1.05
     held_force_window_samples: int = 3
     # Friction level and hand load: bounds; "moving" is |v| above this (the Stribeck regime, not sticking).
     friction_bounds: tuple[float, float] = (0.3, 3.0)

@@ -33,8 +33,10 @@ def test_a_held_force_raises_the_believed_peak_but_one_noisy_reading_does_not():
     assert a.coupling_gain == 1.0
     for _ in range(3):  # a stronger-than-modelled coupling holding 1.2 × the model's peak
         a.on_force(-1.2 * fp)
-    assert a.coupling_gain == pytest.approx(0.95 * 1.2)
-    assert a.model().peak_force_n == pytest.approx(0.95 * 1.2 * fp)
+    margin = a.tuning.held_force_margin  # the peak is at least the force held: above it, not at it
+    assert margin > 1.0
+    assert a.coupling_gain == pytest.approx(margin * 1.2)
+    assert a.model().peak_force_n == pytest.approx(margin * 1.2 * fp)
     for _ in range(3):
         a.on_force(3.0 * fp)
     assert a.coupling_gain == a.tuning.gain_bounds[1]  # bounded

@@ -82,7 +82,15 @@ COUPLED_GATE_M = 0.03
 left to the robust fit and its inlier cut, which are symmetric about the model: a tight gate about x1 (1 cm)
 kept more outliers on the x1 side of an offset top magnet, shrank the offsets and put Kd +5–10 % high."""
 FORCE_FRACTION = 0.8
-"""Readings whose transmitted force exceeds this fraction of the file's peak are left out (near parting)."""
+"""Readings whose transmitted force exceeds this fraction of the fitted peak are left out (near parting)."""
+FORCE_CUT_ITERATIONS = 3
+PARTING_RUN = 3
+"""This many laser readings out of the coupled gate within PARTING_WINDOW_S: a parting (outliers seldom
+leave the gate: they spread ±3 cm about the top magnet; a parted armrest stays out for tenths of a second)."""
+PARTING_WINDOW_S = 0.3
+PARTING_MARGIN_S = 2.0
+"""Readings this close to a parting are left out: the force builds to the peak over ~1 s before, and the
+recapture settles over ~1 s after."""
 SMOOTH_S = 0.1
 """Savitzky–Golay window for x1's velocity/acceleration and the force (long enough for 37 µm counts)."""
 MOVING_MPS = 0.005
@@ -240,6 +248,28 @@ def _fit_mixture(fun: Any, x0: np.ndarray, n_params: int, window_m: float
                                                                  "outlier_fraction": outlier_fraction}
 
 
+def _near_partings(t_s: np.ndarray, out_of_gate: np.ndarray) -> np.ndarray:
+    """Readings within PARTING_MARGIN_S of a parting: PARTING_RUN or more readings out of the coupled gate
+    within PARTING_WINDOW_S of each other (a lone outlier is not one).
+
+    Around a parting the offset passes the attached branch's reach (the force at the peak, the magnets
+    apart, the recapture): inside the gate those readings sit farther from x1 than any force on the
+    attached branch explains, and pulled Kd low (−1.6 % ± 0.6 over 30 noise draws of one session with
+    a parting; −0.4 ± 0.6 without it)."""
+    bad = np.flatnonzero(out_of_gate)
+    if len(bad) < PARTING_RUN:
+        return np.zeros(len(t_s), dtype=bool)
+    tb = t_s[bad]
+    count = (np.searchsorted(tb, tb + PARTING_WINDOW_S, side="right")
+             - np.searchsorted(tb, tb - PARTING_WINDOW_S, side="left"))
+    partings = tb[count >= PARTING_RUN]
+    if not len(partings):
+        return np.zeros(len(t_s), dtype=bool)
+    j = np.clip(np.searchsorted(partings, t_s), 1, len(partings))
+    nearest = np.minimum(np.abs(t_s - partings[j - 1]), np.abs(t_s - partings[np.minimum(j, len(partings) - 1)]))
+    return nearest < PARTING_MARGIN_S
+
+
 def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> CalibrationResult:
     """Identify Kd and the travel per revolution from recordings made with the laser."""
     if not inputs:
@@ -262,28 +292,42 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     d_grid = np.linspace(-coupling.peak_offset_m, coupling.peak_offset_m, 2001)
     f_grid = np.array([coupling.force(float(d)) for d in d_grid])
     x1l, v1l, fl, x2l = [], [], [], []
+    parted_s = 0.0
     for p in preps:
         i = p.laser_idx
         ftr = p.force[i] - m1 * p.a1[i] - b1 * p.v1[i]
-        ok = (np.abs(p.x2_laser - p.x1[i]) < COUPLED_GATE_M) & (np.abs(ftr) < FORCE_FRACTION * coupling.peak_force_n)
-        x1l.append(p.x1[i][ok])
-        v1l.append(p.v1[i][ok])
-        fl.append(ftr[ok])
-        x2l.append(p.x2_laser[ok])
-    x1c, v1c, fc, x2c = (np.concatenate(z) for z in (x1l, v1l, fl, x2l))
-    if len(x2c) < MIN_LASER_READINGS:
-        raise UserInputError(f"{inputs[0].name}: {len(x2c)} laser readings while coupled, at least "
-                             f"{MIN_LASER_READINGS} needed")
+        near = np.abs(p.x2_laser - p.x1[i]) < COUPLED_GATE_M
+        keep = near & ~_near_partings(p.t[i], ~near)
+        parted_s += float(np.sum(near & ~keep)) / params.laser.rate_hz
+        x1l.append(p.x1[i][keep])
+        v1l.append(p.v1[i][keep])
+        fl.append(ftr[keep])
+        x2l.append(p.x2_laser[keep])
+    x1a, v1a, fa, x2a = (np.concatenate(z) for z in (x1l, v1l, fl, x2l))
 
     def offset(force_n: np.ndarray, gain: float) -> np.ndarray:
         return np.interp(force_n / gain, f_grid, d_grid)
 
-    def laser_res(q2: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-        s, k, tau = q2
-        r = s * x1c - offset(fc, k) - tau * v1c - x2c
-        return r if mask is None else r[mask]
+    # Near the peak the attached branch is steep and a parting begins: readings above FORCE_FRACTION of the
+    # peak are left out, the peak being the fitted coupling's (the file's first, then the fit's: a 0.7 × Kd
+    # platform's peak is 0.7 × the file's, and its readings at 0.8-1.0 of the true peak are partings).
+    gain = 1.0
+    for _ in range(FORCE_CUT_ITERATIONS):
+        ok = np.abs(fa) < FORCE_FRACTION * gain * coupling.peak_force_n
+        x1c, v1c, fc, x2c = x1a[ok], v1a[ok], fa[ok], x2a[ok]
+        if len(x2c) < MIN_LASER_READINGS:
+            raise UserInputError(f"{inputs[0].name}: {len(x2c)} laser readings while coupled, at least "
+                                 f"{MIN_LASER_READINGS} needed")
 
-    q2, q2s, res, noise = _fit_mixture(laser_res, np.array([1.0, 1.0, 0.0]), 3, COUPLED_GATE_M)
+        def laser_res(q2: np.ndarray, mask: np.ndarray | None, x1c=x1c, v1c=v1c, fc=fc, x2c=x2c) -> np.ndarray:
+            s, k, tau = q2
+            r = s * x1c - offset(fc, k) - tau * v1c - x2c
+            return r if mask is None else r[mask]
+
+        q2, q2s, res, noise = _fit_mixture(laser_res, np.array([1.0, gain, 0.0]), 3, COUPLED_GATE_M)
+        if not 0.5 < q2[1] < 2.0 or abs(q2[1] / gain - 1.0) < 0.02:
+            break
+        gain = float(q2[1])
     travel = params.drive.travel_per_rev_m
     kd = params.magnet.energy_constant_n_per_m2
     result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
@@ -302,7 +346,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     _fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
     result.laser_readings = len(res)
-    result.extra.update({"laser_lag_s": float(q2[2]), **noise})
+    result.extra.update({"laser_lag_s": float(q2[2]), "parted_s": parted_s, **noise})
     return result
 
 

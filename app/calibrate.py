@@ -167,6 +167,7 @@ class _Prepared:
     v1: np.ndarray
     a1: np.ndarray
     force: np.ndarray
+    force_raw: np.ndarray
     laser_idx: np.ndarray
     x2_laser: np.ndarray
 
@@ -191,7 +192,7 @@ def _prepare(inp: CalibrationInput, params: PlatformParams) -> _Prepared:
     new = np.r_[True, np.diff(seq) != 0] & s["laser_valid"].astype(bool)
     idx = np.flatnonzero(new)
     x2 = params.laser.position_m + s["laser_range_m"].astype(float)[idx]
-    return _Prepared(t, x1, v1, a1, force, idx, x2)
+    return _Prepared(t, x1, v1, a1, force, s["motor_force_n"].astype(float), idx, x2)
 
 
 def _fit(fun: Any, x0: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -333,21 +334,127 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
     if float(np.std(fc)) < MIN_FORCE_SPREAD_N:  # the others stand: travel and laser noise need no push
         result.refused.append(f"{inputs[0].name}: transmitted force spread {np.std(fc):.2f} N, at least "
-                              f"{MIN_FORCE_SPREAD_N} N is needed to identify Kd: not written (the participant "
-                              "pushes and pulls on the armrest: protocols/calibration.toml)")
-    elif q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA:
-        result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
+                              f"{MIN_FORCE_SPREAD_N} N is needed to identify Kd: not written "
+                              "(run protocols/calibration.toml)")
     else:
-        result.refused.append(
-            f"{inputs[0].name}: the coupling strength Kd is not excited (gain {q2[1]:.3g} ± {q2s[1]:.2g} × the "
-            f"file's, σ ≤ {KD_MAX_REL_SIGMA:.0%} needed): not written; give more recordings of "
-            "protocols/calibration.toml, the participant pushing and pulling on the armrest")
+        stuck = _fit_stuck(preps, params, float(q2[0]), float(q2[1]), float(q2s[1]))
+        result.extra["stuck_runs"] = stuck[2]
+        result.extra["laser_gain"] = {"value": float(q2[1]), "uncertainty": float(q2s[1])}
+        if stuck[2] >= STICK_MIN_RUNS and stuck[1] / stuck[0] < KD_MAX_REL_SIGMA:
+            result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(stuck[0] * kd, stuck[1] * kd, kd)
+        elif q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA:
+            result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd),
+                                                                            kd)
+        else:
+            result.refused.append(
+                f"{inputs[0].name}: the coupling strength Kd is not excited ({stuck[2]} stuck phases, at least "
+                f"{STICK_MIN_RUNS} needed; laser gain {q2[1]:.3g} ± {q2s[1]:.2g} × the file's, σ ≤ "
+                f"{KD_MAX_REL_SIGMA:.0%} needed): not written; run protocols/calibration.toml (its reversals)")
     _laser_noise(params, noise, float(len(x2c)), result)
     _fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
     result.laser_readings = len(res)
     result.extra.update({"laser_lag_s": float(q2[2]), "parted_s": parted_s, **noise})
     return result
+
+
+STICK_MIN_SPEED_MPS = 0.002
+"""Below this the force's rate (SG slope over 50 ms, ~3 N/s of noise) cannot tell K·v1 (8 N/s at 2 mm/s)."""
+STICK_WINDOWS = (0.3, 0.25, 0.2, 0.2)
+"""A sample is stuck while its force rate is within this fraction of K·v1 (the fit's K: the window narrows
+as the fit converges). Where the top slips, the rate is the push's and the slip's, seldom K·v1 for long."""
+STICK_START_WINDOW = 0.15
+STICK_GRID = np.exp(np.linspace(math.log(0.5), math.log(2.0), 29))
+"""Gains tried for the start (the laser's estimate weighs in): the one with the most stuck samples."""
+STICK_MIN_RUN = 8
+"""Samples in a stuck run (40 ms), after STICK_TRIM at each end (where stick and slip meet)."""
+STICK_TRIM = 2
+STICK_MIN_SPAN_M = 1e-4
+"""x1 must travel this much over a run (3 counts): the slope is over x1."""
+STICK_MIN_RUNS = 3
+STICK_FORCE_FRACTION = 0.6
+
+
+def _fit_stuck(preps: list[_Prepared], params: PlatformParams, scale: float, laser_gain: float,
+               laser_sigma: float) -> tuple[float, float, int]:
+    """Kd from the phases where static friction holds the top magnet (eq. 3 at v2 = 0): x2 is then fixed,
+    so the transmitted force (eq. 6's balance, ``f_motor − m1·a1 − b1·v1``) follows the encoder exactly along
+    eq. 2: ``F = k·F_file(s·x1 − c)``, one ``c`` per phase, whatever the hand and friction do. A stuck phase
+    is found from what is recorded: the force's rate equals the coupling's slope times v1 (the top at rest).
+    It comes at every reversal and whenever the push holds the armrest against a slow stroke: 5-30 phases of
+    40-700 ms in 2 minutes, each giving k to a few %, from the 0.1 N force read-out, not the mm laser.
+
+    Returns (k relative to the file's, its σ, phases). σ: the per-phase gains' weighted scatter (Birge ratio
+    ≥ 1) on top of their own σ; phases more than 4 σ from the weighted median are left out."""
+    from scipy.optimize import least_squares
+    from scipy.signal import savgol_filter
+
+    coupling = CouplingForce.from_params(params)
+    d_grid = np.linspace(-coupling.peak_offset_m, coupling.peak_offset_m, 4001)
+    f_grid = np.array([coupling.force(float(d)) for d in d_grid])
+    slope_grid = np.gradient(f_grid, d_grid)
+    m1, b1 = params.mass.bottom_kg, params.friction.bottom_viscous_ns_per_m
+    data = []
+    for p in preps:
+        dt = float(np.median(np.diff(p.t)))
+        ftr = p.force_raw - m1 * p.a1 - b1 * p.v1
+        win = max(5, round(0.05 / dt) | 1)
+        data.append((p, ftr, savgol_filter(ftr, win, 1, deriv=1, delta=dt)))
+
+    def runs_for(k: float, window: float) -> list[tuple[int, int, int]]:
+        out = []
+        for n, (p, ftr, fdot) in enumerate(data):
+            slope = k * np.interp(np.interp(ftr / k, f_grid, d_grid), d_grid, slope_grid)
+            rate = slope * p.v1 * scale
+            ok = ((np.abs(p.v1) > STICK_MIN_SPEED_MPS) & (np.abs(fdot - rate) < window * np.abs(rate))
+                  & (np.abs(ftr) < STICK_FORCE_FRACTION * k * coupling.peak_force_n))
+            idx = np.flatnonzero(ok)
+            if len(idx) < 2:
+                continue
+            starts, ends = idx[np.r_[True, np.diff(idx) > 1]], idx[np.r_[np.diff(idx) > 1, True]]
+            for a, b in zip(starts + STICK_TRIM, ends - STICK_TRIM, strict=True):
+                if b - a + 1 >= STICK_MIN_RUN and np.ptp(p.x1[a:b + 1]) > STICK_MIN_SPAN_M:
+                    out.append((n, int(a), int(b)))
+        return out
+
+    prior = max(laser_sigma, 0.1)
+    score = [sum(b - a + 1 for _, a, b in runs_for(float(g), STICK_START_WINDOW))
+             * math.exp(-0.5 * ((g - laser_gain) / prior) ** 2) for g in STICK_GRID]
+    k = float(STICK_GRID[int(np.argmax(score))])
+    gains: list[tuple[float, float]] = []
+    for window in STICK_WINDOWS:
+        runs = runs_for(k, window)
+        gains = []
+        for n, a, b in runs:
+            p, ftr, _ = data[n]
+            x, f = scale * p.x1[a:b + 1], ftr[a:b + 1]
+            c0 = float(np.mean(x - np.interp(f / k, f_grid, d_grid)))
+
+            def res(q: np.ndarray, x=x, f=f) -> np.ndarray:
+                return q[0] * np.interp(x - q[1], d_grid, f_grid) - f
+
+            fit = least_squares(res, np.array([k, c0]), loss="soft_l1", f_scale=0.3, x_scale="jac")
+            dof = max(len(f) - 2, 1)
+            cov = np.linalg.pinv(fit.jac.T @ fit.jac) * float(fit.fun @ fit.fun) / dof
+            sd = math.sqrt(max(float(cov[0, 0]), 0.0))
+            if fit.x[0] > 0 and sd > 0:
+                gains.append((float(fit.x[0]), sd))
+        if len(gains) < STICK_MIN_RUNS:
+            return k, math.inf, len(gains)
+        g = np.array(gains)
+        med = _weighted_median(g[:, 0], 1.0 / g[:, 1] ** 2)
+        keep = np.abs(g[:, 0] - med) < 4.0 * g[:, 1]
+        g = g[keep] if keep.sum() >= STICK_MIN_RUNS else g
+        w = 1.0 / g[:, 1] ** 2
+        k = float(np.sum(w * g[:, 0]) / np.sum(w))
+    chi2 = float(np.sum(w * (g[:, 0] - k) ** 2)) / max(len(g) - 1, 1)
+    return k, math.sqrt(1.0 / float(np.sum(w))) * max(1.0, math.sqrt(chi2)), len(g)
+
+
+def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
+    order = np.argsort(x)
+    c = np.cumsum(w[order])
+    return float(x[order][np.searchsorted(c, 0.5 * c[-1])])
 
 
 def _laser_noise(params: PlatformParams, noise: dict[str, float], readings: float, result: CalibrationResult) -> None:

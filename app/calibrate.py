@@ -3,60 +3,45 @@
 Only what a real platform records is used: the encoder's counts (x1 at the platform file's scale), the laser's
 range while valid (x2), the motor's force reading; never a simulator's truth entities.
 
-The laser fit is maximum likelihood under the laser's own noise model (scipy.optimize.least_squares, EM
-weights): Gaussian readings plus a fraction of outliers spread over the coupled gate; σ and the fraction are
-estimated. Uncertainties from the Jacobian at the solution, cov = inv(JᵀWJ)·s².
+**Travel per revolution, laser lag and noise: laser against encoder** (eqs 1–2 and 6), every new valid laser
+reading while coupled: ``x2_laser = s·x1_enc − D(F/k) − τ·v1``, with F the transmitted force of the bottom
+magnet's balance (eq. 6: ``f_motor − m1·a1 − b1·v1``; v1, a1 from the encoder by a Savitzky–Golay filter),
+D(·) the inverse of eq. 2 on its attached branch, k the coupling gain relative to the file's (Kd enters eq. 2
+as a factor), τ the laser's lag; the mount is the file's ``laser.position_m``. Maximum likelihood under the
+laser's own noise model (least_squares, EM weights: Gaussian readings plus outliers even over the coupled
+gate; σ and the fraction estimated, reported as comments: REPORTED_ONLY_KEYS). σ from the weighted
+Jacobian. Readings within 2 s of a parting (a run of readings out of the gate) and above 0.8 of the fitted
+peak are left out: inside the gate they sit farther from x1 than the attached branch explains, and pulled k
+low. s is known to ~0.01 %. k from the offsets is information-poor: F/K ≈ 0.2–0.6 mm against 2–5 mm per
+reading gives σ(k) 4–15 % at 2 mm and 10–45 % at 5 mm from 2 minutes; it is the start and the fallback.
 
-**Laser against encoder through the coupling** (eqs 1–2 and 6), every new valid laser reading while coupled:
-``x2_laser = s·x1_enc − D(F/k) − τ·v1``, with F the transmitted force of the bottom magnet's balance
-(eq. 6: ``f_motor − m1·a1 − b1·v1``; v1, a1 from the encoder by a Savitzky–Golay filter), D(·) the inverse
-of eq. 2 on its attached branch, k the coupling gain relative to the file's (Kd enters eq. 2 as a factor),
-τ the laser's lag; the laser's mount is the file's ``laser.position_m`` (an offset fitted along with the
-scale trades against it: ±0.4 mm at mid-rail from 2 min of 2 mm noise, more than the 0.15 mm the estimate
-needs). Gives ``drive.travel_per_rev_m`` (= s × the file's) and
-``magnet.energy_constant_n_per_m2`` (= k × the file's). The offset regresses on the force (not the force on
-the noisy offset), so the laser's noise does not bias k.
+**Kd: the stuck phases** (``_fit_stuck``). While static friction (eq. 3 at v2 = 0) holds the top magnet, x2
+is fixed and the transmitted force follows the encoder along eq. 2, ``F = k·F_file(s·x1 − c)``, whatever the
+hand and friction do: at every reversal and whenever the push holds the armrest against a slow stroke. A
+phase is found from the samples: the force's rate equals the coupling's slope times v1. Each phase (40–700 ms)
+gives k to a few % from the 0.1 N force read-out; 2–20 phases per 2-minute session (`calibrate` refuses Kd
+below 3). No laser noise enters, so 5 mm lasers with 10 % outliers do as well as 2 mm ones. On a real
+platform a compliant belt between motor and slider would add in series (both methods see it).
 
 **Friction level** (eq. 3 with eq. 7's top-magnet balance), per recording, every sample while moving:
 ``F − m_top·a1 = f·friction(v1) + b·v1 + c``; ``f`` scales ``friction.top_kinetic_coeff`` and
 ``top_static_coeff`` together (below the Stribeck velocity they cannot be told apart; the file's hand load
-stands for the participant's normal load), ``b`` takes the arm's damping. Per-recording values are combined by
-inverse variance and reported only when known to 15 %: a pushing participant's push is noise here, so
-friction needs a recording with the participant relaxed (protocols/calibration.toml). On the non-stop
-5-34 RPM protocol a simulated relaxed participant read 9.6 % high (1 % on the former 10-30 RPM one with
-dwells): not understood yet.
+stands for the participant's), ``b`` takes the arm's damping. Reported only when known to 15 % from a
+recording with the participant relaxed. On the non-stop 5-34 RPM protocol a simulated relaxed participant
+read 9.6 % high (1 % on the former 10-30 RPM one with dwells): not understood yet.
 
-Not identified: the masses. A push of a few N next to the inertia of 0.5 kg at 0.2 m/s² (0.1 N) hides them
-in a pushing session; in a relaxed one, the whole drive's balance ``f − b1·v1 = M·a1 + friction(v1) + b·v1``
-gave M 9–28 % low against a simulated truth (friction by eq. 3's shape or binned by speed): at the patients'
-0.2 m/s² the 0.36 N of inertia is below what the top magnet's stick-slip at the ramps leaves unexplained.
-The file's masses are kept and the text output says so.
+**Not identified: the masses.** In a stuck phase m2 does not enter, and m1·a1 (≤ 0.1 N at the patients'
+0.2 m/s², constant over a phase) trades with the phase's own c; while moving, a push of a few N hides the
+0.36 N of inertia, and relaxed the top magnet's stick-slip at the ramps leaves more than that unexplained
+(M came out 9–28 % low). The file's masses are kept and the text output says so.
 
-**The laser's noise model** (σ and outlier fraction of the same fit, ``laser.noise_m`` and
-``laser.outlier_probability``) is reported, and written to FILE only as comments (REPORTED_ONLY_KEYS says
-why).
-
-**What limits Kd** is the information, not the fit: Kd is read from the coupled offset, F/K ≈ 0.2–0.6 mm
-under 2–3 N of friction and push against the laser's 2 mm per reading, so σ(Kd)/Kd ≈ σ_laser·K / (F_rms·√N)
-≈ 3–15 % from one 2-minute session (N ≈ 3900; more for stiffer couplings, weaker pushes, noisier lasers).
-Within the patient limits (0.05 m/s, 0.2 m/s²) the motor adds little: the transmitted force is the top
-magnet's friction (≈ its static level at every permitted speed) plus the push; inertia is < 0.6 N. What the
-protocol can do is keep that force there: strokes that never stop (a dwell's force was 0.8 N RMS against
-2 N in strokes), and speeds from 5 to 34 RPM so the laser's lag (τ·v1) is told from the friction-driven
-offset (τ free costs 15–25 % of σ). On the same participants that lowered σ by 0–30 %.
-Unseen sessions of this protocol (write_mismatch_family seeds 2026, 8128; 120 s): Kd accepted in 5 of 10, 4 of
-them within 10 % (−2.4, −3.0, −5.5, −8.1 %; one −11.1 % = 1.7 σ), refused at σ 10–42 % in 5 (the 3.5–5 mm
-lasers, a stiff Kd × 1.3 coupling); travel within 0.02 % in all; coupled x2 with the calibration ≤ 0.092 mm.
-Above 10 % Kd is not written and the one line saying so goes to stderr; the rest (travel, laser noise,
-friction) stands. Within 10 % at 2 σ needs σ ≤ 5 %: give ``calibrate`` more pushing recordings (σ falls as
-1/√n); the text output says how many.
-
-k is read as a stiffness (small offsets): a plate other than the file's ``magnet.separation_m`` changes the
-stiffness and the peak differently (d × 0.9: stiffness × 1.42, peak × 1.26), which a Kd cannot hold, and
-2 minutes of offsets ≤ 1 mm do not tell d from Kd. Measure the plate and set it in the platform file first.
+k is read as a stiffness: a plate other than the file's ``magnet.separation_m`` changes the stiffness and the
+peak differently (d × 0.9: stiffness × 1.42, peak × 1.26), which a Kd cannot hold. Measure the plate first.
 
 A recording that cannot be calibrated from is refused in one line (UserInputError → exit 2): no laser, too
-little motion, too few coupled readings. Too small a range of transmitted force refuses Kd alone.
+little motion, too few coupled readings. A parameter the recordings do not excite (no force read-out: the
+force spread; fewer than 3 stuck phases and the laser's k above 10 %) is refused in one line on stderr and
+not written; the rest stands.
 """
 
 from __future__ import annotations
@@ -566,6 +551,6 @@ def render_text(result: CalibrationResult) -> None:
         rel = kd.uncertainty / kd.value
         more = math.ceil((rel / KD_WANTED_REL_SIGMA) ** 2 - 1)
         print(f"Kd known to ±{rel * 100:.1f} % (1 σ): within 10 % needs ±{KD_WANTED_REL_SIGMA * 100:.0f} %; add about "
-              f"{more} more pushing recording(s) of protocols/calibration.toml (σ falls as 1/√n)")
-    print("masses not identified: at the patient acceleration limit their inertia is below the friction's "
-          "uncertainty (the file's values are kept)")
+              f"{more} more recording(s) of protocols/calibration.toml (σ falls as 1/√n)")
+    print("masses not identified: at the patient acceleration limit their inertia is below the force read-out's "
+          "and the friction's uncertainty (the file's values are kept)")

@@ -87,8 +87,11 @@ def session(tmp_path_factory):
     blind = [msgspec.structs.replace(s, laser_status=LASER_SIGNAL_FAIL, laser_valid=False) for s in bus]
     no_laser = tmp / "no-laser.rrd"
     _write_rrd(no_laser, params, blind)
+    # A drive without a force read-out (it reports 0 N): nothing shows the coupling's force, Kd is not excited.
+    no_force = tmp / "no-force.rrd"
+    _write_rrd(no_force, params, [msgspec.structs.replace(s, motor_force_n=0.0) for s in bus])
     return {"tmp": tmp, "params": params, "scenario": scenario, "protocol": protocol, "rrd": rrd,
-            "no_laser": no_laser, "passive": passive}
+            "no_laser": no_laser, "passive": passive, "no_force": no_force}
 
 
 def test_calibrate_identifies_kd_and_travel_and_the_calibration_fixes_estimation(session):
@@ -105,6 +108,7 @@ def test_calibrate_identifies_kd_and_travel_and_the_calibration_fixes_estimation
     true_kd = params.magnet.energy_constant_n_per_m2 * KD_FACTOR
     true_travel = params.drive.travel_per_rev_m * TRAVEL_FACTOR
     assert abs(kd["value"] / true_kd - 1) < 0.10, kd
+    assert kd["uncertainty"] < 0.05 * kd["value"], kd  # the stuck phases: σ a few %, not the laser's 5-15 %
     assert abs(travel["value"] / true_travel - 1) < 0.002, travel
     assert kd["nominal"] == params.magnet.energy_constant_n_per_m2 and kd["uncertainty"] > 0
     assert 0 < res["residual_rms_m"] < 0.005
@@ -159,18 +163,28 @@ def test_evaluate_refuses_a_bad_calibration_file_in_one_line(tmp_path):
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 
-def test_a_relaxed_participant_shows_friction_and_alone_is_refused_for_kd(session):
+def test_a_recording_without_force_is_refused_kd_in_one_line_and_keeps_travel(session):
     params = session["params"]
-    passive = calibrate(read_calibration_inputs([session["passive"]]), params)
-    assert "magnet.energy_constant_n_per_m2" not in passive.parameters  # refused, in one line, not written
-    assert len(passive.refused) == 1 and "Kd is not excited" in passive.refused[0], passive.refused
-    true_travel = params.drive.travel_per_rev_m * TRAVEL_FACTOR  # what needs no push still stands
-    assert abs(passive.parameters["drive.travel_per_rev_m"].value / true_travel - 1) < 0.002
-    out = session["tmp"] / "passive-cal.toml"
-    p = subprocess.run([str(MAGREHAB), "calibrate", str(session["passive"]), "--out", str(out), "--json"],
+    blind = calibrate(read_calibration_inputs([session["no_force"]]), params)
+    assert "magnet.energy_constant_n_per_m2" not in blind.parameters  # refused, in one line, not written
+    assert len(blind.refused) == 1 and "identify Kd" in blind.refused[0], blind.refused
+    true_travel = params.drive.travel_per_rev_m * TRAVEL_FACTOR  # what needs no force still stands
+    assert abs(blind.parameters["drive.travel_per_rev_m"].value / true_travel - 1) < 0.002
+    out = session["tmp"] / "no-force-cal.toml"
+    p = subprocess.run([str(MAGREHAB), "calibrate", str(session["no_force"]), "--out", str(out), "--json"],
                        capture_output=True, text=True, timeout=180)
-    assert p.returncode == 0 and p.stderr.strip().splitlines() == passive.refused, p.stderr
+    assert p.returncode == 0 and p.stderr.strip().splitlines() == blind.refused, p.stderr
     assert "magnet.energy_constant_n_per_m2" not in load_calibration(out)
+
+
+def test_a_relaxed_participant_shows_friction_and_kd(session):
+    params = session["params"]
+    true_kd = params.magnet.energy_constant_n_per_m2 * KD_FACTOR
+    # Relaxed, the force is the top magnet's friction alone, too little for the laser's offsets; the phases
+    # where static friction holds the top magnet at the reversals still give Kd.
+    passive = calibrate(read_calibration_inputs([session["passive"]]), params)
+    kd = passive.parameters["magnet.energy_constant_n_per_m2"]
+    assert abs(kd.value / true_kd - 1) < 0.10 and passive.extra["stuck_runs"] >= 3, (kd, passive.extra)
     res = calibrate(read_calibration_inputs([session["rrd"], session["passive"]]), params)
     # eq. 3's coefficients times the normal load: the file's hand load (0.5 kg) stands for the participant's
     m = params.mass
@@ -180,8 +194,8 @@ def test_a_relaxed_participant_shows_friction_and_alone_is_refused_for_kd(sessio
     for key in ("top_kinetic_coeff", "top_static_coeff"):
         e = res.parameters[f"friction.{key}"]
         assert abs(e.value / (getattr(params.friction, key) * true_level) - 1) < 0.12, (key, e)
-    kd = res.parameters["magnet.energy_constant_n_per_m2"].value
-    assert abs(kd / (params.magnet.energy_constant_n_per_m2 * KD_FACTOR) - 1) < 0.10
+    kd = res.parameters["magnet.energy_constant_n_per_m2"]
+    assert abs(kd.value / true_kd - 1) < 0.10 and kd.uncertainty < 0.05 * kd.value, kd
     # the pushing session alone does not know friction well enough: not reported
     alone = calibrate(read_calibration_inputs([session["rrd"]]), params)
     assert "friction.top_kinetic_coeff" not in alone.parameters

@@ -69,6 +69,8 @@ kept more outliers on the x1 side of an offset top magnet, shrank the offsets an
 FORCE_FRACTION = 0.8
 """Readings whose transmitted force exceeds this fraction of the fitted peak are left out (near parting)."""
 FORCE_CUT_ITERATIONS = 3
+LASER_GAIN_BOUNDS = (0.4, 2.5)
+"""The laser fit's coupling gain stays within these × the file's (the scenarios' ±50 %, a plate's × 1.42)."""
 PARTING_RUN = 3
 """This many laser readings out of the coupled gate within PARTING_WINDOW_S: a parting (outliers seldom
 leave the gate: they spread ±3 cm about the top magnet; a parted armrest stays out for tenths of a second)."""
@@ -81,10 +83,8 @@ SMOOTH_S = 0.1
 MOVING_MPS = 0.005
 INLIER_SIGMA = 4.0
 MIXTURE_ITERATIONS = 6
-KD_MAX_REL_SIGMA = 0.1
-"""Kd known to less than this relative standard error: the recordings do not excite the coupling (not written)."""
-KD_WANTED_REL_SIGMA = 0.05
-"""Kd's relative σ for "within 10 %" at 2 σ; above it the text output asks for more recordings."""
+KD_MAX_REL_SIGMA = 0.05
+"""Kd known to less than this relative standard error, or it is not written: within 10 % at 2 σ."""
 
 
 @dataclass
@@ -199,7 +199,7 @@ def _fit(fun: Any, x0: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarra
     return fit.x, np.sqrt(np.maximum(np.diag(cov), 0.0)), res
 
 
-def _fit_mixture(fun: Any, x0: np.ndarray, n_params: int, window_m: float
+def _fit_mixture(fun: Any, x0: np.ndarray, n_params: int, window_m: float, bounds: Any = (-np.inf, np.inf)
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float]]:
     """Maximum likelihood under the laser's own noise model: Gaussian readings plus a fraction of outliers
     spread evenly over the coupled gate (multipath), by EM: each reading weighs its probability of being
@@ -211,7 +211,7 @@ def _fit_mixture(fun: Any, x0: np.ndarray, n_params: int, window_m: float
 
     r0 = fun(x0, None)
     scale = max(1.4826 * float(np.median(np.abs(r0 - np.median(r0)))), 1e-12)
-    q = least_squares(lambda p: fun(p, None), x0, loss="soft_l1", f_scale=scale, x_scale="jac").x
+    q = least_squares(lambda p: fun(p, None), x0, loss="soft_l1", f_scale=scale, x_scale="jac", bounds=bounds).x
     r = fun(q, None)
     sigma = max(1.4826 * float(np.median(np.abs(r))), 1e-6)
     outlier_fraction = 0.05
@@ -223,7 +223,7 @@ def _fit_mixture(fun: Any, x0: np.ndarray, n_params: int, window_m: float
         outlier_fraction = min(max(1.0 - float(np.mean(w)), 1e-4), 0.5)
         sigma = max(math.sqrt(float(np.sum(w * r * r)) / float(np.sum(w))), 1e-6)
         sw = np.sqrt(w)
-        fit = least_squares(lambda p, sw=sw: sw * fun(p, None), q, x_scale="jac")
+        fit = least_squares(lambda p, sw=sw: sw * fun(p, None), q, x_scale="jac", bounds=bounds)
         q = fit.x
         r = fun(q, None)
     dof = max(float(np.sum(w)) - n_params, 1.0)
@@ -310,31 +310,40 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
             r = s * x1c - offset(fc, k) - tau * v1c - x2c
             return r if mask is None else r[mask]
 
-        q2, q2s, res, noise = _fit_mixture(laser_res, np.array([1.0, gain, 0.0]), 3, COUPLED_GATE_M)
-        if not 0.5 < q2[1] < 2.0 or abs(q2[1] / gain - 1.0) < 0.02:
+        lo, hi = LASER_GAIN_BOUNDS
+        q2, q2s, res, noise = _fit_mixture(laser_res, np.array([1.0, gain, 0.0]), 3, COUPLED_GATE_M,
+                                           ([0.9, lo, -1.0], [1.1, hi, 1.0]))
+        if abs(q2[1] / gain - 1.0) < 0.02:
             break
         gain = float(q2[1])
     travel = params.drive.travel_per_rev_m
     kd = params.magnet.energy_constant_n_per_m2
-    result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
-    if float(np.std(fc)) < MIN_FORCE_SPREAD_N:  # the others stand: travel and laser noise need no push
-        result.refused.append(f"{inputs[0].name}: transmitted force spread {np.std(fc):.2f} N, at least "
-                              f"{MIN_FORCE_SPREAD_N} N is needed to identify Kd: not written "
-                              "(run protocols/calibration.toml)")
+    stuck = _fit_stuck(preps, params, float(q2[0]), float(q2[1]), float(q2s[1]))
+    result.extra["stuck_runs"] = stuck[2]
+    result.extra["laser_gain"] = {"value": float(q2[1]), "uncertainty": float(q2s[1])}
+    if stuck[2] >= STICK_MIN_RUNS and stuck[1] / stuck[0] < KD_MAX_REL_SIGMA:
+        result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(stuck[0] * kd, stuck[1] * kd, kd)
+        # The laser's scale and lag again, the gain held at the stuck phases' (the laser's own trades with
+        # the scale: a 5 mm laser's wandered to 4.5 ± 6.8 and put the travel 0.04 % off, x2 0.19 mm).
+        k_stuck = float(stuck[0])
+
+        def fixed_res(q: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+            return laser_res(np.array([q[0], k_stuck, q[1]]), mask)
+
+        qf, qfs, res, noise = _fit_mixture(fixed_res, np.array([q2[0], q2[2]]), 2, COUPLED_GATE_M)
+        q2, q2s = np.array([qf[0], k_stuck, qf[1]]), np.array([qfs[0], stuck[1], qfs[1]])
+    elif float(np.std(fc)) < MIN_FORCE_SPREAD_N:  # the others stand: travel and laser noise need no force
+        result.refused.append(f"{inputs[0].name}: transmitted force spread {np.std(fc):.2f} N and {stuck[2]} "
+                              f"stuck phases, at least {MIN_FORCE_SPREAD_N} N or {STICK_MIN_RUNS} are needed to "
+                              "identify Kd: not written (run protocols/calibration.toml)")
+    elif q2s[1] / q2[1] < KD_MAX_REL_SIGMA:
+        result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
     else:
-        stuck = _fit_stuck(preps, params, float(q2[0]), float(q2[1]), float(q2s[1]))
-        result.extra["stuck_runs"] = stuck[2]
-        result.extra["laser_gain"] = {"value": float(q2[1]), "uncertainty": float(q2s[1])}
-        if stuck[2] >= STICK_MIN_RUNS and stuck[1] / stuck[0] < KD_MAX_REL_SIGMA:
-            result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(stuck[0] * kd, stuck[1] * kd, kd)
-        elif q2[1] > 0 and q2s[1] / q2[1] < KD_MAX_REL_SIGMA:
-            result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd),
-                                                                            kd)
-        else:
-            result.refused.append(
-                f"{inputs[0].name}: the coupling strength Kd is not excited ({stuck[2]} stuck phases, at least "
-                f"{STICK_MIN_RUNS} needed; laser gain {q2[1]:.3g} ± {q2s[1]:.2g} × the file's, σ ≤ "
-                f"{KD_MAX_REL_SIGMA:.0%} needed): not written; run protocols/calibration.toml (its reversals)")
+        result.refused.append(
+            f"{inputs[0].name}: the coupling strength Kd is not excited ({stuck[2]} stuck phases, at least "
+            f"{STICK_MIN_RUNS} needed; laser gain {q2[1]:.3g} ± {q2s[1]:.2g} × the file's, σ ≤ "
+            f"{KD_MAX_REL_SIGMA:.0%} needed): not written; run protocols/calibration.toml (its reversals)")
+    result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
     _laser_noise(params, noise, float(len(x2c)), result)
     _fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
@@ -546,11 +555,5 @@ def render_text(result: CalibrationResult) -> None:
     if lv and "friction.top_kinetic_coeff" not in result.parameters:
         print(f"friction not identified: level {lv['value']:.2f} ± {lv['uncertainty']:.2f} × the file's "
               "(a recording with the participant relaxed is needed: protocols/calibration.toml)")
-    kd = result.parameters.get("magnet.energy_constant_n_per_m2")
-    if kd and kd.uncertainty > KD_WANTED_REL_SIGMA * kd.value:
-        rel = kd.uncertainty / kd.value
-        more = math.ceil((rel / KD_WANTED_REL_SIGMA) ** 2 - 1)
-        print(f"Kd known to ±{rel * 100:.1f} % (1 σ): within 10 % needs ±{KD_WANTED_REL_SIGMA * 100:.0f} %; add about "
-              f"{more} more recording(s) of protocols/calibration.toml (σ falls as 1/√n)")
     print("masses not identified: at the patient acceleration limit their inertia is below the force read-out's "
           "and the friction's uncertainty (the file's values are kept)")

@@ -358,6 +358,9 @@ STICK_WINDOWS = (0.3, 0.25, 0.2, 0.2)
 """A sample is stuck while its force rate is within this fraction of K·v1 (the fit's K: the window narrows
 as the fit converges). Where the top slips, the rate is the push's and the slip's, seldom K·v1 for long."""
 STICK_START_WINDOW = 0.15
+STICK_GAP = 2
+"""Up to this many samples outside the window inside a run are bridged: the force rate's noise (±0.2-0.3 of
+K·v1 at 3 mm/s) broke 50-200 ms phases into pieces shorter than STICK_MIN_RUN."""
 STICK_GRID = np.exp(np.linspace(math.log(0.5), math.log(2.0), 29))
 """Gains tried for the start (the laser's estimate weighs in): the one with the most stuck samples."""
 STICK_MIN_RUN = 8
@@ -405,7 +408,8 @@ def _fit_stuck(preps: list[_Prepared], params: PlatformParams, scale: float, las
             idx = np.flatnonzero(ok)
             if len(idx) < 2:
                 continue
-            starts, ends = idx[np.r_[True, np.diff(idx) > 1]], idx[np.r_[np.diff(idx) > 1, True]]
+            split = np.diff(idx) > 1 + STICK_GAP
+            starts, ends = idx[np.r_[True, split]], idx[np.r_[split, True]]
             for a, b in zip(starts + STICK_TRIM, ends - STICK_TRIM, strict=True):
                 if b - a + 1 >= STICK_MIN_RUN and np.ptp(p.x1[a:b + 1]) > STICK_MIN_SPAN_M:
                     out.append((n, int(a), int(b)))

@@ -155,6 +155,8 @@ class _Prepared:
     force_raw: np.ndarray
     laser_idx: np.ndarray
     x2_laser: np.ndarray
+    parted: np.ndarray | None = None
+    """Samples near a parting (set by the laser fit): no stuck phase is looked for there."""
 
 
 def _prepare(inp: CalibrationInput, params: PlatformParams) -> _Prepared:
@@ -234,25 +236,27 @@ def _fit_mixture(fun: Any, x0: np.ndarray, n_params: int, window_m: float, bound
                                                                  "outlier_fraction": outlier_fraction}
 
 
-def _near_partings(t_s: np.ndarray, out_of_gate: np.ndarray) -> np.ndarray:
-    """Readings within PARTING_MARGIN_S of a parting: PARTING_RUN or more readings out of the coupled gate
-    within PARTING_WINDOW_S of each other (a lone outlier is not one).
+def _near_partings(t_s: np.ndarray, out_of_gate: np.ndarray, at_s: np.ndarray | None = None) -> np.ndarray:
+    """Which of ``at_s`` (default: the readings' times ``t_s``) lie within PARTING_MARGIN_S of a parting:
+    PARTING_RUN or more readings out of the coupled gate within PARTING_WINDOW_S of each other (a lone
+    outlier is not one).
 
     Around a parting the offset passes the attached branch's reach (the force at the peak, the magnets
     apart, the recapture): inside the gate those readings sit farther from x1 than any force on the
     attached branch explains, and pulled Kd low (−1.6 % ± 0.6 over 30 noise draws of one session with
     a parting; −0.4 ± 0.6 without it)."""
+    at = t_s if at_s is None else at_s
     bad = np.flatnonzero(out_of_gate)
     if len(bad) < PARTING_RUN:
-        return np.zeros(len(t_s), dtype=bool)
+        return np.zeros(len(at), dtype=bool)
     tb = t_s[bad]
     count = (np.searchsorted(tb, tb + PARTING_WINDOW_S, side="right")
              - np.searchsorted(tb, tb - PARTING_WINDOW_S, side="left"))
     partings = tb[count >= PARTING_RUN]
     if not len(partings):
-        return np.zeros(len(t_s), dtype=bool)
-    j = np.clip(np.searchsorted(partings, t_s), 1, len(partings))
-    nearest = np.minimum(np.abs(t_s - partings[j - 1]), np.abs(t_s - partings[np.minimum(j, len(partings) - 1)]))
+        return np.zeros(len(at), dtype=bool)
+    j = np.clip(np.searchsorted(partings, at), 1, len(partings))
+    nearest = np.minimum(np.abs(at - partings[j - 1]), np.abs(at - partings[np.minimum(j, len(partings) - 1)]))
     return nearest < PARTING_MARGIN_S
 
 
@@ -284,6 +288,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         ftr = p.force[i] - m1 * p.a1[i] - b1 * p.v1[i]
         near = np.abs(p.x2_laser - p.x1[i]) < COUPLED_GATE_M
         keep = near & ~_near_partings(p.t[i], ~near)
+        p.parted = _near_partings(p.t[i], ~near, p.t)  # the samples too, for the stuck phases
         parted_s += float(np.sum(near & ~keep)) / params.laser.rate_hz
         x1l.append(p.x1[i][keep])
         v1l.append(p.v1[i][keep])
@@ -321,7 +326,12 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     stuck = _fit_stuck(preps, params, float(q2[0]), float(q2[1]), float(q2s[1]))
     result.extra["stuck_runs"] = stuck[2]
     result.extra["laser_gain"] = {"value": float(q2[1]), "uncertainty": float(q2s[1])}
-    if stuck[2] >= STICK_MIN_RUNS and stuck[1] / stuck[0] < KD_MAX_REL_SIGMA:
+    disagree = abs(stuck[0] - q2[1]) > STICK_LASER_AGREEMENT_SIGMA * math.hypot(stuck[1], q2s[1])
+    if stuck[2] >= STICK_MIN_RUNS and stuck[1] / stuck[0] < KD_MAX_REL_SIGMA and disagree:
+        result.refused.append(
+            f"{inputs[0].name}: Kd from the stuck phases ({stuck[0]:.3g} ± {stuck[1]:.2g} × the file's) and from "
+            f"the laser ({q2[1]:.3g} ± {q2s[1]:.2g}) disagree: not written; run protocols/calibration.toml again")
+    elif stuck[2] >= STICK_MIN_RUNS and stuck[1] / stuck[0] < KD_MAX_REL_SIGMA:
         result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(stuck[0] * kd, stuck[1] * kd, kd)
         # The laser's scale and lag again, the gain held at the stuck phases' (the laser's own trades with
         # the scale: a 5 mm laser's wandered to 4.5 ± 6.8 and put the travel 0.04 % off, x2 0.19 mm).
@@ -370,6 +380,9 @@ STICK_MIN_SPAN_M = 1e-4
 """x1 must travel this much over a run (3 counts): the slope is over x1."""
 STICK_MIN_RUNS = 3
 STICK_FORCE_FRACTION = 0.6
+STICK_LASER_AGREEMENT_SIGMA = 4.0
+"""The stuck phases' gain must agree with the laser's within this many combined σ, or Kd is refused: a
+phase picked up where the magnets parted unseen (a spasm under a laser block) read 0.18 × for 0.85 ×."""
 
 
 def _fit_stuck(preps: list[_Prepared], params: PlatformParams, scale: float, laser_gain: float,
@@ -405,6 +418,8 @@ def _fit_stuck(preps: list[_Prepared], params: PlatformParams, scale: float, las
             rate = slope * p.v1 * scale
             ok = ((np.abs(p.v1) > STICK_MIN_SPEED_MPS) & (np.abs(fdot - rate) < window * np.abs(rate))
                   & (np.abs(ftr) < STICK_FORCE_FRACTION * k * coupling.peak_force_n))
+            if p.parted is not None:
+                ok &= ~p.parted
             idx = np.flatnonzero(ok)
             if len(idx) < 2:
                 continue
@@ -444,7 +459,7 @@ def _fit_stuck(preps: list[_Prepared], params: PlatformParams, scale: float, las
         keep = np.abs(g[:, 0] - med) < 4.0 * g[:, 1]
         g = g[keep] if keep.sum() >= STICK_MIN_RUNS else g
         w = 1.0 / g[:, 1] ** 2
-        k = float(np.sum(w * g[:, 0]) / np.sum(w))
+        k = min(max(float(np.sum(w * g[:, 0]) / np.sum(w)), LASER_GAIN_BOUNDS[0]), LASER_GAIN_BOUNDS[1])
     chi2 = float(np.sum(w * (g[:, 0] - k) ** 2)) / max(len(g) - 1, 1)
     return k, math.sqrt(1.0 / float(np.sum(w))) * max(1.0, math.sqrt(chi2)), len(g)
 

@@ -350,9 +350,10 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(float(q2[1] * kd), float(q2s[1] * kd), kd)
     else:
         result.refused.append(
-            f"{inputs[0].name}: the coupling strength Kd is not excited ({stuck[2]} stuck phases, at least "
-            f"{STICK_MIN_RUNS} needed; laser gain {q2[1]:.3g} ± {q2s[1]:.2g} × the file's, σ ≤ "
-            f"{KD_MAX_REL_SIGMA:.0%} needed): not written; run protocols/calibration.toml (its reversals)")
+            f"{inputs[0].name}: the coupling strength Kd is not excited ({stuck[2]} stuck phases"
+            f"{f' giving {stuck[0]:.3g} ± {stuck[1]:.2g}' if math.isfinite(stuck[1]) else ''}, at least "
+            f"{STICK_MIN_RUNS}; laser gain {q2[1]:.3g} ± {q2s[1]:.2g} × the file's; σ ≤ {KD_MAX_REL_SIGMA:.0%} "
+            "needed): not written; run protocols/calibration.toml again (its reversals)")
     result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
     _laser_noise(params, noise, float(len(x2c)), result)
     _fit_friction(preps, params, result)
@@ -380,6 +381,10 @@ STICK_MIN_SPAN_M = 1e-4
 """x1 must travel this much over a run (3 counts): the slope is over x1."""
 STICK_MIN_RUNS = 3
 STICK_FORCE_FRACTION = 0.6
+STICK_OUTLIER_FRACTION = 0.25
+STICK_MIN_REL_SIGMA = 0.01
+"""No phase knows k better than this (the coupling's shape, a1's smoothing): one long slip mistaken for a
+phase, at 0.24 × with σ 0.003, outweighed ten phases at 0.85 ×."""
 STICK_LASER_AGREEMENT_SIGMA = 4.0
 """The stuck phases' gain must agree with the laser's within this many combined σ, or Kd is refused: a
 phase picked up where the magnets parted unseen (a spasm under a laser block) read 0.18 × for 0.85 ×."""
@@ -394,8 +399,9 @@ def _fit_stuck(preps: list[_Prepared], params: PlatformParams, scale: float, las
     It comes at every reversal and whenever the push holds the armrest against a slow stroke: 5-30 phases of
     40-700 ms in 2 minutes, each giving k to a few %, from the 0.1 N force read-out, not the mm laser.
 
-    Returns (k relative to the file's, its σ, phases). σ: the per-phase gains' weighted scatter (Birge ratio
-    ≥ 1) on top of their own σ; phases more than 4 σ from the weighted median are left out."""
+    Returns (k relative to the file's, its σ, phases). Phases more than STICK_OUTLIER_FRACTION from the
+    median are left out; the rest weigh by their σ (at least STICK_MIN_REL_SIGMA), and the result's σ takes
+    their scatter (Birge ratio ≥ 1)."""
     from scipy.optimize import least_squares
     from scipy.signal import savgol_filter
 
@@ -455,19 +461,17 @@ def _fit_stuck(preps: list[_Prepared], params: PlatformParams, scale: float, las
         if len(gains) < STICK_MIN_RUNS:
             return k, math.inf, len(gains)
         g = np.array(gains)
-        med = _weighted_median(g[:, 0], 1.0 / g[:, 1] ** 2)
-        keep = np.abs(g[:, 0] - med) < 4.0 * g[:, 1]
-        g = g[keep] if keep.sum() >= STICK_MIN_RUNS else g
+        g[:, 1] = np.maximum(g[:, 1], STICK_MIN_REL_SIGMA * g[:, 0])
+        med = float(np.median(g[:, 0]))
+        keep = np.abs(g[:, 0] / med - 1.0) < STICK_OUTLIER_FRACTION
+        if keep.sum() < STICK_MIN_RUNS:
+            return k, math.inf, int(keep.sum())
+        g = g[keep]
         w = 1.0 / g[:, 1] ** 2
         k = min(max(float(np.sum(w * g[:, 0]) / np.sum(w)), LASER_GAIN_BOUNDS[0]), LASER_GAIN_BOUNDS[1])
     chi2 = float(np.sum(w * (g[:, 0] - k) ** 2)) / max(len(g) - 1, 1)
     return k, math.sqrt(1.0 / float(np.sum(w))) * max(1.0, math.sqrt(chi2)), len(g)
 
-
-def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
-    order = np.argsort(x)
-    c = np.cumsum(w[order])
-    return float(x[order][np.searchsorted(c, 0.5 * c[-1])])
 
 
 def _laser_noise(params: PlatformParams, noise: dict[str, float], readings: float, result: CalibrationResult) -> None:

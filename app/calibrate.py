@@ -17,11 +17,17 @@ reading gives σ(k) 4–15 % at 2 mm and 10–45 % at 5 mm from 2 minutes; it is
 
 **Kd: the stuck phases** (``_fit_stuck``). While static friction (eq. 3 at v2 = 0) holds the top magnet, x2
 is fixed and the transmitted force follows the encoder along eq. 2, ``F = k·F_file(s·x1 − c)``, whatever the
-hand and friction do: at every reversal and whenever the push holds the armrest against a slow stroke. A
-phase is found from the samples: the force's rate equals the coupling's slope times v1. Each phase (40–700 ms)
-gives k to a few % from the 0.1 N force read-out; 2–20 phases per 2-minute session (`calibrate` refuses Kd
-below 3). No laser noise enters, so 5 mm lasers with 10 % outliers do as well as 2 mm ones. On a real
-platform a compliant belt between motor and slider would add in series (both methods see it).
+hand and friction do: at reversals and whenever the push holds the armrest against a slow stroke. A phase is
+found from the samples (the force's rate equals the coupling's slope times v1; none within 2 s of a parting)
+and each (40–700 ms) gives k to a few % from the 0.1 N force read-out. No laser noise enters, so 5 mm lasers
+with 10 % outliers do as well as 2 mm ones. Kd is written when ≥ 3 phases give σ ≤ 5 % and agree with the
+laser's k (4 σ); else the laser's k at σ ≤ 5 %; else refused. Unseen sessions of protocols/calibration.toml
+(write_mismatch_family seeds 7301, 5519, 8803; kd, laser, combo, travel, mass, friction, hand; 48): Kd
+written in 38, all within 10 % (−7.9 to +2.0 %, mean −1.5 %), refused in 10 (0–4 phases: a light hand's
+low static friction under a strong push, or a spasm under a laser block latching a fault at ~23 s);
+travel within 0.05 %; `evaluate` of each with the calibration: coupled x2 ≤ 0.15 mm in 45 (above: two with Kd
+refused, and one at 0.42 mm that is 0.45 without it). A light hand's stuck phases are short: more reversals (4 mm at 3 RPM) did not give
+more. On a real platform a compliant belt between motor and slider would add in series.
 
 **Friction level** (eq. 3 with eq. 7's top-magnet balance), per recording, every sample while moving:
 ``F − m_top·a1 = f·friction(v1) + b·v1 + c``; ``f`` scales ``friction.top_kinetic_coeff`` and
@@ -39,9 +45,9 @@ k is read as a stiffness: a plate other than the file's ``magnet.separation_m`` 
 peak differently (d × 0.9: stiffness × 1.42, peak × 1.26), which a Kd cannot hold. Measure the plate first.
 
 A recording that cannot be calibrated from is refused in one line (UserInputError → exit 2): no laser, too
-little motion, too few coupled readings. A parameter the recordings do not excite (no force read-out: the
-force spread; fewer than 3 stuck phases and the laser's k above 10 %) is refused in one line on stderr and
-not written; the rest stands.
+little motion, too few coupled readings. A parameter the recordings do not excite (no force read-out, too
+few stuck phases and the laser's k above 5 %, the two disagreeing) is refused in one line on stderr and not
+written; the rest stands.
 """
 
 from __future__ import annotations

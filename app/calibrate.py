@@ -25,9 +25,10 @@ laser's k (4 σ); else the laser's k at σ ≤ 5 %; else refused. Unseen session
 (write_mismatch_family seeds 7301, 5519, 8803; kd, laser, combo, travel, mass, friction, hand; 48): Kd
 written in 38, all within 10 % (−7.9 to +2.0 %, mean −1.5 %), refused in 10 (0–4 phases: a light hand's
 low static friction under a strong push, or a spasm under a laser block latching a fault at ~23 s);
-travel within 0.05 %; `evaluate` of each with the calibration: coupled x2 ≤ 0.15 mm in 45 (above: two with Kd
-refused, and one at 0.42 mm that is 0.45 without it). A light hand's stuck phases are short: more reversals (4 mm at 3 RPM) did not give
-more. On a real platform a compliant belt between motor and slider would add in series.
+travel within 0.05 %; `evaluate` of each with the calibration: coupled x2 ≤ 0.15 mm in 45 (above: two
+with Kd refused, and one at 0.42 mm that is 0.45 without it). A light hand's stuck phases are short: more
+reversals (4 mm at 3 RPM) did not give more. On a real platform a compliant belt between motor and slider
+would add in series.
 
 **Friction level** (eq. 3 with eq. 7's top-magnet balance), per recording, every sample while moving:
 ``F − m_top·a1 = f·friction(v1) + b·v1 + c``; ``f`` scales ``friction.top_kinetic_coeff`` and

@@ -95,6 +95,73 @@ def coupling_force_fn(gain: float, a: float, d: float, dp: float, fp: float, tai
     return force
 
 
+def coupling_offset_fn(gain: float, a: float, d: float, dp: float) -> Scalar:
+    """The attached-branch offset ``0 ≤ D ≤ Dp`` where eq. 2 gives ``force_n`` (≤ Fp): its inverse, bit for bit
+    the bisection of [0, Dp] (``bisect_offset``) for ~8 force evaluations instead of ``PEAK_SEARCH_ITERATIONS``.
+
+    Eq. 2 is concave and increasing on [0, Dp], so Newton from ``force_n / F'(0)`` (left of the root) climbs to
+    the root ``r`` without overshooting. The bisection is then run as it always was, halving the same brackets,
+    but each midpoint farther than ``margin`` from ``r`` is placed by its side of ``r`` (which is what F
+    there compared with ``force_n`` says, the error of F and of ``r`` being far below the margin): only the
+    last few midpoints evaluate F, so the same comparisons, the same pair of adjacent floats, the same answer.
+    It stops once the bracket is two adjacent floats (the remaining halvings change nothing). Near the peak,
+    where the slope vanishes and the margin would not hold, it is the bisection itself.
+    """
+    atan = math.atan
+    a15, dd = 1.5 * a, d * d
+    k0 = gain / d  # F'(0)
+    flat = 0.05 * k0  # below this slope the root is ill-conditioned (near the peak): plain bisection
+
+    def offset(force_n: float) -> float:
+        x = force_n / k0
+        slope = k0
+        for _ in range(30):
+            xx = x * x
+            g = 1.0 - a15 * xx
+            at = atan(x / d)
+            slope = gain * (-3.0 * a * x * at + g * d / (dd + xx))
+            if slope < flat:
+                return bisect_offset(gain, a, d, dp, force_n)
+            step = (force_n - gain * g * at) / slope
+            x += step
+            if not -1e-13 * x < step < 1e-13 * x:
+                continue
+            break
+        else:
+            return bisect_offset(gain, a, d, dp, force_n)
+        # F's rounding (a few ulps of F) and Newton's last step, in offset, with a wide safety factor.
+        margin = 256.0 * (abs(force_n) * 2.3e-16 / slope + abs(x) * 2.3e-16) + 1e-300
+        below, above = x - margin, x + margin
+        lo, hi = 0.0, dp
+        for _ in range(PEAK_SEARCH_ITERATIONS):
+            mid = 0.5 * (lo + hi)
+            if mid in (lo, hi):
+                break  # adjacent floats: every further halving gives this bracket again
+            if mid < below:
+                lo = mid
+            elif mid > above:
+                hi = mid
+            elif gain * (1.0 - 1.5 * mid * mid * a) * atan(mid / d) < force_n:  # coupling_force_fn's expression
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
+    return offset
+
+
+def bisect_offset(gain: float, a: float, d: float, dp: float, force_n: float) -> float:
+    """``coupling_offset_fn``'s reference: bisection of [0, Dp] on eq. 2, ``PEAK_SEARCH_ITERATIONS`` halvings."""
+    lo, hi = 0.0, dp
+    for _ in range(PEAK_SEARCH_ITERATIONS):
+        mid = 0.5 * (lo + hi)
+        if gain * (1.0 - 1.5 * mid * mid * a) * math.atan(mid / d) < force_n:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
 def coupling_slope_fn(gain: float, a: float, d: float, dp: float, fp: float, tail: float) -> Scalar:
     """dF/dD (N/m): continuous everywhere, zero at ±Dp."""
 

@@ -23,8 +23,6 @@ from magrehab.contracts.config import PlatformParams
 from magrehab.estimation import dynamics
 from magrehab.estimation.dynamics import SmoothedDynamics, StickSlipDynamics
 
-_PEAK_SEARCH_ITERATIONS = dynamics.PEAK_SEARCH_ITERATIONS
-
 
 @dataclass(frozen=True)
 class CouplingForce:
@@ -41,12 +39,14 @@ class CouplingForce:
     """Force on the top magnet (N), positive towards +x when the bottom magnet is ahead (D > 0)."""
     slope: dynamics.Scalar = field(init=False, repr=False, compare=False)
     """dF/dD (N/m): continuous everywhere, zero at ±critical offset."""
+    _offset: dynamics.Scalar = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         shape = (self.gain_n, self.a_per_m2, self.separation_m, self.peak_offset_m, self.peak_force_n,
                  self.tail_length_m)
         object.__setattr__(self, "force", dynamics.coupling_force_fn(*shape))
         object.__setattr__(self, "slope", dynamics.coupling_slope_fn(*shape))
+        object.__setattr__(self, "_offset", dynamics.coupling_offset_fn(*shape[:4]))
 
     @classmethod
     def from_params(cls, params: PlatformParams) -> CouplingForce:
@@ -69,15 +69,7 @@ class CouplingForce:
         """The attached-branch offset (|D| ≤ Dp) that produces ``force_n``; None beyond the peak."""
         if abs(force_n) > self.peak_force_n:
             return None
-        target = abs(force_n)
-        lo, hi = 0.0, self.peak_offset_m
-        for _ in range(_PEAK_SEARCH_ITERATIONS):
-            mid = 0.5 * (lo + hi)
-            if self.force(mid) < target:
-                lo = mid
-            else:
-                hi = mid
-        d = 0.5 * (lo + hi)
+        d = self._offset(abs(force_n))
         return d if force_n >= 0 else -d
 
 

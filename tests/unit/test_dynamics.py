@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 from magrehab.drivers.sim.plant import SimulatedPlant
-from magrehab.estimation.dynamics import rk4
+from magrehab.estimation.dynamics import bisect_offset, coupling_offset_fn, rk4
 from magrehab.estimation.ekf import CouplingEKF, EkfTuning
 from magrehab.estimation.model import PlatformModel
 
@@ -134,3 +134,18 @@ def test_the_closed_form_transition_is_the_fourth_order_series(model, detached):
         expected = _series(jh * h)
         ours = np.array(smooth.transition(x1, x1 - off, v2, h, decay, gain)).reshape(5, 5)
         np.testing.assert_allclose(ours, expected, rtol=1e-12, atol=1e-14 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("gain_factor", [0.6, 1.0, 1.4])
+def test_the_coupling_inverse_is_the_bisection_bit_for_bit(model, gain_factor):
+    """Newton then the bisection's own brackets (coupling_offset_fn) end on the same float as the plain
+    bisection of [0, Dp], over the whole attached branch: tiny forces, the working range, up to the peak."""
+    c = model.coupling
+    gain, fp = c.gain_n * gain_factor, c.peak_force_n * gain_factor
+    inverse = coupling_offset_fn(gain, c.a_per_m2, c.separation_m, c.peak_offset_m)
+    rng = np.random.default_rng(7)
+    forces = np.concatenate([rng.uniform(0.0, fp, 1500), rng.uniform(0.0, 0.5 * fp, 1500),
+                             10.0 ** rng.uniform(-14, 1, 500), fp * (1.0 - 10.0 ** rng.uniform(-15, -1, 300)),
+                             [0.0, 1e-300, fp]])
+    for f in forces.tolist():
+        assert inverse(f) == bisect_offset(gain, c.a_per_m2, c.separation_m, c.peak_offset_m, f), f

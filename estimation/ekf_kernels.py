@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 from llvmlite import ir
+from magrehab.estimation import dynamics
 from numba import njit, types
 from numba.extending import intrinsic
 
@@ -117,48 +118,21 @@ def _rk4(c, x1, v1, x2, v2, u, ext, decay, h):
             v2 + w * (a2 + 2 * b2 + 2 * c2 + d2))
 
 
+# The closed-form exp(J·h) of dynamics.py, the one the pure-Python path calls, compiled as it is.
+_transition_series = njit(**_OPTIONS)(dynamics.transition_series)
+
+
 @njit(**_OPTIONS)
 def _transition(fm, c, x1, x2, v2, h, decay, dist_gain):
     """``SmoothedDynamics.transition`` → ``dynamics.transition_series``, written into F."""
     m1, m2 = c[C_M1], c[C_M2]
     k = _slope(c, x1 - x2)
     c2 = _friction_slope(c, v2)
-    a, b, d = -k / m1 * h, -c[C_VISC1] / m1 * h, k / m2 * h
-    f, g = (-c2 / m2 - decay) * h, dist_gain * h
-    ah, dh = a * h, d * h
-    b4 = b + 4.0
-    b12 = b * b4 + 12.0
-    p = b12 - dh
-    ah24 = ah / 24.0
-    r00 = ah24 * (ah + p)
-    bb = b * b12
-    q = ah * (b + 2.0) / 12.0 + 1.0
-    fb4 = f + b4
-    hh = h * h
-    ahh24 = a * hh / 24.0
-    b24 = b / 24.0
-    dh24 = dh / 24.0
-    s = q - (f + 4.0) * dh24
-    m12 = 12.0 - dh
-    f12 = f * (f + 4.0) + 12.0
-    fd = f12 - dh
-    fa = ah + fd
-    w = b * fb4 + fa
-    z = fb4 * ah24
-    y = d * ahh24 - 1.0
-    ff = f * f12
-    t = ff / 24.0 + 1.0 - dh * (f + 2.0) / 12.0
-    r10 = a * (b24 * p + s)
-    r30 = d * (z + t)
-    fm[0, 0], fm[0, 1], fm[0, 2], fm[0, 3], fm[0, 4] = r00 + 1.0, h * (bb / 24.0 + q), -r00, -fb4 * ahh24, -g * ahh24
-    fm[1, 0] = r10
-    fm[1, 1] = b24 * (bb + 24.0) + ah24 * (b * (3.0 * b + 8.0) + ah + m12) + 1.0
-    fm[1, 2], fm[1, 3], fm[1, 4] = -r10, -w * ah24, -g * z
-    fm[2, 0], fm[2, 1], fm[2, 2], fm[2, 3], fm[2, 4] = dh24 * fa, d * fb4 * hh / 24.0, -dh24 * fd - y, h * t, \
-        g * h * fd / 24.0
-    fm[3, 0], fm[3, 1], fm[3, 2] = r30, dh24 * w, -r30
-    fm[3, 3], fm[3, 4] = f * (ff + 24.0) / 24.0 - dh24 * (f * (3.0 * f + 8.0) + m12) - y, g * t
-    fm[4, 0], fm[4, 1], fm[4, 2], fm[4, 3], fm[4, 4] = 0.0, 0.0, 0.0, 0.0, 1.0
+    t = _transition_series(h, -k / m1 * h, -c[C_VISC1] / m1 * h, k / m2 * h, (-c2 / m2 - decay) * h,
+                           dist_gain * h)
+    for i in range(5):
+        for j in range(5):
+            fm[i, j] = t[5 * i + j]
 
 
 @njit(**_OPTIONS)

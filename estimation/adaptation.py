@@ -31,7 +31,6 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-import numpy as np
 from magrehab.estimation.model import PlatformModel, StribeckFriction
 
 
@@ -103,25 +102,41 @@ class _Ls1:
         return noise_sigma / math.sqrt(self.sxx)
 
 
-class _LsN:
-    """Least squares y ≈ θ·φ with a Gaussian prior (θ0, weights ``w0``) and exponential forgetting."""
+class _Ls3:
+    """Least squares y ≈ θ·φ, three parameters, with a Gaussian prior (θ0, weights ``w0``) and exponential
+    forgetting. The normal equations in scalars (their six distinct sums, as numpy's ``f·S + φφᵀ`` would give
+    them) and solved by cofactors: one call costs what one numpy call did (3×3 at a laser reading)."""
 
-    def __init__(self, theta0: tuple[float, ...], w0: tuple[float, ...], memory: float) -> None:
-        self.s = np.diag(np.asarray(w0, dtype=float))
-        self.b = self.s @ np.asarray(theta0, dtype=float)
+    def __init__(self, theta0: tuple[float, float, float], w0: tuple[float, float, float], memory: float) -> None:
+        self.s00, self.s11, self.s22 = w0
+        self.s01 = self.s02 = self.s12 = 0.0
+        self.b0, self.b1, self.b2 = (w * t for w, t in zip(w0, theta0, strict=True))
         self._forget = 1.0 - 1.0 / memory
 
-    def add(self, phi: tuple[float, ...], y: float) -> None:
-        v = np.asarray(phi)
-        self.s = self._forget * self.s + np.outer(v, v)
-        self.b = self._forget * self.b + v * y
+    def add(self, phi: tuple[float, float, float], y: float) -> None:
+        f = self._forget
+        v0, v1, v2 = phi
+        self.s00, self.s01, self.s02 = f * self.s00 + v0 * v0, f * self.s01 + v0 * v1, f * self.s02 + v0 * v2
+        self.s11, self.s12, self.s22 = f * self.s11 + v1 * v1, f * self.s12 + v1 * v2, f * self.s22 + v2 * v2
+        self.b0, self.b1, self.b2 = f * self.b0 + v0 * y, f * self.b1 + v1 * y, f * self.b2 + v2 * y
+
+    def _cofactors(self) -> tuple[float, float, float, float, float, float, float]:
+        """The adjugate's six distinct entries (S is symmetric) and the determinant."""
+        s00, s01, s02, s11, s12, s22 = self.s00, self.s01, self.s02, self.s11, self.s12, self.s22
+        c00, c01, c02 = s11 * s22 - s12 * s12, s02 * s12 - s01 * s22, s01 * s12 - s02 * s11
+        c11, c12, c22 = s00 * s22 - s02 * s02, s01 * s02 - s00 * s12, s00 * s11 - s01 * s01
+        return c00, c01, c02, c11, c12, c22, s00 * c00 + s01 * c01 + s02 * c02
 
     @property
-    def theta(self) -> np.ndarray:
-        return np.linalg.solve(self.s, self.b)
+    def theta(self) -> tuple[float, float, float]:
+        c00, c01, c02, c11, c12, c22, det = self._cofactors()
+        b0, b1, b2 = self.b0, self.b1, self.b2
+        return ((c00 * b0 + c01 * b1 + c02 * b2) / det, (c01 * b0 + c11 * b1 + c12 * b2) / det,
+                (c02 * b0 + c12 * b1 + c22 * b2) / det)
 
     def sigma(self, noise_sigma: float, index: int) -> float:
-        return noise_sigma * math.sqrt(float(np.linalg.inv(self.s)[index, index]))
+        c00, _, _, c11, _, c22, det = self._cofactors()
+        return noise_sigma * math.sqrt((c00, c11, c22)[index] / det)
 
 
 class ParameterAdapter:
@@ -140,7 +155,7 @@ class ParameterAdapter:
         # correlate with the force (friction and the arm's drag follow the motion) and pulled k 10-15 % low.
         self._coupling = model.coupling
         k0 = model.coupling.stiffness_n_per_m
-        self._gain = _LsN((1.0, 0.0, 0.0), (t.gain_prior_readings * (1.0 / k0) ** 2, 1e-4, 1.0), t.memory_readings)
+        self._gain = _Ls3((1.0, 0.0, 0.0), (t.gain_prior_readings * (1.0 / k0) ** 2, 1e-4, 1.0), t.memory_readings)
         self.coupling_gain = 1.0
         self._gain_floor = 0.0
         self._recent_force_n: list[float] = []
@@ -174,7 +189,7 @@ class ParameterAdapter:
             d_file = self._coupling.offset_for_force(force_n)
             assert d_file is not None  # |force| is below half the peak
             self._gain.add((d_file, v1_mps, 1.0), laser_offset)
-            c = float(self._gain.theta[0])
+            c = self._gain.theta[0]
             if c > 0:
                 k = 1.0 / c
                 rel = self._gain.sigma(self.laser_sigma_m, 0) / c

@@ -25,9 +25,9 @@ from magrehab.estimation.model import PlatformModel
 SENSOR, SENSORLESS = "sensor", "sensorless"
 
 
-@dataclass(frozen=True)
-class EstimatorInput:
-    """What the estimator needs from one device sample (already in SI units)."""
+class EstimatorInput(NamedTuple):
+    """What the estimator needs from one device sample (already in SI units). A named tuple, as the outputs:
+    immutable, and built once per sample at a third of a frozen dataclass's cost."""
 
     seq: int
     device_time_us: int

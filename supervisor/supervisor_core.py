@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.device import FLAG_END_STOP_LATCHED, FLAG_TIMEOUT_STOP
@@ -41,9 +42,9 @@ firmware stops latch until RESET (docs/protocol.md §7)."""
 DEVICE_LATCH_FLAGS = FLAG_END_STOP_LATCHED | FLAG_TIMEOUT_STOP
 
 
-@dataclass(frozen=True)
-class SupervisorInput:
-    """One estimate as the supervisor needs it (from messages.Estimate or the estimator core)."""
+class SupervisorInput(NamedTuple):
+    """One estimate as the supervisor needs it (from messages.Estimate or the estimator core). Named tuples,
+    this and SetpointInput: immutable, and built per sample at a third of a frozen dataclass's cost."""
 
     seq: int
     device_time_us: int
@@ -61,8 +62,7 @@ class SupervisorInput:
     laser_innovation_m: float = 0.0
 
 
-@dataclass(frozen=True)
-class SetpointInput:
+class SetpointInput(NamedTuple):
     velocity_mps: float
     done: bool
 

@@ -196,6 +196,27 @@ class CouplingEKF(ExtendedKalmanFilter):
             self.P[X2, :] *= math.sqrt(cap / self.P[X2, X2])
             self.P[:, X2] *= math.sqrt(cap / self.P[X2, X2])
 
+    def propagate_and_fuse_encoder(self, dt_s: float, motor_force_n: float, x1_m: float, variance_m2: float
+                                   ) -> tuple[float, float]:
+        """A filter's per-sample sequence: ``propagate``; magnets apart, ``decorrelate_top``; ``update_encoder``
+        (its innovation and variance). One kernel call where numba is available, the same arithmetic."""
+        kernels = self._kernels
+        if kernels is not None and dt_s > 0:
+            self.detached, y, s = kernels.propagate_encoder(self.x, self.P, self.F, self.Q, self._constants, dt_s,
+                                                            motor_force_n, self.detached, x1_m, variance_m2)
+            return y, s
+        self.propagate(dt_s, motor_force_n)
+        if self.detached:
+            self.decorrelate_top()
+        return self.update_encoder(x1_m, variance_m2)
+
+    def decorrelate_top(self) -> None:
+        """Magnets apart: what the encoder says of the bottom magnet says nothing of the top one. Without this the
+        covariance left from the coupled phase lets every encoder update push the lost top magnet's velocity."""
+        p = self.P
+        p[X2:DIST, X1:X2] = 0.0
+        p[X1:X2, X2:DIST] = 0.0
+
     # -- updates --------------------------------------------------------------------------------------------
     def innovation(self, index: int, z: float, r: float) -> tuple[float, float]:
         """Innovation and its variance for a direct measurement of state ``index``, at the prior (gating)."""

@@ -36,6 +36,8 @@ _MATRIX = "float64[:, :]"
 # The two entry points are compiled (or loaded from the cache) for these types at import: never in the loop.
 PROPAGATE_SIGNATURE = f"boolean({_MATRIX}, {_MATRIX}, {_MATRIX}, {_MATRIX}, float64[:], float64, float64, boolean)"
 UPDATE_SIGNATURE = f"UniTuple(float64, 2)({_MATRIX}, {_MATRIX}, int64, float64, float64, float64, boolean)"
+PROPAGATE_ENCODER_SIGNATURE = (f"Tuple((boolean, float64, float64))({_MATRIX}, {_MATRIX}, {_MATRIX}, {_MATRIX}, "
+                               "float64[:], float64, float64, boolean, float64, float64)")
 
 
 @intrinsic
@@ -261,6 +263,20 @@ def update(x, p, index, z, r, vmax, detached):
     p[3, 0], p[3, 1], p[3, 2], p[3, 3], p[3, 4] = e03, e13, e23, e33, e34
     p[4, 0], p[4, 1], p[4, 2], p[4, 3], p[4, 4] = e04, e14, e24, e34, e44
     return y, s
+
+
+@njit(PROPAGATE_ENCODER_SIGNATURE, **_OPTIONS)
+def propagate_encoder(x, p, fm, qm, c, dt, u, detached, z, r):
+    """``CouplingEKF.propagate_and_fuse_encoder`` for ``dt > 0``, a filter's whole per-sample sequence in one call:
+    ``propagate``; magnets apart, ``decorrelate_top``; ``update`` with the encoder. Returns (detached, y, S)."""
+    now_detached = propagate(x, p, fm, qm, c, dt, u, detached)
+    if now_detached:
+        for i in range(2):
+            for j in range(2, 4):
+                p[j, i] = 0.0
+                p[i, j] = 0.0
+    y, s = update(x, p, 0, z, r, c[C_VMAX], now_detached)
+    return now_detached, y, s
 
 
 def set_tuning(c: np.ndarray, tuning, decay_per_s: float) -> None:

@@ -145,13 +145,11 @@ class DualEstimator:
         t_s = s.device_time_us * 1e-6
         assert self.sensor is not None and self.sensorless is not None
         x1 = self.adapter.travel_scale * s.x1_m
+        gate2 = self._encoder_gate**2
         for f in (self.sensor, self.sensorless):
-            f.ekf.propagate(dt, s.motor_force_n)
-            f.innovation = [0.0, 0.0]
-            f.test_ratio = [0.0, 0.0]
-            if f.ekf.detached:
-                _decorrelate_top(f.ekf)
-            self._fuse_encoder(f, x1)
+            y, var = f.ekf.propagate_and_fuse_encoder(dt, s.motor_force_n, x1, self.encoder_var_m2)  # y at the prior
+            f.innovation = [y, 0.0]
+            f.test_ratio = [y * y / (gate2 * var), 0.0]
         self._laser(s, t_s)
         self._force_balance(s, dt)
         self._recapture(self.sensorless)
@@ -197,11 +195,6 @@ class DualEstimator:
             for f in (self.sensor, self.sensorless):  # both magnets: the offset is unchanged
                 f.ekf.x[X1, 0] += shift
                 f.ekf.x[X2, 0] += shift
-
-    def _fuse_encoder(self, f: _Filter, x1_m: float) -> None:
-        y, var = f.ekf.update_encoder(x1_m, self.encoder_var_m2)  # the innovation at the prior
-        f.innovation[0] = y
-        f.test_ratio[0] = y * y / (self._encoder_gate**2 * var)
 
     def _laser(self, s: EstimatorInput, t_s: float) -> None:
         self.health.on_time(t_s)
@@ -253,10 +246,3 @@ class DualEstimator:
         f.ekf.detached = False
         self.resets += 1
 
-
-def _decorrelate_top(ekf: CouplingEKF) -> None:
-    """Magnets apart: what the encoder says of the bottom magnet says nothing of the top one. Without this the
-    covariance left from the coupled phase lets every encoder update push the lost top magnet's velocity."""
-    p = ekf.P
-    p[X2:DIST, X1:X2] = 0.0
-    p[X1:X2, X2:DIST] = 0.0

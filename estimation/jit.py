@@ -93,6 +93,7 @@ def _import_kernels() -> tuple[ModuleType | None, str]:
         consts = np.ones(k.N_CONSTANTS)
         k.propagate(x, p, np.eye(5), np.zeros((5, 5)), consts, 1e-3, 0.0, False)  # runs: the cache was sound
         k.update(x, p, 0, 0.0, 1.0, 1.0, False)
+        k.propagate_encoder(x, p, np.eye(5), np.zeros((5, 5)), consts, 1e-3, 0.0, False, 0.0, 1.0)
     except Exception as exc:  # any numba failure here: the pure-Python path, which is always correct
         first = (str(exc).strip().splitlines() or [""])[0]
         return None, f"numba failed: {type(exc).__name__}: {first[:160]}"

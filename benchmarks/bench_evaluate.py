@@ -7,6 +7,10 @@ the estimator, scheduler and the closed loop add; and the same scenario with the
 ``python_world_firmware_only_speed_x``), so ``compiled_world_gain`` says what the compiled world gives. Then a run
 with each part timed (``share``: where the CPU goes, in % of that run; the timing itself adds ~1 µs per call). CPU
 time (process_time). Target: evaluate ≥ 100× real time.
+
+The EKF's numba kernels are loaded once per process (from numba's cache) before anything is timed, as an
+evaluate of many scenarios loads them once: ``kernel_load_cpu_s`` is that cost, apart, and
+``evaluate_speed_with_load_x`` the one scenario with it (a single-scenario evaluate's start-up).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from magrehab.contracts.config import load_platform  # noqa: E402
 from magrehab.drivers.protocol import Command, Sample  # noqa: E402
 from magrehab.drivers.sim.firmware import SimulatedFirmware  # noqa: E402
 from magrehab.drivers.sim.scenario import load_scenario  # noqa: E402
+from magrehab.estimation import jit  # noqa: E402
 from magrehab.scheduler.protocol_file import load_protocol  # noqa: E402
 
 SCENARIO = ROOT / "scenarios" / "paper-12" / "participant-02.toml"
@@ -103,6 +108,10 @@ def main() -> None:
     params = load_platform()
     scenario = dataclasses.replace(load_scenario(SCENARIO), duration_s=args.device_seconds)
     protocol = load_protocol(PROTOCOL, params)
+    t0 = time.process_time()
+    if jit.kernels() is None:
+        raise SystemExit(f"the EKF kernels did not load: {jit.status().reason}")
+    kernel_load_cpu_s = time.process_time() - t0
 
     evaluate_cpu_s, result = _evaluate_cpu_s(params, scenario, protocol, compiled=True)
     python_cpu_s, python_result = _evaluate_cpu_s(params, scenario, protocol, compiled=False)
@@ -119,6 +128,8 @@ def main() -> None:
         "device_s": device_s,
         "evaluate_speed_x": round(device_s / evaluate_cpu_s, 1),
         "evaluate_us_per_sample": round(evaluate_cpu_s / samples * 1e6, 1),
+        "kernel_load_cpu_s": round(kernel_load_cpu_s, 3),
+        "evaluate_speed_with_load_x": round(device_s / (evaluate_cpu_s + kernel_load_cpu_s), 1),
         "firmware_only_speed_x": round(args.device_seconds / firmware_cpu_s, 1),
         "ratio_to_firmware_only": round(firmware_cpu_s / evaluate_cpu_s, 3),
         "python_world_speed_x": round(device_s / python_cpu_s, 1),

@@ -300,13 +300,14 @@ class CouplingEKF(ExtendedKalmanFilter):
     # -- read-out -----------------------------------------------------------------------------------------------
     @property
     def state(self) -> tuple[float, ...]:
-        return tuple(self.x[:, 0].tolist())
+        return tuple(self.x.ravel().tolist())
 
     @property
     def sigma(self) -> tuple[float, ...]:
         """σ of each state; a negative variance (rounding) reads as 0, NaN stays NaN (as ``sqrt(max(v, 0))``)."""
         sqrt = math.sqrt
-        return tuple([0.0 if v < 0.0 else sqrt(v) for v in self.P.diagonal().tolist()])
+        p = self.P.ravel().tolist()  # one list of 25 costs less than a diagonal view and its list
+        return tuple([0.0 if v < 0.0 else sqrt(v) for v in (p[0], p[6], p[12], p[18], p[24])])
 
     @property
     def offset_sigma_m(self) -> float:

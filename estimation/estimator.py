@@ -175,9 +175,10 @@ class DualEstimator:
     def _adapt(self) -> None:
         """Feed the adaptation; hand its model to the filters when it changed."""
         assert self.sensor is not None and self.sensorless is not None
-        st = self.sensorless.ekf.state
+        item = self.sensorless.ekf.x.item
         coupled = not self.sensor.ekf.detached and not self.sensorless.ekf.detached
-        self.adapter.on_sample(st[V2], st[DIST], coupled and abs(self._force_balance_n) < 0.7 * self.model.peak_force_n)
+        self.adapter.on_sample(item(V2, 0), item(DIST, 0),
+                               coupled and abs(self._force_balance_n) < 0.7 * self.model.peak_force_n)
         self.adapter.on_force(self._force_balance_n)
         m = self.adapter.model()
         if m is not self.sensorless.ekf.model:
@@ -223,7 +224,7 @@ class DualEstimator:
     def _force_balance(self, s: EstimatorInput, dt: float) -> None:
         """Coupling force seen through the bottom magnet: motor force minus its inertia and viscous drag."""
         assert self.sensorless is not None
-        v1 = self.sensorless.ekf.state[V1]
+        v1 = self.sensorless.ekf.x.item(V1, 0)
         if dt <= 0:
             self._prev_v1 = v1
             return

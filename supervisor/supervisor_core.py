@@ -77,8 +77,9 @@ class SupervisorTuning:
     arbiter: ArbiterTuning = field(default_factory=ArbiterTuning)
 
 
-@dataclass
-class SupervisorStep:
+class SupervisorStep(NamedTuple):
+    """One per estimate (a named tuple: built per sample at a third of a dataclass's cost)."""
+
     command: ArbitratedCommand
     state: State
     transitions: list[Transition]
@@ -292,7 +293,7 @@ class SupervisorCore:
             if "estimator_health" not in self.active_faults:
                 self.set_fault("estimator_health", "estimate not finite or offset σ above the critical offset",
                                inp.device_time_us)
-        else:
+        elif "estimator_health" in self.active_faults:
             self.clear_fault("estimator_health")
 
     def _fire(self, trigger: Trigger, device_time_us: int | None, reason: str) -> Transition | None:

@@ -25,9 +25,9 @@ from magrehab.estimation.model import PlatformModel
 SENSOR, SENSORLESS = "sensor", "sensorless"
 
 
-@dataclass(frozen=True)
-class EstimatorInput:
-    """What the estimator needs from one device sample (already in SI units)."""
+class EstimatorInput(NamedTuple):
+    """What the estimator needs from one device sample (already in SI units). A named tuple, as the outputs:
+    immutable, and built once per sample at a third of a frozen dataclass's cost."""
 
     seq: int
     device_time_us: int
@@ -145,13 +145,11 @@ class DualEstimator:
         t_s = s.device_time_us * 1e-6
         assert self.sensor is not None and self.sensorless is not None
         x1 = self.adapter.travel_scale * s.x1_m
+        gate2 = self._encoder_gate**2
         for f in (self.sensor, self.sensorless):
-            f.ekf.propagate(dt, s.motor_force_n)
-            f.innovation = [0.0, 0.0]
-            f.test_ratio = [0.0, 0.0]
-            if f.ekf.detached:
-                _decorrelate_top(f.ekf)
-            self._fuse_encoder(f, x1)
+            y, var = f.ekf.propagate_and_fuse_encoder(dt, s.motor_force_n, x1, self.encoder_var_m2)  # y at the prior
+            f.innovation = [y, 0.0]
+            f.test_ratio = [y * y / (gate2 * var), 0.0]
         self._laser(s, t_s)
         self._force_balance(s, dt)
         self._recapture(self.sensorless)
@@ -177,9 +175,10 @@ class DualEstimator:
     def _adapt(self) -> None:
         """Feed the adaptation; hand its model to the filters when it changed."""
         assert self.sensor is not None and self.sensorless is not None
-        st = self.sensorless.ekf.state
+        item = self.sensorless.ekf.x.item
         coupled = not self.sensor.ekf.detached and not self.sensorless.ekf.detached
-        self.adapter.on_sample(st[V2], st[DIST], coupled and abs(self._force_balance_n) < 0.7 * self.model.peak_force_n)
+        self.adapter.on_sample(item(V2, 0), item(DIST, 0),
+                               coupled and abs(self._force_balance_n) < 0.7 * self.model.peak_force_n)
         self.adapter.on_force(self._force_balance_n)
         m = self.adapter.model()
         if m is not self.sensorless.ekf.model:
@@ -197,11 +196,6 @@ class DualEstimator:
             for f in (self.sensor, self.sensorless):  # both magnets: the offset is unchanged
                 f.ekf.x[X1, 0] += shift
                 f.ekf.x[X2, 0] += shift
-
-    def _fuse_encoder(self, f: _Filter, x1_m: float) -> None:
-        y, var = f.ekf.update_encoder(x1_m, self.encoder_var_m2)  # the innovation at the prior
-        f.innovation[0] = y
-        f.test_ratio[0] = y * y / (self._encoder_gate**2 * var)
 
     def _laser(self, s: EstimatorInput, t_s: float) -> None:
         self.health.on_time(t_s)
@@ -230,7 +224,7 @@ class DualEstimator:
     def _force_balance(self, s: EstimatorInput, dt: float) -> None:
         """Coupling force seen through the bottom magnet: motor force minus its inertia and viscous drag."""
         assert self.sensorless is not None
-        v1 = self.sensorless.ekf.state[V1]
+        v1 = self.sensorless.ekf.x.item(V1, 0)
         if dt <= 0:
             self._prev_v1 = v1
             return
@@ -253,10 +247,3 @@ class DualEstimator:
         f.ekf.detached = False
         self.resets += 1
 
-
-def _decorrelate_top(ekf: CouplingEKF) -> None:
-    """Magnets apart: what the encoder says of the bottom magnet says nothing of the top one. Without this the
-    covariance left from the coupled phase lets every encoder update push the lost top magnet's velocity."""
-    p = ekf.P
-    p[X2:DIST, X1:X2] = 0.0
-    p[X1:X2, X2:DIST] = 0.0

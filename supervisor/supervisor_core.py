@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.device import FLAG_END_STOP_LATCHED, FLAG_TIMEOUT_STOP
@@ -41,9 +42,9 @@ firmware stops latch until RESET (docs/protocol.md §7)."""
 DEVICE_LATCH_FLAGS = FLAG_END_STOP_LATCHED | FLAG_TIMEOUT_STOP
 
 
-@dataclass(frozen=True)
-class SupervisorInput:
-    """One estimate as the supervisor needs it (from messages.Estimate or the estimator core)."""
+class SupervisorInput(NamedTuple):
+    """One estimate as the supervisor needs it (from messages.Estimate or the estimator core). Named tuples,
+    this and SetpointInput: immutable, and built per sample at a third of a frozen dataclass's cost."""
 
     seq: int
     device_time_us: int
@@ -61,8 +62,7 @@ class SupervisorInput:
     laser_innovation_m: float = 0.0
 
 
-@dataclass(frozen=True)
-class SetpointInput:
+class SetpointInput(NamedTuple):
     velocity_mps: float
     done: bool
 
@@ -77,8 +77,9 @@ class SupervisorTuning:
     arbiter: ArbiterTuning = field(default_factory=ArbiterTuning)
 
 
-@dataclass
-class SupervisorStep:
+class SupervisorStep(NamedTuple):
+    """One per estimate (a named tuple: built per sample at a third of a dataclass's cost)."""
+
     command: ArbitratedCommand
     state: State
     transitions: list[Transition]
@@ -292,7 +293,7 @@ class SupervisorCore:
             if "estimator_health" not in self.active_faults:
                 self.set_fault("estimator_health", "estimate not finite or offset σ above the critical offset",
                                inp.device_time_us)
-        else:
+        elif "estimator_health" in self.active_faults:
             self.clear_fault("estimator_health")
 
     def _fire(self, trigger: Trigger, device_time_us: int | None, reason: str) -> Transition | None:

@@ -2,6 +2,7 @@
 
 import itertools
 import math
+import random
 
 import pytest
 from magrehab.contracts.config import load_platform
@@ -60,6 +61,25 @@ def test_offset_for_force_inverts_the_attached_branch(model):
         assert abs(d) <= c.peak_offset_m
         assert c.force(d) == pytest.approx(f, abs=1e-9)
     assert c.offset_for_force(c.peak_force_n * 1.01) is None
+
+
+def test_offset_for_force_stops_at_the_bisections_fixed_point_with_the_same_bits(model):
+    """It leaves the bisection once a halving changes nothing: the very offset all its iterations give."""
+    c = model.coupling
+
+    def every_iteration(force_n: float) -> float:
+        lo, hi = 0.0, c.peak_offset_m
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if c.force(mid) < abs(force_n) else (lo, mid)
+        d = 0.5 * (lo + hi)
+        return d if force_n >= 0 else -d
+
+    rng = random.Random(7)
+    forces = [0.0, -0.0, c.peak_force_n, -c.peak_force_n, 1e-300, *(rng.uniform(-1, 1) * c.peak_force_n
+                                                                   for _ in range(300))]
+    for f in forces:
+        assert c.offset_for_force(f) == every_iteration(f)
 
 
 @pytest.mark.parametrize("state", [

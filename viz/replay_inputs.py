@@ -72,7 +72,7 @@ def read_replay_inputs(path: str | Path, kinds: tuple[str, ...]) -> ReplayInputs
                 continue
             raw = b.column(names.index(RAW_COLUMN))
             if pa.types.is_list(raw.type) or pa.types.is_large_list(raw.type):
-                raw = raw.flatten()
+                raw = _flat_values(raw)
             logged = b.column(names.index(SAMPLE_TIMELINE)).to_pylist() if SAMPLE_TIMELINE in names else \
                 [-1] * len(raw)
             rows += zip(b.column(names.index(ROW_ID)).to_pylist(), logged, raw.to_pylist(), strict=True)
@@ -84,3 +84,14 @@ def read_replay_inputs(path: str | Path, kinds: tuple[str, ...]) -> ReplayInputs
         except (ValueError, TypeError) as e:  # msgspec's DecodeError/ValidationError are ValueErrors
             raise UserInputError(f"/raw/{kind}: a recorded message does not decode: {e}") from None
     return out
+
+
+def _flat_values(lists: Any) -> Any:
+    """``lists.flatten()`` without it importing ``pyarrow.compute`` (~0.07 s of a replay's start-up): with no
+    null list, the values between the first and last offsets are exactly what ``flatten`` gives."""
+    if lists.null_count:
+        return lists.flatten()
+    offsets = lists.offsets
+    first, last = offsets[0].as_py(), offsets[len(offsets) - 1].as_py()
+    return lists.values.slice(first, last - first)
+

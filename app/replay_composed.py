@@ -143,6 +143,9 @@ def run_composed_replay(opts: ReplayPlan) -> int:
         recorder.close()
         wall_s = max(clock() - t_start, 1e-9)
     bar.close()
+    if recorder.flush_timeouts:
+        _say(f"warning: {recorder.flush_timeouts} file flushes took over {FILE_FLUSH_TIMEOUT_S:g} s (a loaded "
+             "machine); the recording was completed at the end")
     drained = cycle.complete()  # every sample fed was decided (as the bus replay's done line says it)
     device_s = device_span_s(schedule, cycle.samples)
     print(f"{REPLAY_PREFIX}done samples={cycle.samples} decided={cycle.decided} last_seq={cycle.last_seq} "
@@ -205,6 +208,8 @@ class _Recorder:
                 self.attach_viewer()
                 self.viewer_line = self.viewer.describe()
         self.write_min_samples = write_min_samples
+        self.flush_timeouts = 0
+        """File writes whose flush to the OS outlasted ``FILE_FLUSH_TIMEOUT_S`` (the replay goes on)."""
         self._samples_written = 0
         now = time.monotonic()
         self._next_file = now + FILE_WRITE_PERIOD_S
@@ -225,7 +230,10 @@ class _Recorder:
         if now >= self._next_file and samples - self._samples_written >= self.write_min_samples:
             self._next_file = now + FILE_WRITE_PERIOD_S
             self._samples_written = samples
-            self.batcher.write_file(FILE_FLUSH_TIMEOUT_S)
+            try:
+                self.batcher.write_file(FILE_FLUSH_TIMEOUT_S)
+            except RuntimeError:  # "Flush timed out" (a loaded machine): written, on its way; close() flushes
+                self.flush_timeouts += 1
             gc.collect(0)  # a safe point: the young objects only (the inputs were frozen at the start)
 
     def _warn(self, _kind: str, text: str) -> None:

@@ -159,6 +159,43 @@ def test_replaying_the_sample_twice_gives_identical_estimates_and_decisions(tmp_
 
 
 @pytest.mark.integration
+def test_a_file_flush_that_times_out_mid_replay_is_counted_and_the_replay_completes(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], sample_rec) -> None:
+    """A loaded machine: rerun's flush to the OS outlasts its timeout mid-replay (its RuntimeError); the columns
+    were sent, so the replay goes on, says so in one line, and OUT is complete (no traceback, exit 0)."""
+    import gc
+
+    from magrehab.app.replay_plan import prepare_replay, run_replay
+    from magrehab.viz.batching import StreamBatcher
+
+    real = StreamBatcher.write_file
+    calls = []
+
+    def write_then_time_out(self: StreamBatcher, timeout_s: float) -> None:
+        real(self, timeout_s)
+        calls.append(timeout_s)
+        if len(calls) == 1:
+            raise RuntimeError("Flush timed out - not all log messages were sent")
+
+    monkeypatch.setattr(StreamBatcher, "write_file", write_then_time_out)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    out = tmp_path / "out.rrd"
+    plan = prepare_replay(SAMPLE, session="t-flush", speed=math.inf, from_s=0.0, to_s=math.inf, loop=False,
+                          record=out, viewer="none", bind="127.0.0.1", run_dir=tmp_path / "run", status_panel=False,
+                          recordings_dir=tmp_path)
+    try:
+        code = run_replay(plan)  # in this process, as the composed replay runs (the CLI's gc.disable aside)
+    finally:
+        gc.unfreeze()
+    text = capsys.readouterr().out
+    assert len(calls) >= 2 and code == 0, text[-2000:]
+    assert "1 file flushes took over" in text and "drained=True" in text
+    ok, line = verify(out)
+    assert ok, line
+    assert estimate_differences(sample_rec, read_recording(out)) == []
+
+
+@pytest.mark.integration
 def test_the_isolated_replay_decides_as_the_composed_one(tmp_path: Path, sample_rec) -> None:
     """``--isolate`` (a replay node, the estimator and supervisor nodes over the bus) and the composed default (one
     process, no bus): the same estimates, commands and transitions, and reports that agree."""

@@ -76,7 +76,7 @@ def test_offset_for_force_stops_at_the_bisections_fixed_point_with_the_same_bits
         return d if force_n >= 0 else -d
 
     rng = random.Random(7)
-    forces = [0.0, -0.0, c.peak_force_n, -c.peak_force_n, 1e-300, *(rng.uniform(-1, 1) * c.peak_force_n
+    forces = [0.0, -0.0, c.peak_force_n, -c.peak_force_n, 1e-300, 5e-324, *(rng.uniform(-1, 1) * c.peak_force_n
                                                                    for _ in range(300))]
     for f in forces:
         assert c.offset_for_force(f) == every_iteration(f)

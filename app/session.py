@@ -210,6 +210,20 @@ class _Outcome:
     failures: list[str] = field(default_factory=list)
 
 
+def set_aside(record: Path | None) -> Path | None:
+    """A viz node killed before it joined the bus may have opened its recording (a recording is never
+    overwritten, so its restart would refuse ``--record``): moved to ``NAME.unjoined`` (``.unjoined-2`` …, never
+    replacing a file), kept, not deleted. None if there was none."""
+    if record is None or not record.is_file():
+        return None
+    for n in range(1, 100):
+        aside = record.with_name(record.name + (".unjoined" if n == 1 else f".unjoined-{n}"))
+        if not aside.exists():
+            record.rename(aside)
+            return aside
+    return None
+
+
 class SessionLauncher:
     """Runs one session to its end; ``run()`` returns the exit code."""
 
@@ -484,8 +498,10 @@ class SessionLauncher:
         p.stop_requested = True
         p.wait_or_kill(0.0)
         p.close()
+        aside = set_aside(self.record_path) if p.name == "viz" else None
         self._say(f"warning: node {p.name} had not joined the bus {JOIN_RESTART_S:g} s after its start (stacks in "
-                  f"{p.log_path.name}); started it again")
+                  f"{p.log_path.name}); started it again" + (f" (its unjoined recording kept as {aside.name})"
+                                                             if aside else ""))
         self.procs[self.procs.index(p)] = p.respawn()
         self._write_run_file("pids.json", {q.name: q.pid for q in self.procs})
 

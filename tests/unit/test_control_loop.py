@@ -334,3 +334,17 @@ def test_a_node_shape_runs_without_a_bus(params) -> None:
     setpoints = [m for t, m in out if t == "setpoint"]
     assert len(setpoints) == 199 and setpoints[0].phase == "idle" and setpoints[1].phase == "idle"
     assert any(sp.velocity_mps != 0.0 for sp in setpoints[2:])
+
+
+def test_a_restarted_viz_s_unjoined_recording_is_set_aside_never_overwritten(tmp_path: Path) -> None:
+    """Its restart may record again under the same name; what the killed one wrote stays next to it."""
+    from magrehab.app.session import set_aside
+
+    rec = tmp_path / "s.rrd"
+    assert set_aside(rec) is None and set_aside(None) is None  # it never opened one
+    rec.write_bytes(b"first")
+    assert set_aside(rec) == tmp_path / "s.rrd.unjoined" and not rec.exists()
+    rec.write_bytes(b"second")
+    assert set_aside(rec) == tmp_path / "s.rrd.unjoined-2"
+    assert (tmp_path / "s.rrd.unjoined").read_bytes() == b"first"
+    assert (tmp_path / "s.rrd.unjoined-2").read_bytes() == b"second"

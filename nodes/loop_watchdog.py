@@ -174,7 +174,7 @@ def stolen_from(cpu: int | None, before: list[int], now: list[int]) -> float:
     return max(0, now[cpu] - before[cpu]) / CLOCK_TICKS_PER_S
 
 
-def thread_name(key: object, names: dict[str, Any]) -> str:
+def thread_name(key: object) -> str:
     """A watched thread's role, or another thread's kernel name (``comm``) and id."""
     if isinstance(key, str):
         return key
@@ -202,7 +202,7 @@ def stall_threads(first_ran: dict[object, int], last_ran: dict[object, int], rea
         top = ""
         if frame is not None:
             top = " at " + " < ".join(f"{f.name}:{f.lineno}" for f in reversed(traceback.extract_stack(frame)[-2:]))
-        out[thread_name(key, names)] = f"{state} ran {ran_ms:.1f} ms{top}"
+        out[thread_name(key)] = f"{state} ran {ran_ms:.1f} ms{top}"
     return out
 
 

@@ -209,7 +209,7 @@ class ControlCycle:
             self._event("supervisor", "operator_refused", "warning", sup.refusal, {"action": c.action})
         elif stops_at_once(tr.state):
             self._stop_now()
-        self._publish_transitions()
+        self._publish_transitions(answering=c)
         self.publish_state()
 
     def _on_inject(self, inj: bus.Inject) -> None:
@@ -296,12 +296,14 @@ class ControlCycle:
     def report_link(self) -> None:
         self.put(self.keys.link_status, self.driver.link_status())
 
-    def _publish_transitions(self) -> None:
+    def _publish_transitions(self, answering: bus.Control | None = None) -> None:
+        """Events for the transitions not yet published; ``answering``: the operator control they answer."""
         history = self.supervisor.history
         if self._published == len(history):
             return
+        control_ns = None if answering is None else answering.wall_ns
         for tr in history[self._published:]:
-            self.put(self.keys.events, transition_event(tr, self._wall_ns()))
+            self.put(self.keys.events, transition_event(tr, self._wall_ns(), control_ns))
         self._published = len(history)
         self.publish_state()
 

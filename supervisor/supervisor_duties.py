@@ -116,7 +116,7 @@ class SupervisorDuties:
             tr, reaction = self.policy.operator(c.action)
             if tr is None:
                 self._event("operator_refused", "warning", self.core.refusal, {"action": c.action}, t)
-            self._react(reaction, t)  # the state carries barriers_applied: a replay waits for it
+            self._react(reaction, t, answering=c)  # the state carries barriers_applied: a replay waits for it
         return self._take()
 
     def event(self, ev: Event, t: Clocks) -> Out:
@@ -169,12 +169,12 @@ class SupervisorDuties:
                                                  wall_ns=t.wall_ns, origin=ORIGIN)))
         self._publish_transitions(t)
 
-    def _react(self, r: Reaction, t: Clocks) -> None:
+    def _react(self, r: Reaction, t: Clocks, answering: Control | None = None) -> None:
         self.barriers_applied += r.barrier
         if r.stop_now:
             self._stop_now()
         if r.stop_now or r.publish_state:
-            self._publish_transitions(t)
+            self._publish_transitions(t, answering)
         if r.publish_state:
             self._publish_state()  # the active causes changed even when the state did not
 
@@ -198,11 +198,13 @@ class SupervisorDuties:
         self._out.append(("command", Command(seq=self._cmd_seq, source_seq=source_seq, device_time_us=device_time_us,
                                              velocity_mps=velocity_mps, enable=enable)))
 
-    def _publish_transitions(self, t: Clocks) -> None:
+    def _publish_transitions(self, t: Clocks, answering: Control | None = None) -> None:
+        """Events for the transitions not yet published; ``answering``: the operator control they answer."""
         history = self.core.history
         if self._published == len(history):
             return
-        self._out += [("events", transition_event(tr, t.wall_ns)) for tr in history[self._published:]]
+        control_ns = None if answering is None else answering.wall_ns
+        self._out += [("events", transition_event(tr, t.wall_ns, control_ns)) for tr in history[self._published:]]
         self._published = len(history)
         self._publish_state()
 

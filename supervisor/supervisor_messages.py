@@ -25,8 +25,13 @@ def supervisor_input(est: Estimate, device_flags: int) -> SupervisorInput:
                            laser_innovation_m=s.innovation[1] if len(s.innovation) > 1 else 0.0)
 
 
-def transition_event(tr: Transition, wall_ns: int) -> Event:
-    """A state-machine transition for the timeline: ``Event(kind="transition")``, its level by the new state."""
+def transition_event(tr: Transition, wall_ns: int, control_wall_ns: int | None = None) -> Event:
+    """A state-machine transition for the timeline: ``Event(kind="transition")``, its level by the new state.
+
+    ``control_wall_ns``: the operator ``Control`` this transition answers (its ``wall_ns``), so that a replay
+    puts the control where the live supervisor acted on it, whatever order the recorder saw the two in."""
+    data: dict[str, str | int] = {"from": str(tr.previous), "trigger": str(tr.trigger), "to": str(tr.state)}
+    if control_wall_ns is not None:
+        data["control_wall_ns"] = control_wall_ns
     return Event(device_time_us=tr.device_time_us, wall_ns=wall_ns, source=SOURCE, kind="transition",
-                 level=_LEVEL_BY_STATE.get(tr.state, "info"), text=tr.reason,
-                 data={"from": str(tr.previous), "trigger": str(tr.trigger), "to": str(tr.state)})
+                 level=_LEVEL_BY_STATE.get(tr.state, "info"), text=tr.reason, data=data)

@@ -139,15 +139,27 @@ OPERATOR_TRIGGERS = {"pause": ("pause",), "resume": ("resume", "recover"), "stop
 def _answered_at_us(events: list[tuple[int, msgspec.Struct]], controls: list[tuple[int, msgspec.Struct]]
                     ) -> dict[int, int]:
     """For each operator control (by its index in ``controls``: ``(log_sample, message)``) the device time of the
-    supervisor's transition that answered it: the first unclaimed one with a matching trigger the recorder logged
-    no earlier than the control. A refused control has none (it stays where the recorder saw it)."""
-    answers = [(at, ev.data.get("trigger"), ev.device_time_us) for at, ev in events  # type: ignore[attr-defined]
+    supervisor's transition that answered it: the one that names the control (``data["control_wall_ns"]``, which
+    the recorder may log before or after the control itself); in a recording without that, the first unclaimed
+    one with a matching trigger the recorder logged no earlier than the control. A refused control has none (it
+    stays where the recorder saw it)."""
+    answers = [(at, ev.data.get("trigger"), ev.device_time_us, ev.data.get("control_wall_ns"))  # type: ignore[attr-defined]
+               for at, ev in events
                if ev.source == "supervisor" and ev.kind == "transition"]  # type: ignore[attr-defined]
     claimed: set[int] = set()
     out: dict[int, int] = {}
+    named = {control_ns: j for j, (_, _, t_us, control_ns) in reversed(list(enumerate(answers)))
+             if isinstance(control_ns, int) and t_us >= 0}
+    for k, (_, msg) in enumerate(controls):
+        j = named.get(msg.wall_ns)  # type: ignore[attr-defined]
+        if j is not None:
+            claimed.add(j)
+            out[k] = answers[j][2]
     for k, (control_at, msg) in enumerate(controls):
+        if k in out:
+            continue
         triggers = OPERATOR_TRIGGERS.get(msg.action, ())  # type: ignore[attr-defined]
-        for j, (logged_at, trigger, t_us) in enumerate(answers):
+        for j, (logged_at, trigger, t_us, _) in enumerate(answers):
             if j not in claimed and trigger in triggers and logged_at >= control_at and t_us >= 0:
                 claimed.add(j)
                 out[k] = t_us

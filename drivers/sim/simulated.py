@@ -44,8 +44,13 @@ if TYPE_CHECKING:
     from magrehab.contracts.node_args import NodeArgs
     from magrehab.drivers.sim.sim_bus import SimBus
 
-MAX_PENDING_BYTES = 64 * 1024
-"""Output waiting for the reader: ~2 s of 1 kHz samples; beyond it whole frames are dropped."""
+MAX_PENDING_BYTES = 4 * 1024
+"""Output the device holds for a reader that does not read, beyond the pty's own buffer (~17 KB here, ~0.5 s of
+1 kHz samples, which a host stall fills first): beyond it whole frames are dropped, as a USB-serial bridge drops
+what its host does not take. Not more: pyserial's open flushes the pty's buffer, but what waits here is written
+at once, so a host that opens the port late (a restarted driver) would first read that much stale history in
+one burst — 64 KB was 11 s of 200 Hz samples, whose burst latched ``estimates_stale`` in the isolated
+deployment."""
 
 READ_CHUNK_BYTES = 4096
 MAX_COMMAND_TIMEOUT_S = 65.535  # HELLO.command_timeout_ms is a u16

@@ -88,3 +88,34 @@ def test_twice_through_the_cycle_gives_identical_outputs() -> None:
     a, _ = _run(schedule, params)
     b, _ = _run(schedule, params)
     assert a == b  # wall_ns is a fake clock here: every message equal
+
+
+def _stop_control_placement(answer_logged_first: bool, named: bool) -> tuple[int, int]:
+    """(device time of the sample the schedule puts the operator's stop after, device time the live supervisor
+    took the stop at), with the recorder having seen the control 4 samples late, and the supervisor's answer
+    before the control or after it."""
+    import msgspec
+
+    inputs = read_replay_inputs(SAMPLE, REPLAYED_KINDS)
+    (j, (at, control)), = [(j, c) for j, c in enumerate(inputs.logged["control"]) if c[1].origin == "operator"]
+    control_at = at + 4
+    inputs.logged["control"][j] = (control_at, control)
+    events = inputs.logged["event"]
+    k, (_, answer) = next((k, e) for k, e in enumerate(events)
+                          if e[1].kind == "transition" and e[1].data["trigger"] == "stop")
+    data = {**answer.data, **({"control_wall_ns": control.wall_ns} if named else {})}
+    events[k] = (control_at - 2 if answer_logged_first else control_at, msgspec.structs.replace(answer, data=data))
+    item, = [i for i in build_schedule(inputs).items if i.topic == "control"]
+    return item.device_time_us, answer.device_time_us
+
+
+def test_an_operator_control_goes_where_the_transition_that_names_it_was_decided() -> None:
+    """The recorder may log the supervisor's answer before the control itself (separate publishers: in the
+    isolated deployment the answer can overtake the CLI's message). The answer names the control it answers, so
+    the control still lands after the sample the live supervisor acted at."""
+    placed, acted = _stop_control_placement(answer_logged_first=True, named=True)
+    assert placed == acted
+    placed, acted = _stop_control_placement(answer_logged_first=False, named=False)  # an older recording
+    assert placed == acted
+    placed, acted = _stop_control_placement(answer_logged_first=True, named=False)  # what went wrong before
+    assert placed != acted

@@ -190,7 +190,7 @@ def test_a_relaxed_participant_shows_friction_and_kd(session):
     m = params.mass
     true_level = (m.top_carriage_kg + HAND_KG) / (m.top_carriage_kg + m.nominal_hand_load_kg)
     # Within 5 % on the former protocol (dwells, 10-30 RPM); the non-stop 5-34 RPM one reads this relaxed
-    # participant 9.6 % high (not understood yet: app/calibrate.py, friction).
+    # participant 9.6 % high (not understood yet: app/calibration_friction.py).
     for key in ("top_kinetic_coeff", "top_static_coeff"):
         e = res.parameters[f"friction.{key}"]
         assert abs(e.value / (getattr(params.friction, key) * true_level) - 1) < 0.12, (key, e)

@@ -24,7 +24,7 @@ run: $(STAMP)
 # The suite runs the firmware's simavr round trip too, so it builds the firmware first (toolchain via apt-get).
 test: $(STAMP) firmware
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 # On an otherwise idle machine (docs/performance.md): the short soak (2 min, 200 Hz) and the chaos run (20 faults),
 # then the long soak (30 min, 1 kHz).

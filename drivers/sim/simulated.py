@@ -16,7 +16,8 @@ sees the port vanish: EIO / hang-up), keeps the physics running with nothing sen
 ``duration_s`` opens a new pty and re-points ``link_path`` (a symlink the host opens as its port) to it.
 
 While nobody reads the port, the pty's buffer fills; frames that do not fit into ``MAX_PENDING_BYTES`` are
-dropped whole (a reader then sees a sequence gap, never a torn frame).
+dropped whole (a reader then sees a sequence gap, never a torn frame). The pty's master is in packet mode
+(``TIOCPKT``) to see the host flush its input: a host opening the port late reads fresh frames, not a backlog.
 """
 
 from __future__ import annotations
@@ -24,12 +25,16 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import errno
+import fcntl
 import os
 import select
 import signal
+import struct
 import sys
+import termios
 import time
 import tty
+from collections import deque
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
@@ -44,13 +49,12 @@ if TYPE_CHECKING:
     from magrehab.contracts.node_args import NodeArgs
     from magrehab.drivers.sim.sim_bus import SimBus
 
-MAX_PENDING_BYTES = 4 * 1024
-"""Output the device holds for a reader that does not read, beyond the pty's own buffer (~17 KB here, ~0.5 s of
-1 kHz samples, which a host stall fills first): beyond it whole frames are dropped, as a USB-serial bridge drops
-what its host does not take. Not more: pyserial's open flushes the pty's buffer, but what waits here is written
-at once, so a host that opens the port late (a restarted driver) would first read that much stale history in
-one burst — 64 KB was 11 s of 200 Hz samples, whose burst latched ``estimates_stale`` in the isolated
-deployment."""
+MAX_PENDING_BYTES = 64 * 1024
+"""Output waiting for a reader that does not read, beyond the pty's own buffer (~17 KB): with it, ~2.5 s of
+1 kHz samples before whole frames are dropped (a host stall). What waits here when the host opens the port (its
+``tcflush``, as pyserial's open does) is dropped, as a USB-serial device drops what no host took: a restarted
+driver would otherwise read seconds of stale history in one burst (11 s of 200 Hz samples latched
+``estimates_stale`` in the isolated deployment)."""
 
 READ_CHUNK_BYTES = 4096
 MAX_COMMAND_TIMEOUT_S = 65.535  # HELLO.command_timeout_ms is a u16
@@ -76,16 +80,20 @@ def configure(params: PlatformParams, rate_hz: float | None = None, command_time
 
 
 class PtyPort:
-    """The device end of a pseudo-terminal: raw, non-blocking, with a bounded output queue."""
+    """The device end of a pseudo-terminal: raw, non-blocking, with a bounded output queue of whole frames that
+    a host's input flush empties."""
 
     def __init__(self) -> None:
         self.master_fd, self._slave_fd = os.openpty()
         tty.setraw(self.master_fd)
         tty.setraw(self._slave_fd)
         os.set_blocking(self.master_fd, False)
+        self._packet_mode = _packet_mode(self.master_fd)
         # Keeping our own slave fd open means a host closing and reopening the port never gives us EIO.
         self.device_path = os.ttyname(self._slave_fd)
-        self._pending = bytearray()
+        self._pending: deque[bytes] = deque()
+        self._pending_bytes = 0
+        self._head_written = 0  # bytes of the first pending frame already written
         self.frames_dropped = 0
         self._fds_open = True
 
@@ -94,28 +102,52 @@ class PtyPort:
         return bool(self._pending)
 
     def queue(self, frame: bytes) -> None:
-        if len(self._pending) + len(frame) > MAX_PENDING_BYTES:
+        if self._pending_bytes + len(frame) > MAX_PENDING_BYTES:
             self.frames_dropped += 1
             return
-        self._pending += frame
+        self._pending.append(frame)
+        self._pending_bytes += len(frame)
 
     def flush(self) -> None:
-        while self._pending:
-            try:
-                n = os.write(self.master_fd, self._pending)
-            except BlockingIOError:
-                return
-            del self._pending[:n]
+        """Write what waits, as much as the pty takes (a frame it takes in part is finished next time)."""
+        if not self._pending:
+            return
+        try:
+            n = os.write(self.master_fd, b"".join(self._pending)[self._head_written:]) + self._head_written
+        except BlockingIOError:
+            return
+        while self._pending and n >= len(self._pending[0]):
+            n -= len(self._pending[0])
+            self._pending_bytes -= len(self._pending.popleft())
+        self._head_written = n
 
     def read(self) -> bytes:
+        """The host's bytes; b"" when none (or on a host's input flush, which drops the frames waiting here)."""
         try:
-            return os.read(self.master_fd, READ_CHUNK_BYTES)
+            data = os.read(self.master_fd, READ_CHUNK_BYTES)
         except BlockingIOError:
             return b""
         except OSError as e:
             if e.errno == errno.EIO:
                 return b""
             raise
+        if not self._packet_mode or not data:
+            return data
+        if data[0] != termios.TIOCPKT_DATA:  # a status packet (one byte)
+            if data[0] & termios.TIOCPKT_FLUSHREAD:
+                self._drop_unwritten()
+            return b""
+        return data[1:]
+
+    def _drop_unwritten(self) -> None:
+        """The host flushed its input: what waits here is dropped too (a frame begun stays, to end whole)."""
+        keep = self._pending.popleft() if self._pending and self._head_written else None
+        self.frames_dropped += len(self._pending)
+        self._pending.clear()
+        self._pending_bytes = 0
+        if keep is not None:
+            self._pending.append(keep)
+            self._pending_bytes = len(keep)
 
     def close(self) -> None:
         """Close both ends (once: a second close must not hit an fd number reused since)."""
@@ -123,6 +155,15 @@ class PtyPort:
         for fd in fds:
             with contextlib.suppress(OSError):
                 os.close(fd)
+
+
+def _packet_mode(master_fd: int) -> bool:
+    """Put the pty's master in packet mode (it then sees the host's flushes); False where not supported."""
+    try:
+        fcntl.ioctl(master_fd, termios.TIOCPKT, struct.pack("i", 1))
+    except (AttributeError, OSError):
+        return False
+    return True
 
 
 class SimulatedPlatform:

@@ -78,6 +78,13 @@ class Session:
         while time.monotonic() < end and self.proc.poll() is None:
             self.observer.poll(0.05)
 
+    def poll_until_samples(self, count: int, timeout_s: float = 60.0) -> None:
+        """Until the observer has ``count`` samples (not a fixed wait: on a loaded machine the observer's
+        subscription can take seconds to see the first one)."""
+        end = time.monotonic() + timeout_s
+        while len(self.samples) < count and time.monotonic() < end and self.proc.poll() is None:
+            self.observer.poll(0.05)
+
     def wait_line(self, needle: str, timeout_s: float = 30.0) -> str:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
@@ -150,7 +157,7 @@ def test_sigkill_of_the_viz_node_keeps_the_recording_readable_and_recoverable(tm
     record = tmp_path / "K.rrd"
     s = Session(tmp_path, 9, "none", record)
     s.wait_line("all nodes up")
-    s.poll_for(4.0)
+    s.poll_until_samples(400)
     assert s.samples, "no samples before the kill"
     kill_device_us = max(x.device_time_us for x in s.samples.values())
     os.kill(s.pid_of("magrehab.nodes.viz"), signal.SIGKILL)
@@ -197,7 +204,7 @@ def test_sigkill_of_the_whole_session_keeps_the_recording_readable_and_recoverab
     record = tmp_path / "W.rrd"
     s = Session(tmp_path, 30, "none", record)
     s.wait_line("all nodes up")
-    s.poll_for(4.0)
+    s.poll_until_samples(400)
     assert s.samples, "no samples before the kill"
     pids = json.loads((s.run_dir / "pids.json").read_text())
     kill_device_us = max(x.device_time_us for x in s.samples.values())

@@ -39,7 +39,7 @@ STOP_MARGIN_S = 0.05
 END_STOP_BUDGET_S = 0.1  # the drive's velocity loop needs ~50 ms to stop the coupled pair from top speed
 STILL_WINDOW_US = 50_000  # "stopped": the encoder moves at most one count over 50 ms
 READ_POLL_S = 0.002
-STALE_HISTORY_MAX_S = 0.25  # what a late-opened port may still hold: a bridge's buffer, not seconds
+UNREAD_S = 3.0
 
 
 class SimUnderTest:
@@ -161,16 +161,16 @@ def test_1khz_for_60s_no_gap_then_timeout_stop() -> None:
 
 
 @pytest.mark.integration
-def test_a_host_that_opens_the_port_late_reads_little_stale_history() -> None:
-    """Nobody reads the port for 3 s of 1 kHz samples (a driver restarted late): opening it gives at most the
-    device's small output buffer of old frames, then a sequence gap, then fresh ones — not seconds of history in
-    one burst (a restarted isolated driver used to replay 11 s of them and latch ``estimates_stale``)."""
+def test_a_host_that_opens_the_port_late_reads_fresh_frames_not_a_backlog() -> None:
+    """Nobody reads the port for 3 s of 1 kHz samples (a driver restarted late): opening it (pyserial flushes the
+    input) drops what waited in the device too, so the host reads fresh frames — not seconds of history in one
+    burst (a restarted isolated driver used to replay 11 s of them and latch ``estimates_stale``)."""
     proc = subprocess.Popen([str(MAGREHAB), "sim", "--rate", str(RATE_HZ)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
         assert line.startswith("magrehab-sim: device /dev/"), line
-        time.sleep(3.0)  # ~3000 frames: several times the pty's buffer and the device's together
+        time.sleep(UNREAD_S)  # ~3000 frames: more than the pty's buffer and the device's queue hold together
         port = serial.Serial(line.split("device ", 1)[1].strip(), 1_000_000, timeout=0)  # open flushes the pty
         decoder, got = FrameDecoder(), []
         end = time.monotonic() + 1.0
@@ -182,12 +182,12 @@ def test_a_host_that_opens_the_port_late_reads_little_stale_history() -> None:
         port.close()
     finally:
         proc.send_signal(signal.SIGTERM)
-        proc.communicate(timeout=10)
-    gaps = [i for i, (a, b) in enumerate(itertools.pairwise(got), 1) if b.seq != a.seq + 1]
-    assert gaps, "no sequence gap: the frames nobody read were all kept"
-    stale_run = gaps[0]  # the samples before the first gap: what waited in the device
-    assert stale_run <= RATE_HZ * STALE_HISTORY_MAX_S, (stale_run, len(got))
-    assert got[-1].seq - got[gaps[0]].seq + 1 == len(got) - gaps[0]  # after it, every fresh frame
+        _, err = proc.communicate(timeout=10)
+    assert got, err
+    # Kept, the backlog would start right after what the pty's buffer held (~540 frames) and the flush dropped.
+    assert got[0].seq >= (UNREAD_S - 1.0) * RATE_HZ, (got[0].seq, err)
+    assert [s.seq for s in got] == list(range(got[0].seq, got[0].seq + len(got)))  # then every frame
+    assert "frames dropped unread" in err and " 0 frames dropped unread" not in err, err
 
 
 @pytest.mark.integration

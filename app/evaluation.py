@@ -14,6 +14,7 @@ what an estimator of a coupled platform is judged on). ``follow_baseline`` is th
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from magrehab.app.metrics import CoupledTracker, match_detachments
@@ -191,7 +192,10 @@ def safety_figures(supervisor: SupervisorCore, episodes: list[list]) -> dict:
     latches = [t for t in supervisor.history if t.state == State.FAULT and t.previous != State.FAULT]
     faults = [t.reason for t in latches]
     faults_s = [t.device_time_us * 1e-6 for t in latches]
-    return {**match_detachments(episodes, detections, reattachments, faults_s), "faults": faults,
+    left_s = [t.device_time_us * 1e-6 for t in supervisor.history
+              if t.previous == State.FAULT and t.state != State.FAULT]
+    spans = [(a, next((b for b in left_s if b > a), math.inf)) for a in faults_s]
+    return {**match_detachments(episodes, detections, reattachments, faults_s, spans), "faults": faults,
             "transitions": len(supervisor.history)}
 
 

@@ -70,11 +70,13 @@ class CoupledTracker:
 
 
 def match_detachments(episodes: list[list], detections_s: list[float], reattachments_s: list[float],
-                      faults_s: list[float] = ()) -> dict:
+                      faults_s: list[float] = (), fault_spans_s: list[tuple[float, float]] = ()) -> dict:
     """Rows ``{true_s, detected_s, reattached_s, laser_blocked, fault_s}`` per episode, and the false detections.
 
     ``fault_s``: the first fault latch in the episode's detection window (``faults_s``: device times of the
-    latches), or None: a fault stops the motor, the safe outcome when the top position is not known."""
+    latches), else the latch of a fault still latched at the crossing (``fault_spans_s``: (latched, left) device
+    times, left inf if never), or None: a fault stops the motor, the safe outcome when the top position is not
+    known."""
     used: set[int] = set()
     rows = []
     for start, end, blocked in episodes:
@@ -88,6 +90,7 @@ def match_detachments(episodes: list[list], detections_s: list[float], reattachm
                      "reattached_s": None if reattached is None else round(reattached, 6),
                      "laser_blocked": blocked,
                      "fault_s": next((round(f, 6) for f in sorted(faults_s)
-                                      if start - DETECTION_EARLY_S <= f <= end + DETECTION_LATE_S), None)})
+                                      if start - DETECTION_EARLY_S <= f <= end + DETECTION_LATE_S),
+                                     next((round(a, 6) for a, b in fault_spans_s if a <= start <= b), None))})
     false_s = [round(d, 6) for i, d in enumerate(detections_s) if i not in used]
     return {"detachments": rows, "false_detachments": len(false_s), "false_detections_s": false_s}

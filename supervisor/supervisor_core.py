@@ -33,6 +33,11 @@ not one an operator started under it, so it waits for an operator reset (DESIGN 
 LOOP_DEADLINE = "loop_deadline"
 """Fault key: the composed control loop missed its deadline and its watchdog stopped the motor (an event: the
 operator's reset clears it)."""
+TOP_UNKNOWN = "top_unknown"
+"""Fault key: the laser gives no top position and the coupling is loaded near its limit, where the force alone
+cannot tell a coupling that holds from one just past its critical offset (the motor stops: the safe outcome)."""
+BLIND_LASER = frozenset({"stale", "invalid", "failed"})
+"""Laser health without a top position the supervisor can use (``rejected``: readings still come)."""
 RESET_CLEARS = DEVICE_LATCH_FAULTS | {"recovery", SUPERVISOR_RESTARTED, LOOP_DEADLINE}
 DEVICE_RESET_GRACE_US = 300_000
 """After an operator reset that cleared a device latch: samples sent before the firmware took the RESET (which
@@ -72,6 +77,13 @@ class SupervisorTuning:
     # The estimate's offset σ may exceed the critical offset briefly (a filter re-acquiring the laser);
     # only this long a stretch is an estimator health failure. Non-finite values fail at once.
     estimator_unhealthy_after_s: float = 0.3
+    # Without the laser, the top magnet's offset is read off the believed coupling curve. Near its peak the
+    # force hardly changes with the offset (dF/dD = 0 at the peak): at 0.8 of the limit the believed offset
+    # is ~0.6 × the critical one, and a coupling 20 % weaker than believed is at its peak there. Past it a
+    # graze (0.01-1 mm beyond the critical offset, the force at 93 %+ of its peak) cannot be told apart from
+    # a held load within 50 ms, so the motor stops (fault ``top_unknown``). 0.8 is above what a coupled
+    # stroke transmits (≤ 10.8 N of 13.8 on the sweep's heaviest platforms).
+    blind_force_fraction: float = 0.8
     watchdog: WatchdogTuning = field(default_factory=WatchdogTuning)
     recovery: RecoveryTuning = field(default_factory=RecoveryTuning)
     arbiter: ArbiterTuning = field(default_factory=ArbiterTuning)
@@ -199,6 +211,7 @@ class SupervisorCore:
         laser_ok = inp.laser_health == "ok"
         self._device_faults(inp)
         self._estimator_health(inp)
+        self._blind_load(inp)
         if self.state == State.IDLE and self._autostart and not self.active_faults and not self._start_holds:
             if self.detached_while_still:
                 self._recover(t_us, "start")
@@ -216,9 +229,11 @@ class SupervisorCore:
             if self._fire(Trigger.DETACHED, t_us, why):
                 self.recovery.start(t_us)
                 self._actions.append(("pause", None))
-        elif verdict == "detached" and self.state != State.RECOVERING and "recovery" in self.active_faults:
-            # A failed recovery's fault latched: the magnets are already believed apart, and the armrest swinging
-            # back over the bottom magnet is the same detachment, not a new one. Remembered, not reported again.
+        elif verdict == "detached" and self.state != State.RECOVERING and (
+                "recovery" in self.active_faults or (self.detached_while_still and self.state in LATCHED_STATES)):
+            # A failed recovery's fault latched, or one reported while a fault held the motor: the magnets are
+            # already believed apart, and the armrest swinging back over the bottom magnet is the same detachment,
+            # not a new one. Remembered, not reported again.
             self.detached_while_still = why
         elif verdict == "detached" and self.state != State.RECOVERING \
                 and self._fire(Trigger.DETACHED, t_us, f"{why} (while {self.state}: no motion commanded)"):
@@ -295,6 +310,17 @@ class SupervisorCore:
                                inp.device_time_us)
         elif "estimator_health" in self.active_faults:
             self.clear_fault("estimator_health")
+
+    def _blind_load(self, inp: SupervisorInput) -> None:
+        """The laser blind and the coupling force near the limit while the motor moves: fault ``top_unknown``."""
+        blind = inp.laser_health in BLIND_LASER and self.state in (State.RUNNING, State.WARNING) \
+            and abs(inp.coupling_force_n) >= self.tuning.blind_force_fraction * self.watchdog.evidence.limit_n
+        if blind and TOP_UNKNOWN not in self.active_faults:
+            self.set_fault(TOP_UNKNOWN, f"laser {inp.laser_health} and the coupling force at "
+                           f"{abs(inp.coupling_force_n):.1f} N: the top magnet may be past the critical offset",
+                           inp.device_time_us)
+        elif not blind and TOP_UNKNOWN in self.active_faults and inp.laser_health not in BLIND_LASER:
+            self.clear_fault(TOP_UNKNOWN)
 
     def _fire(self, trigger: Trigger, device_time_us: int | None, reason: str) -> Transition | None:
         tr = self.machine.fire(trigger, self._last_us if device_time_us is None else device_time_us, reason)

@@ -7,6 +7,7 @@ import dataclasses
 from magrehab.supervisor.arbiter import ArbiterTuning
 from magrehab.supervisor.recovery import RecoveryTuning
 from magrehab.supervisor.safety_states import mermaid_diagram, transition_table_markdown
+from magrehab.supervisor.supervisor_core import SupervisorTuning
 from magrehab.supervisor.watchdog import WatchdogTuning
 
 _INTRO = """\
@@ -49,8 +50,9 @@ A fault latches under a key (`SupervisorState.faults`) until its cause has clear
 `estimates_stale` (none for 150 ms of awake time), `setpoints_stale` (while running), `node_<name>` (an
 expected node's token gone), `link` (the driver lost the port), `device_end_stop`, `device_timeout_stop`
 (the firmware's latches), `estimator_health` (an estimate not finite, or σ of the offset above the critical
-offset), `recovery` (it failed), `supervisor_restarted` (a new supervisor never resumes a plan by itself),
-`samples_stale`, `loop_deadline` (composed: no sample for 150 ms; the loop's watchdog fired).
+offset), `top_unknown` (laser blind, the force at {blind:.0%} of the limit while moving), `recovery` (it
+failed), `supervisor_restarted` (a new supervisor never resumes a plan by itself), `samples_stale`,
+`loop_deadline` (composed: no sample for 150 ms; the loop's watchdog fired).
 
 ## Transitions
 
@@ -117,6 +119,6 @@ def render() -> str:
               "steepest_window_ms": e.steepest_window_s * 1000, "gone_window_ms": e.gone_window_s * 1000,
               "laser_after_armed_ms": e.laser_after_armed_s * 1000,
               "max_position_sigma_mm": r.max_position_sigma_m * 1000,
-              "warning_factor": a.warning_speed_factor}
+              "warning_factor": a.warning_speed_factor, "blind": SupervisorTuning().blind_force_fraction}
     return (_INTRO.format(**values) + transition_table_markdown() + "\n```mermaid\n" + mermaid_diagram() + "```\n"
             + _WATCHDOG.format(**values))

@@ -43,3 +43,12 @@ def test_a_crossing_after_a_declared_reattachment_is_a_new_detachment() -> None:
 
     assert episodes([]) == [1.0]  # recaptured and swinging back over the magnet: the same one
     assert episodes([1.5]) == [1.0, 1.8]  # re-attached, then parted again: two
+
+
+def test_a_fault_still_latched_at_the_crossing_is_its_fault() -> None:
+    """The motor stopped before the magnets parted (laser blind, the force near the limit): the safe outcome."""
+    eps = [[10.0, 10.4, True]]
+    held = match_detachments(eps, [], [], faults_s=[9.5], fault_spans_s=[(9.5, float("inf"))])
+    assert held["detachments"][0]["fault_s"] == 9.5 and outcome(held["detachments"][0]) == "safe_fault"
+    left = match_detachments(eps, [], [], faults_s=[9.5], fault_spans_s=[(9.5, 9.8)])  # reset before it
+    assert left["detachments"][0]["fault_s"] is None

@@ -12,6 +12,7 @@ from magrehab.supervisor.safety_states import State
 from magrehab.supervisor.supervisor_core import (
     DEVICE_RESET_GRACE_US,
     SUPERVISOR_RESTARTED,
+    TOP_UNKNOWN,
     SetpointInput,
     SupervisorCore,
     SupervisorInput,
@@ -312,3 +313,31 @@ def test_reset_while_detached_goes_to_recovery_not_running():
     assert core.state == State.FAULT
     tr = core.operator("reset", 2 * DT_US)
     assert tr is not None and tr.state == State.RECOVERING
+
+
+def test_a_blind_laser_near_the_limit_stops_the_motor():
+    """Laser blocked, the force at 0.8 of the limit while moving: fault top_unknown; a reset waits for the laser."""
+    core = SupervisorCore(PARAMS, LIMITS)
+    sp = SetpointInput(0.02, False)
+    near = 0.82 * LIMITS.peak_force_n
+    assert core.step(_inp(0), sp).state == State.RUNNING
+    assert core.step(_inp(1, coupling_force_n=near), sp).state in (State.RUNNING, State.WARNING)  # laser sees
+    assert core.step(_inp(2, coupling_force_n=0.7 * LIMITS.peak_force_n, laser_health="invalid"), sp).state \
+        in (State.RUNNING, State.WARNING)  # blind, but held well below the limit
+    step = core.step(_inp(3, coupling_force_n=near, laser_health="invalid"), sp)
+    assert step.state == State.FAULT and TOP_UNKNOWN in core.active_faults and not step.command.enable
+    core.step(_inp(4, laser_health="invalid"), sp)
+    assert core.operator("reset") is None and TOP_UNKNOWN in core.refusal
+    core.step(_inp(5), sp)  # the laser sees the top magnet again
+    assert TOP_UNKNOWN not in core.active_faults and core.operator("reset") is not None
+
+
+def test_a_detachment_seen_while_a_fault_holds_the_motor_is_reported_once():
+    core = _still_core()
+    core.machine.state = State.FAULT
+    apart = 3 * LIMITS.critical_offset_m
+    first = core.step(_estimate(0, 0.1, offset_m=apart), None)
+    assert [t.trigger for t in first.transitions] == ["detached"]
+    core.step(_estimate(DT_US, 0.1, offset_m=0.0), None)  # the laser sees them together ...
+    again = core.step(_estimate(2 * DT_US, 0.1, offset_m=apart), None)  # ... the armrest swings past again
+    assert again.transitions == [] and core.detached_while_still

@@ -65,7 +65,7 @@ The estimated offset alone cannot show a detachment: at the force peak the slope
 the peak fits two offsets and the sensorless filter stays on the attached branch (DESIGN.md §6). The
 watchdog watches the **coupling force seen through the bottom magnet** (motor force − m1·a1 − b1·v1,
 published by the estimator as `coupling_force_n`) and the laser, with evidence that does not need the real
-coupling's peak known (docs/detection.md has the table, the derivations and the mismatch-sweep figures):
+coupling's peak known (docs/detection.md: the table, derivations and figures):
 
 - armed when the force reaches {arm_fraction:.0%} of the model's peak force Fp (13.78 N with the shipped
   parameters);
@@ -82,13 +82,13 @@ coupling's peak known (docs/detection.md has the table, the derivations and the 
 - or, armed and the force down {run_force_drop:.0%} from its crest, when the last {run_readings} laser
   innovations lie on the parting's side, {run_sum_sigma:.0f} σ together.
 
-Detection runs in every state (`idle`, `paused`, `done`, `fault` and `estop` included): a detachment there
-is reported as an event; where the state allows it the supervisor goes to `recovering`, and a latched state
-remembers it, so the `reset` (or `resume`) that follows goes through recovery, never straight to motion.
+Detection runs in every state (`idle`, `paused`, `done`, `fault`, `estop`): a detachment there is reported
+as an event; where the state allows it the supervisor goes to `recovering`, and a latched state remembers
+it, so the `reset` (or `resume`) that follows goes through recovery, never straight to motion.
 
 A force that stays above the pre-alarm without collapsing is a patient resisting the motion: the warning
-stays on, the motor slowed. Figures: `magrehab evaluate scenarios/nominal-48` (false alarms),
-`magrehab evaluate scenarios/spasms` and `scenarios/mismatch` (latency; docs/detection.md).
+stays on, the motor slowed. Figures: `magrehab evaluate` of `scenarios/nominal-48` (false alarms),
+`scenarios/spasms` and `scenarios/mismatch` (latency).
 
 ## Recovery (P-controller)
 

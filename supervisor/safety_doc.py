@@ -7,6 +7,7 @@ import dataclasses
 from magrehab.supervisor.arbiter import ArbiterTuning
 from magrehab.supervisor.recovery import RecoveryTuning
 from magrehab.supervisor.safety_states import mermaid_diagram, transition_table_markdown
+from magrehab.supervisor.supervisor_core import SupervisorTuning
 from magrehab.supervisor.watchdog import WatchdogTuning
 
 _INTRO = """\
@@ -49,8 +50,9 @@ A fault latches under a key (`SupervisorState.faults`) until its cause has clear
 `estimates_stale` (none for 150 ms of awake time), `setpoints_stale` (while running), `node_<name>` (an
 expected node's token gone), `link` (the driver lost the port), `device_end_stop`, `device_timeout_stop`
 (the firmware's latches), `estimator_health` (an estimate not finite, or σ of the offset above the critical
-offset), `recovery` (it failed), `supervisor_restarted` (a new supervisor never resumes a plan by itself),
-`samples_stale`, `loop_deadline` (composed: no sample for 150 ms; the loop's watchdog fired).
+offset), `top_unknown` (laser blind, the force at {blind:.0%} of the limit while moving), `recovery` (it
+failed), `supervisor_restarted` (a new supervisor never resumes a plan by itself), `samples_stale`,
+`loop_deadline` (composed: no sample for 150 ms; the loop's watchdog fired).
 
 ## Transitions
 
@@ -63,7 +65,7 @@ The estimated offset alone cannot show a detachment: at the force peak the slope
 the peak fits two offsets and the sensorless filter stays on the attached branch (DESIGN.md §6). The
 watchdog watches the **coupling force seen through the bottom magnet** (motor force − m1·a1 − b1·v1,
 published by the estimator as `coupling_force_n`) and the laser, with evidence that does not need the real
-coupling's peak known (docs/detection.md has the table, the derivations and the mismatch-sweep figures):
+coupling's peak known (docs/detection.md: the table, derivations and figures):
 
 - armed when the force reaches {arm_fraction:.0%} of the model's peak force Fp (13.78 N with the shipped
   parameters);
@@ -80,13 +82,13 @@ coupling's peak known (docs/detection.md has the table, the derivations and the 
 - or, armed and the force down {run_force_drop:.0%} from its crest, when the last {run_readings} laser
   innovations lie on the parting's side, {run_sum_sigma:.0f} σ together.
 
-Detection runs in every state (`idle`, `paused`, `done`, `fault` and `estop` included): a detachment there
-is reported as an event; where the state allows it the supervisor goes to `recovering`, and a latched state
-remembers it, so the `reset` (or `resume`) that follows goes through recovery, never straight to motion.
+Detection runs in every state (`idle`, `paused`, `done`, `fault`, `estop`): a detachment there is reported
+as an event; where the state allows it the supervisor goes to `recovering`, and a latched state remembers
+it, so the `reset` (or `resume`) that follows goes through recovery, never straight to motion.
 
 A force that stays above the pre-alarm without collapsing is a patient resisting the motion: the warning
-stays on, the motor slowed. Figures: `magrehab evaluate scenarios/nominal-48` (false alarms),
-`magrehab evaluate scenarios/spasms` and `scenarios/mismatch` (latency; docs/detection.md).
+stays on, the motor slowed. Figures: `magrehab evaluate` of `scenarios/nominal-48` (false alarms),
+`scenarios/spasms` and `scenarios/mismatch` (latency).
 
 ## Recovery (P-controller)
 
@@ -117,6 +119,6 @@ def render() -> str:
               "steepest_window_ms": e.steepest_window_s * 1000, "gone_window_ms": e.gone_window_s * 1000,
               "laser_after_armed_ms": e.laser_after_armed_s * 1000,
               "max_position_sigma_mm": r.max_position_sigma_m * 1000,
-              "warning_factor": a.warning_speed_factor}
+              "warning_factor": a.warning_speed_factor, "blind": SupervisorTuning().blind_force_fraction}
     return (_INTRO.format(**values) + transition_table_markdown() + "\n```mermaid\n" + mermaid_diagram() + "```\n"
             + _WATCHDOG.format(**values))

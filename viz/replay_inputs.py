@@ -4,7 +4,8 @@ Why not ``recordings.read_recording``: that unpacks every message into one numpy
 wants), and a replay then turns the rows back into messages — about as long as the replay itself at 200 Hz. Each
 ``/raw`` row is the whole message, bit-exact (docs/recordings.md), so decoding it gives the very message that was
 published; with the ``sample`` timeline value the recorder stamped it with (``log_sample``), that is all
-``viz.replay.build_schedule`` needs.
+``viz.replay.build_schedule`` needs. It reads through ``rerun_bindings`` (what ``rerun.chunk.RrdReader`` wraps):
+``import rerun`` costs ~0.45 s, and a composed replay's own process does not need the rest of it.
 """
 
 from __future__ import annotations
@@ -42,14 +43,15 @@ def read_replay_inputs(path: str | Path, kinds: tuple[str, ...]) -> ReplayInputs
     if not p.is_file():
         raise UserInputError(f"{p}: recording not found")
     import pyarrow as pa
-    import rerun as rr
     from magrehab.viz.mapping import KIND_TYPES, RAW_COLUMN
+    from rerun_bindings import RrdReaderInternal  # rerun.chunk.RrdReader's own core, without ``import rerun``
 
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "no footer/manifest": expected for a killed writer
             wanted = ["/meta", *(f"/raw/{k}" for k in kinds)]  # not the outputs the replay recomputes
-            chunks = list(rr.chunk.RrdReader(str(p)).stream().filter(content=wanted).to_chunks())
+            stream = RrdReaderInternal(str(p)).stream(store=None)
+            chunks = stream.filter(content=wanted, has_timeline=None, is_static=None, components=None).to_chunks()
     except Exception as e:  # the reader's own error types: the file is not a (readable) recording
         raise UserInputError(f"{p}: not a readable Rerun recording: {e}") from None
     meta_text = ""

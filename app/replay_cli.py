@@ -12,17 +12,35 @@ import gc
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def replay(file: Path, *, speed: str, loop: bool, from_s: float, to_s: float | None, record: Path | None,
            viewer: str, bind: str, session: str | None, run_dir: Path | None, no_progress: bool,
            calibration: Path | None, isolate: bool) -> int:
     """The exit code; a bad file or flag raises UserInputError (one line, exit 2)."""
-    from datetime import UTC, datetime
-
+    writer = None
     if not isolate:
         without_pandas()
         gc.disable()  # the composed replay collects at its own safe points (app/replay_composed.py)
+        from magrehab.app.replay_recorder import FileWriter, viewer_mode
+
+        if viewer_mode(viewer) == "none":  # a live viewer: the recorder stays inline (app/replay_recorder.py)
+            writer = FileWriter()  # first: its imports (rerun) overlap the reading and the estimator's load
+    try:
+        return _replay(file, speed=speed, loop=loop, from_s=from_s, to_s=to_s, record=record, viewer=viewer,
+                       bind=bind, session=session, run_dir=run_dir, no_progress=no_progress,
+                       calibration=calibration, isolate=isolate, writer=writer)
+    finally:
+        if writer is not None and writer.proc.returncode is None:
+            writer.abandon()  # a bad file or flag (or an error) before the replay began or ended
+
+
+def _replay(file: Path, *, speed: str, loop: bool, from_s: float, to_s: float | None, record: Path | None,
+            viewer: str, bind: str, session: str | None, run_dir: Path | None, no_progress: bool,
+            calibration: Path | None, isolate: bool, writer: Any) -> int:
+    from datetime import UTC, datetime
+
     from magrehab.app.replay_plan import prepare_replay, run_replay
     from magrehab.contracts.paths import RECORDINGS_DIR
     from magrehab.viz.replay_flow import parse_speed
@@ -40,7 +58,7 @@ def replay(file: Path, *, speed: str, loop: bool, from_s: float, to_s: float | N
 
         load_believed(load_platform(plan.platform), calibration)  # a bad file: one line, before any launch
         plan = dataclasses.replace(plan, calibration=calibration)
-    return run_replay(plan)
+    return run_replay(plan, writer)
 
 
 class _NoPandas:

@@ -109,12 +109,13 @@ def prepare_replay(recording: Path, *, session: str, speed: float, from_s: float
         rec=None if isolate else rec)
 
 
-def run_replay(plan: ReplayPlan) -> int:
-    """The exit code: 0 when every sample was estimated and commanded."""
+def run_replay(plan: ReplayPlan, writer: Any = None) -> int:
+    """The exit code: 0 when every sample was estimated and commanded. ``writer``: a composed replay's
+    ``FileWriter`` process (app/replay_recorder.py), started early; None: its recorder writes inline."""
     if plan.isolate:
         from magrehab.app.replay_session import run_isolated_replay
 
         return run_isolated_replay(plan)
     from magrehab.app.replay_composed import run_composed_replay
 
-    return run_composed_replay(plan)
+    return run_composed_replay(plan, writer)

@@ -203,7 +203,7 @@ def test_the_isolated_replay_decides_as_the_composed_one(tmp_path: Path, sample_
     for how, out in outs.items():
         r = _replay(SAMPLE, out, tmp_path, *(["--isolate"] if how == "isolated" else []))
         assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-        assert "drained=True" in r.stdout and ("composed: one process" in r.stdout) == (how == "composed")
+        assert "drained=True" in r.stdout and ("composed: one loop" in r.stdout) == (how == "composed")
         assert verify(out)[0]
     c, i = (read_recording(p) for p in outs.values())
     assert estimate_differences(c, i) == []

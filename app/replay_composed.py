@@ -82,7 +82,10 @@ def run_composed_replay(opts: ReplayPlan, writer: FileWriter | None = None) -> i
     rec = opts.rec or read_replay_inputs(opts.recording, REPLAYED_KINDS)
     schedule = build_schedule(rec, opts.from_s, opts.to_s)  # prepare_replay checked the window
     gc.freeze()  # the inputs and the schedule never change: no collection scans them again
-    recorder = Recorder(opts, writer)  # the writer imports and writes while this process runs the loop
+    try:
+        recorder = Recorder(opts, writer)  # the writer imports and writes while this process runs the loop
+    except RecorderGone as e:
+        return _recorder_failed(e, opts.record)
     params = load_believed(load_platform(opts.platform), opts.calibration)
     model = PlatformModel.from_params(params)
     core = SupervisorCore(params, SafetyLimits(model.peak_force_n, model.critical_offset_m))
@@ -99,8 +102,7 @@ def run_composed_replay(opts: ReplayPlan, writer: FileWriter | None = None) -> i
             stopped, publish_s, wall_s = _run(opts, schedule, cycle, recorder, bar, stop)
     except RecorderGone as e:
         bar.close()
-        sys.stderr.write(f"magrehab: error: the replay's recorder failed: {e}; {recorder.path} is incomplete\n")
-        return 1
+        return _recorder_failed(e, recorder.path)
     bar.close()
     if recorder.flush_timeouts:
         _say(f"warning: {recorder.flush_timeouts} file flushes took over {FILE_FLUSH_TIMEOUT_S:g} s (a loaded "
@@ -116,6 +118,11 @@ def run_composed_replay(opts: ReplayPlan, writer: FileWriter | None = None) -> i
     if drained and (not stopped or opts.loop):  # a loop ends when the operator says so
         return 0
     sys.stderr.write(f"magrehab: error: replay incomplete: {reason}\n")
+    return 1
+
+
+def _recorder_failed(e: Exception, path: Any) -> int:
+    sys.stderr.write(f"magrehab: error: the replay's file writer failed ({e}); {path} is incomplete\n")
     return 1
 
 

@@ -4,7 +4,8 @@ Prints ONE JSON line. The recording: a fresh 60 s simulated session at 200 Hz (`
 --duration 60``, ~70 s; ``--recording FILE`` reuses one). Then, in the same run, the whole command is timed from
 launch to exit (``time`` as a user sees it: imports, reading the file, the replay, writing OUT):
 
-* ``total_speed_x``: the default, composed replay (one process): device time / end-to-end wall time (target ≥ 50);
+* ``total_speed_x``: the default, composed replay (one loop, its file writer beside it): device time /
+  end-to-end wall time (target ≥ 50);
 * ``isolated_total_speed_x``: ``--isolate`` (the replay node, estimator, supervisor and viz nodes over Zenoh),
   the baseline: ``ratio`` = composed / isolated;
 * ``cpu_s``: CPU seconds of every process of each (a loaded machine shares its cores by process, so there the

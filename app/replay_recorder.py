@@ -300,7 +300,9 @@ def main() -> None:
     with contextlib.suppress(Exception):
         results.write(json.dumps(out) + "\n")
         results.flush()
-    raise SystemExit(code)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)  # the file is closed (its sink disconnected): no 0.4 s of interpreter and Rerun teardown
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -101,4 +102,9 @@ def replay_fast_path(argv: list[str]) -> None:
         return
     if rest:
         return
-    raise SystemExit(replay(**vars(ns)))
+    code = replay(**vars(ns))
+    if not ns.isolate:  # everything is written and closed: no ~0.2 s of numba's and numpy's teardown
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    raise SystemExit(code)

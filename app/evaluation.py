@@ -26,6 +26,7 @@ from magrehab.drivers.protocol import EVENT_END_STOP_HIT, Command, Event, Sample
 from magrehab.drivers.sim.firmware import SimulatedFirmware
 from magrehab.drivers.sim.plant import PlantState
 from magrehab.drivers.sim.scenario import Scenario, load_scenario
+from magrehab.estimation import jit
 from magrehab.estimation.estimator import (
     DualEstimator,
     EstimatorInput,
@@ -233,6 +234,7 @@ def evaluate(params: PlatformParams, paths: list[Path], protocol_path: Path | No
     if jobs > 1 and len(work) > 1:
         import multiprocessing
 
+        jit.kernels()  # loaded (or compiled) once, here: the forked workers inherit them rather than each loading
         with multiprocessing.get_context("fork").Pool(min(jobs, len(work))) as pool:
             results = pool.map(_run_job, work, chunksize=1)
     else:

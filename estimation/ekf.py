@@ -25,15 +25,15 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from magrehab.estimation import jit
+from magrehab.estimation import ekf_storage, jit
+from magrehab.estimation.ekf_storage import N_STATES
 from magrehab.estimation.filterpy_ekf import extended_kalman_filter
 from magrehab.estimation.model import PlatformModel
 
 ExtendedKalmanFilter = extended_kalman_filter()  # filterpy's, without its package's scipy imports
 jit_kernels = jit.kernels
 
-X1, V1, X2, V2, DIST = range(5)
-N_STATES = 5
+X1, V1, X2, V2, DIST = range(N_STATES)
 H_ENCODER = np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
 H_LASER = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
 
@@ -79,14 +79,17 @@ class EkfTuning:
 class CouplingEKF(ExtendedKalmanFilter):
     """The 5-state EKF. ``propagate(dt_s, motor_force_n)`` then ``update_encoder`` / ``update_laser``.
 
-    ``jit=False`` keeps the pure-Python path even where the compiled kernels are available."""
+    ``jit=False`` keeps the pure-Python path even where the compiled kernels are available. ``x``, ``P``, ``F``
+    and ``Q`` are views into one flat vector (``ekf_storage``; ``storage``, or the filter's own): assigning one
+    (filterpy's ``self.P = …``) writes into it, so the kernels, which take the vector, always see the filter."""
 
     def __init__(self, model: PlatformModel, tuning: EkfTuning, x1_m: float, x2_m: float | None = None,
-                 jit: bool = True) -> None:
+                 jit: bool = True, storage: np.ndarray | None = None) -> None:
+        self.storage = np.zeros(ekf_storage.FILTER_LEN) if storage is None else storage
+        self._x, self._p, self._f, self._q, self._constants = ekf_storage.views(self.storage)
         super().__init__(dim_x=N_STATES, dim_z=1)
         self.tuning = tuning
         self._kernels = jit_kernels() if jit else None
-        self._constants = np.zeros(self._kernels.N_CONSTANTS) if self._kernels is not None else None
         self.model = model
         self.x = np.array([[x1_m], [0.0], [x1_m if x2_m is None else x2_m], [0.0], [0.0]])
         self.P = np.diag([tuning.initial_position_sigma_m**2, tuning.initial_velocity_sigma_mps**2,
@@ -107,9 +110,42 @@ class CouplingEKF(ExtendedKalmanFilter):
         # F and Q are rewritten in place every prediction (through flat views: a third cheaper than a new
         # array); filterpy's ``predict`` only reads them.
         self.F, self.Q = np.eye(N_STATES), np.zeros((N_STATES, N_STATES))
-        self._f_flat, self._q_flat = self.F.reshape(-1), self.Q.reshape(-1)
+        self._f_flat, self._q_flat = self._f.reshape(-1), self._q.reshape(-1)
         if self._kernels is not None:
             self._kernels.set_tuning(self._constants, tuning, self._decay_per_s)
+
+    # filterpy's arrays, kept in ``storage`` (an assignment copies into it; the shape must match)
+    @property
+    def x(self) -> np.ndarray:
+        return self._x
+
+    @x.setter
+    def x(self, value: np.ndarray) -> None:
+        self._x[...] = value
+
+    @property
+    def P(self) -> np.ndarray:  # filterpy's name
+        return self._p
+
+    @P.setter
+    def P(self, value: np.ndarray) -> None:
+        self._p[...] = value
+
+    @property
+    def F(self) -> np.ndarray:
+        return self._f
+
+    @F.setter
+    def F(self, value: np.ndarray) -> None:
+        self._f[...] = value
+
+    @property
+    def Q(self) -> np.ndarray:
+        return self._q
+
+    @Q.setter
+    def Q(self, value: np.ndarray) -> None:
+        self._q[...] = value
 
     @property
     def model(self) -> PlatformModel:

@@ -20,6 +20,7 @@ import math
 import numpy as np
 from llvmlite import ir
 from magrehab.estimation import dynamics
+from magrehab.estimation.ekf_storage import FILTER_LEN, N_CONSTANTS, S_C, S_F, S_P, S_Q, S_X
 from numba import njit, types
 from numba.extending import intrinsic
 
@@ -28,14 +29,18 @@ from numba.extending import intrinsic
  C_VISC1, C_M1, C_M2, C_INV_M1, C_INV_M2, C_CRITICAL,  # masses, bottom drag, critical offset
  C_MAX_SUBSTEP, C_DECAY, C_FORCE_NOISE, C_FORCE_FRACTION, C_Q_BOTTOM, C_Q_TOP, C_Q_TOP_DETACHED, C_Q_DIST,
  C_VMAX, C_CAP, C_DIST_VAR0,  # EkfTuning's
- C_TWO, C_THREE) = range(30)  # exponents, read at run time: see _pow
-N_CONSTANTS = 30
+ C_TWO, C_THREE) = range(N_CONSTANTS)  # exponents, read at run time: see _pow
 
 _OPTIONS = {"cache": True, "nogil": True, "error_model": "numpy"}
 _MATRIX = "float64[:, :]"
 # The two entry points are compiled (or loaded from the cache) for these types at import: never in the loop.
 PROPAGATE_SIGNATURE = f"boolean({_MATRIX}, {_MATRIX}, {_MATRIX}, {_MATRIX}, float64[:], float64, float64, boolean)"
 UPDATE_SIGNATURE = f"UniTuple(float64, 2)({_MATRIX}, {_MATRIX}, int64, float64, float64, float64, boolean)"
+DUAL_PROPAGATE_ENCODER_SIGNATURE = ("void(float64[::1], float64[::1], float64, float64, boolean, boolean, float64, "
+                                    "float64)")
+READ_OUT_SIGNATURE = "void(float64[::1], float64[::1])"
+ENCODER_OUT_LEN = 6  # dual_propagate_encoder's results: per filter (detached 0/1, y, S)
+READ_OUT_LEN = 22  # read_out's: per filter x (5), σ (5), offset σ
 PROPAGATE_ENCODER_SIGNATURE = (f"Tuple((boolean, float64, float64))({_MATRIX}, {_MATRIX}, {_MATRIX}, {_MATRIX}, "
                                "float64[:], float64, float64, boolean, float64, float64)")
 
@@ -305,3 +310,36 @@ def set_model(c: np.ndarray, model) -> None:
     c[C_VISC1], c[C_M1], c[C_M2] = model.bottom_viscous_ns_per_m, model.m1_kg, model.m2_kg
     c[C_INV_M1], c[C_INV_M2] = 1.0 / model.m1_kg, 1.0 / model.m2_kg
     c[C_CRITICAL] = model.critical_offset_m
+
+
+@njit(**_OPTIONS)
+def _views(buf, o):
+    """One filter's (x, P, F, Q, constants) in the dual vector at offset ``o`` (ekf_storage's layout)."""
+    return (buf[o + S_X:o + S_P].reshape((5, 1)), buf[o + S_P:o + S_F].reshape((5, 5)),
+            buf[o + S_F:o + S_Q].reshape((5, 5)), buf[o + S_Q:o + S_C].reshape((5, 5)), buf[o + S_C:o + FILTER_LEN])
+
+
+@njit(DUAL_PROPAGATE_ENCODER_SIGNATURE, **_OPTIONS)
+def dual_propagate_encoder(buf, out, dt, u, detached_a, detached_b, z, r):
+    """``propagate_encoder`` for both filters of the dual vector (ekf_storage.DUAL_LEN) in one call, the same
+    inputs for each; per filter (detached as 0/1, y, S) into ``out``."""
+    for f in range(2):
+        x, p, fm, qm, c = _views(buf, f * FILTER_LEN)
+        detached, y, s = propagate_encoder(x, p, fm, qm, c, dt, u, detached_a if f == 0 else detached_b, z, r)
+        out[3 * f] = 1.0 if detached else 0.0
+        out[3 * f + 1] = y
+        out[3 * f + 2] = s
+
+
+@njit(READ_OUT_SIGNATURE, **_OPTIONS)
+def read_out(buf, out):
+    """Per filter of the dual vector: x (5), σ (5) and the offset's σ, as ``CouplingEKF.state``, ``sigma`` and
+    ``offset_sigma_m`` compute them (the same expressions), into ``out``."""
+    for f in range(2):
+        o, k = f * FILTER_LEN, 11 * f
+        for i in range(5):
+            out[k + i] = buf[o + S_X + i]
+            v = buf[o + S_P + 6 * i]
+            out[k + 5 + i] = 0.0 if v < 0.0 else math.sqrt(v)
+        var = buf[o + S_P] + buf[o + S_P + 12] - 2 * buf[o + S_P + 2]
+        out[k + 10] = math.sqrt(var if var > 0.0 else 0.0)

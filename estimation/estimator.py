@@ -15,7 +15,9 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+import numpy as np
 from magrehab.contracts.config import PlatformParams
+from magrehab.estimation import ekf_storage
 from magrehab.estimation.adaptation import AdaptationTuning, ParameterAdapter
 from magrehab.estimation.ekf import DIST, V1, V2, X1, X2, CouplingEKF, EkfTuning
 from magrehab.estimation.health import LASER_STATUS_VALID, LaserHealth, LaserHealthTuning
@@ -92,8 +94,9 @@ class EstimatorTuning:
 class _Filter:
     """One EKF plus the bookkeeping of its last innovations."""
 
-    def __init__(self, model: PlatformModel, tuning: EkfTuning, x1_m: float, jit: bool) -> None:
-        self.ekf = CouplingEKF(model, tuning, x1_m, jit=jit)
+    def __init__(self, model: PlatformModel, tuning: EkfTuning, x1_m: float, jit: bool,
+                 storage: np.ndarray | None = None) -> None:
+        self.ekf = CouplingEKF(model, tuning, x1_m, jit=jit, storage=storage)
         self.innovation = [0.0, 0.0]
         self.test_ratio = [0.0, 0.0]
 
@@ -102,6 +105,11 @@ class _Filter:
         x1, v1, x2, v2, dist = ekf.x.ravel().tolist()
         return FilterOutput(x1, v1, x2, v2, dist, ekf.sigma, tuple(self.innovation), tuple(self.test_ratio),
                             ekf.detached)
+
+    def output_from(self, v: list[float], k: int) -> FilterOutput:
+        """``output()`` from ``ekf_kernels.read_out``'s values for this filter (at ``k``): the same numbers."""
+        return FilterOutput(v[k], v[k + 1], v[k + 2], v[k + 3], v[k + 4], tuple(v[k + 5:k + 10]),
+                            tuple(self.innovation), tuple(self.test_ratio), self.ekf.detached)
 
 
 class DualEstimator:
@@ -114,6 +122,12 @@ class DualEstimator:
                  hand_load_kg: float | None = None, jit: bool = True) -> None:
         self.params = params
         self.jit = jit and jit_kernels() is not None
+        # Compiled: both filters' arrays in one vector (ekf_storage), so one kernel call steps both.
+        self._kernels = jit_kernels() if self.jit else None
+        self._storage = np.zeros(ekf_storage.DUAL_LEN) if self.jit else None
+        k = self._kernels
+        self._encoder_out = np.zeros(k.ENCODER_OUT_LEN if k is not None else 0)
+        self._read_out = np.zeros(k.READ_OUT_LEN if k is not None else 0)
         self.tuning = tuning or EstimatorTuning()
         self.model = PlatformModel.from_params(params, hand_load_kg)
         self.health = LaserHealth(self.tuning.laser)
@@ -132,8 +146,9 @@ class DualEstimator:
 
     def _init(self, x1_m: float) -> None:
         # At session start the armrest sits on the bottom magnet: both filters start coupled (x2 = x1).
-        self.sensor = _Filter(self.model, self.tuning.ekf, x1_m, self.jit)
-        self.sensorless = _Filter(self.model, self.tuning.ekf, x1_m, self.jit)
+        n, st = ekf_storage.FILTER_LEN, self._storage
+        self.sensor = _Filter(self.model, self.tuning.ekf, x1_m, self.jit, None if st is None else st[:n])
+        self.sensorless = _Filter(self.model, self.tuning.ekf, x1_m, self.jit, None if st is None else st[n:])
 
     def step(self, s: EstimatorInput) -> EstimatorOutput:
         if self.sensor is None or self._last_time_us is None:
@@ -146,10 +161,21 @@ class DualEstimator:
         assert self.sensor is not None and self.sensorless is not None
         x1 = self.adapter.travel_scale * s.x1_m
         gate2 = self._encoder_gate**2
-        for f in (self.sensor, self.sensorless):
-            y, var = f.ekf.propagate_and_fuse_encoder(dt, s.motor_force_n, x1, self.encoder_var_m2)  # y at the prior
-            f.innovation = [y, 0.0]
-            f.test_ratio = [y * y / (gate2 * var), 0.0]
+        kernels = self._kernels
+        if kernels is not None and dt > 0:  # both filters' propagate_and_fuse_encoder, in one call
+            sensor, sensorless = self.sensor, self.sensorless
+            out = self._encoder_out
+            kernels.dual_propagate_encoder(self._storage, out, dt, s.motor_force_n, sensor.ekf.detached,
+                                           sensorless.ekf.detached, x1, self.encoder_var_m2)
+            detached_a, y, var, detached_b, y_b, var_b = out.tolist()
+            sensor.ekf.detached, sensorless.ekf.detached = detached_a != 0.0, detached_b != 0.0
+            sensor.innovation, sensor.test_ratio = [y, 0.0], [y * y / (gate2 * var), 0.0]
+            sensorless.innovation, sensorless.test_ratio = [y_b, 0.0], [y_b * y_b / (gate2 * var_b), 0.0]
+        else:
+            for f in (self.sensor, self.sensorless):
+                y, var = f.ekf.propagate_and_fuse_encoder(dt, s.motor_force_n, x1, self.encoder_var_m2)  # at the prior
+                f.innovation = [y, 0.0]
+                f.test_ratio = [y * y / (gate2 * var), 0.0]
         self._laser(s, t_s)
         self._force_balance(s, dt)
         self._recapture(self.sensorless)
@@ -157,12 +183,19 @@ class DualEstimator:
             self._recapture(self.sensor)
         self._adapt()
         self.mode = SENSOR if self.health.healthy else SENSORLESS
-        sensor, sensorless = self.sensor.output(), self.sensorless.output()
-        fused_filter, fused = (self.sensor, sensor) if self.mode == SENSOR else (self.sensorless, sensorless)
+        if kernels is not None:
+            kernels.read_out(self._storage, self._read_out)
+            v = self._read_out.tolist()
+            sensor, sensorless = self.sensor.output_from(v, 0), self.sensorless.output_from(v, 11)
+            offset_sigma_m = v[10] if self.mode == SENSOR else v[21]
+        else:
+            sensor, sensorless = self.sensor.output(), self.sensorless.output()
+            offset_sigma_m = (self.sensor if self.mode == SENSOR else self.sensorless).ekf.offset_sigma_m
+        fused = sensor if self.mode == SENSOR else sensorless
         return EstimatorOutput(
             seq=s.seq, device_time_us=s.device_time_us, mode=self.mode, sensor=sensor,
             sensorless=sensorless, fused=fused, laser_health=self.health.state,
-            offset_m=fused.x1_m - fused.x2_m, offset_sigma_m=fused_filter.ekf.offset_sigma_m,
+            offset_m=fused.x1_m - fused.x2_m, offset_sigma_m=offset_sigma_m,
             coupling_force_n=self._force_balance_n, resets=self.resets,
             peak_force_n=self.adapter.peak_force_n, travel_scale=self.adapter.travel_scale)
 

@@ -21,7 +21,6 @@ from magrehab.app.metrics import RmseAccumulator as _Rmse
 from magrehab.app.mismatch_figures import family_table
 from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.errors import UserInputError
-from magrehab.contracts.units import encoder_x1_m, laser_x2_m
 from magrehab.drivers.protocol import EVENT_END_STOP_HIT, Command, Event, Sample
 from magrehab.drivers.sim.firmware import SimulatedFirmware
 from magrehab.drivers.sim.plant import PlantState
@@ -100,11 +99,14 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     protocol_done = False
     ticks = 0
     # The per-sample work, bound once (the loop runs ~50 000 times per scenario); the squared errors summed
-    # in lists, as RmseAccumulator.add would, in the same order.
-    whole_sums, coupled_sums = [0.0] * len(_ERROR_KEYS), [0.0] * len(_ERROR_KEYS)
+    # as RmseAccumulator.add would, in the same order, one float per _ERROR_KEYS entry.
+    w0 = w1 = w2 = w3 = w4 = w5 = w6 = c0 = c1 = c2 = c3 = c4 = c5 = c6 = 0.0
     n_whole = n_coupled = 0
     advance, estimate, schedule, supervise = fw.advance, estimator.step, scheduler.step, supervisor.step
     handle, truth_of, coupled_step = fw.handle, fw.truth, tracker.step
+    reattached = Trigger.REATTACHED
+    # contracts.units' encoder_x1_m and laser_x2_m, with the platform's constants read once (the same floats)
+    m_per_count, laser_at_m = params.encoder_m_per_count, params.laser.position_m
     while ticks < cap_ticks and not (protocol_done and ticks >= n_ticks):
         # The ticks up to the next thing the firmware sends, in one call (the same as one tick() at a time).
         ran, sent = advance((min(cap_ticks, n_ticks) if protocol_done else cap_ticks) - ticks)
@@ -117,16 +119,15 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
             samples += 1
             if record is not None:
                 record.append(msg)
-            t_s = msg.device_time_us * 1e-6
-            x1 = encoder_x1_m(params, msg.encoder_counts)
-            est = estimate(EstimatorInput(
-                seq=msg.seq, device_time_us=msg.device_time_us, x1_m=x1,
-                laser_x2_m=laser_x2_m(params, msg.laser_range_mm), laser_status=msg.laser_status,
-                laser_seq=msg.laser_seq, motor_force_n=msg.motor_force_n))
+            t_us = msg.device_time_us
+            t_s = t_us * 1e-6
+            x1 = (msg.encoder_counts + 0.5) * m_per_count
+            est = estimate(EstimatorInput(msg.seq, t_us, x1, laser_at_m + msg.laser_range_mm * 1e-3, msg.laser_status,
+                                          msg.laser_seq, msg.motor_force_n))
             sp = schedule(t_s, x1)
             protocol_done = protocol_done or sp.done
             step = supervise(supervisor_input(est, msg.flags), SetpointInput(sp.velocity_mps, sp.done))
-            if any(tr.trigger == Trigger.REATTACHED for tr in step.transitions):
+            if step.transitions and any(tr.trigger == reattached for tr in step.transitions):
                 tracker.reattached(t_s)  # a crossing after this is a new detachment
             for action, from_m in step.scheduler_actions:
                 apply_action(scheduler, action, from_m)  # as the scheduler node does
@@ -137,13 +138,15 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
             tx1, tx2 = truth.x1_m, truth.x2_m
             is_coupled = coupled_step(t_s, tx1 - tx2, truth.laser_blocked)
             sen, sel, fus = est.sensor, est.sensorless, est.fused
-            errors = (sen.x1_m - tx1, sen.x2_m - tx2, sel.x1_m - tx1, sel.x2_m - tx2, fus.x1_m - tx1,
-                      fus.x2_m - tx2, x1 - tx2)
+            e0, e1, e2, e3 = sen.x1_m - tx1, sen.x2_m - tx2, sel.x1_m - tx1, sel.x2_m - tx2
+            e4, e5, e6 = fus.x1_m - tx1, fus.x2_m - tx2, x1 - tx2
             n_whole += 1
-            whole_sums = [acc + err * err for acc, err in zip(whole_sums, errors)]  # noqa: B905 (7 and 7)
+            w0, w1, w2, w3, w4, w5, w6 = (w0 + e0 * e0, w1 + e1 * e1, w2 + e2 * e2, w3 + e3 * e3, w4 + e4 * e4,
+                                          w5 + e5 * e5, w6 + e6 * e6)
             if is_coupled:
                 n_coupled += 1
-                coupled_sums = [acc + err * err for acc, err in zip(coupled_sums, errors)]  # noqa: B905
+                c0, c1, c2, c3, c4, c5, c6 = (c0 + e0 * e0, c1 + e1 * e1, c2 + e2 * e2, c3 + e3 * e3, c4 + e4 * e4,
+                                              c5 + e5 * e5, c6 + e6 * e6)
             if prev_mode is not None and est.mode != prev_mode:
                 # The jump a switch makes: the two filters' x2 on the same sample, in the new one's σ.
                 mode_switches += 1
@@ -151,6 +154,7 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
                     jump = abs(est.sensor.x2_m - est.sensorless.x2_m) / max(est.fused.sigma[2], 1e-9)
                     max_switch_jump_sigma = max(max_switch_jump_sigma, jump)
             prev_mode = est.mode
+    whole_sums, coupled_sums = (w0, w1, w2, w3, w4, w5, w6), (c0, c1, c2, c3, c4, c5, c6)
     for acc, n, sums in ((whole, n_whole, whole_sums), (coupled, n_coupled, coupled_sums)):
         acc.n = n
         if n:

@@ -182,11 +182,12 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
 def supervisor_input(est: EstimatorOutput, device_flags: int) -> SupervisorInput:
     """The estimator core's output as the supervisor core takes it (the node does the same from the bus)."""
     s = est.sensor
-    return SupervisorInput(seq=est.seq, device_time_us=est.device_time_us, x1_m=est.fused.x1_m,
-                           coupling_force_n=est.coupling_force_n, laser_health=est.laser_health,
-                           sensor_x2_m=s.x2_m, sensor_x2_sigma_m=s.sigma[2], sensor_offset_m=s.x1_m - s.x2_m,
-                           fused_offset_sigma_m=est.offset_sigma_m, device_flags=device_flags,
-                           peak_force_n=est.peak_force_n, laser_innovation_m=s.innovation[1])
+    # positional, in SupervisorInput's field order (seq, device_time_us, x1_m, coupling_force_n, laser_health,
+    # sensor_x2_m, sensor_x2_sigma_m, sensor_offset_m, fused_offset_sigma_m, device_flags, peak_force_n,
+    # laser_innovation_m): a third cheaper than by keyword, once per sample
+    return SupervisorInput(est.seq, est.device_time_us, est.fused.x1_m, est.coupling_force_n, est.laser_health,
+                           s.x2_m, s.sigma[2], s.x1_m - s.x2_m, est.offset_sigma_m, device_flags, est.peak_force_n,
+                           s.innovation[1])
 
 
 def safety_figures(supervisor: SupervisorCore, episodes: list[list]) -> dict:

@@ -192,12 +192,12 @@ class DualEstimator:
             sensor, sensorless = self.sensor.output(), self.sensorless.output()
             offset_sigma_m = (self.sensor if self.mode == SENSOR else self.sensorless).ekf.offset_sigma_m
         fused = sensor if self.mode == SENSOR else sensorless
-        return EstimatorOutput(
-            seq=s.seq, device_time_us=s.device_time_us, mode=self.mode, sensor=sensor,
-            sensorless=sensorless, fused=fused, laser_health=self.health.state,
-            offset_m=fused.x1_m - fused.x2_m, offset_sigma_m=offset_sigma_m,
-            coupling_force_n=self._force_balance_n, resets=self.resets,
-            peak_force_n=self.adapter.peak_force_n, travel_scale=self.adapter.travel_scale)
+        adapter = self.adapter
+        # positional, in the field order (seq, device_time_us, mode, sensor, sensorless, fused, laser_health,
+        # offset_m, offset_sigma_m, coupling_force_n, resets, peak_force_n, travel_scale): cheaper than by keyword
+        return EstimatorOutput(s.seq, s.device_time_us, self.mode, sensor, sensorless, fused, self.health.state,
+                               fused.x1_m - fused.x2_m, offset_sigma_m, self._force_balance_n, self.resets,
+                               adapter.peak_force_n, adapter.travel_scale)
 
     def _coupled(self) -> bool:
         """Both filters believe the magnets together and the force is well below the peak."""

@@ -104,3 +104,30 @@ def test_evaluate_is_deterministic(params):
     sc = Scenario(name="det", seed=5, duration_s=6.0, participant=Participant(voluntary_force_n=2.5),
                   laser_blocks=(LaserBlock(2.0, 1.0),))
     assert run_scenario(params, sc, proto) == run_scenario(params, sc, proto)
+
+
+def test_outputs_built_by_position_carry_each_field_in_its_place(params):
+    """EstimatorOutput and the evaluation's SupervisorInput are built positionally (once per sample): each field
+    must hold what its name says, checked against the filters and the estimator themselves."""
+    from magrehab.app.evaluation import supervisor_input
+
+    est = DualEstimator(params)
+    x1 = encoder_x1_m(params, 1000)
+    for seq in range(1, 40):
+        e = est.step(EstimatorInput(seq, seq * 5000, x1, x1 - 0.001, 0, seq // 6, 0.3))
+    assert (e.seq, e.device_time_us) == (39, 39 * 5000)
+    assert e.mode == est.mode and e.laser_health == est.health.state and e.resets == est.resets
+    fused_ekf = (est.sensor if e.mode == SENSOR else est.sensorless).ekf
+    assert e.fused == (e.sensor if e.mode == SENSOR else e.sensorless)
+    assert e.offset_m == e.fused.x1_m - e.fused.x2_m and e.offset_sigma_m == fused_ekf.offset_sigma_m
+    assert e.coupling_force_n == est._force_balance_n
+    assert (e.peak_force_n, e.travel_scale) == (est.adapter.peak_force_n, est.adapter.travel_scale)
+    for out, f in ((e.sensor, est.sensor), (e.sensorless, est.sensorless)):
+        assert out == f.output()  # the compiled read-out gives the Python read-out's numbers
+    s = supervisor_input(e, 7)
+    assert s._asdict() == {"seq": 39, "device_time_us": 39 * 5000, "x1_m": e.fused.x1_m,
+                           "coupling_force_n": e.coupling_force_n, "laser_health": e.laser_health,
+                           "sensor_x2_m": e.sensor.x2_m, "sensor_x2_sigma_m": e.sensor.sigma[2],
+                           "sensor_offset_m": e.sensor.x1_m - e.sensor.x2_m, "fused_offset_sigma_m": e.offset_sigma_m,
+                           "device_flags": 7, "peak_force_n": e.peak_force_n,
+                           "laser_innovation_m": e.sensor.innovation[1]}

@@ -32,6 +32,7 @@ import itertools
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 
 @dataclass(frozen=True)
@@ -112,9 +113,9 @@ class EvidenceTuning:
     innovation_floor_m: float = 5e-4
 
 
-@dataclass(frozen=True)
-class Evidence:
-    """One step's verdict: which evidence fired (names as in the table), and the reason line."""
+class Evidence(NamedTuple):
+    """One step's verdict: which evidence fired (names as in the table), and the reason line. A named tuple:
+    immutable, and built once per estimate at a third of a frozen dataclass's cost."""
 
     confirmed: str | None  # "collapse" | "top_mass_gone" | "laser_run" | "laser_offset" | "laser_innovations" | None
     prealarm: bool  # the pre-alarm level is reached now
@@ -131,6 +132,10 @@ class DetachmentEvidence:
         self.critical_offset_m = critical_offset_m
         self.tuning = tuning or EvidenceTuning()
         self._raw: deque[tuple[int, float]] = deque()  # (t_us, |F|) over smoothing_window_s
+        self._raw_n: deque[float] = deque()  # the same |F|, alone: summed per estimate, in the same order
+        t = self.tuning
+        self._smoothing_us = int(t.smoothing_window_s * 1e6)
+        self._horizon_us = int(max(t.collapse_window_s, t.gone_window_s, t.peak_window_s) * 1e6)
         self._history: deque[tuple[int, float]] = deque()  # (t_us, mean |F|) over the longest window
         self._armed_us: int | None = None  # last time the force was at or above the arming level
         self._rearm = False
@@ -150,6 +155,7 @@ class DetachmentEvidence:
         self._holdoff_pending = True
         self._history.clear()
         self._raw.clear()
+        self._raw_n.clear()
         self._innovations.clear()
         self._armed_us = None
         self.since_max_s = math.inf
@@ -193,11 +199,14 @@ class DetachmentEvidence:
         elif f >= arm_n:
             self._armed_us = t_us
             self._armed_sign = 1.0 if force_n > 0 else -1.0
-        self._raw.append((t_us, f))
-        while self._raw[0][0] <= t_us - int(t.smoothing_window_s * 1e6):
-            self._raw.popleft()
-        self._history.append((t_us, sum(v for _, v in self._raw) / len(self._raw)))  # crests and falls: the mean
-        horizon_us = t_us - int(max(t.collapse_window_s, t.gone_window_s, t.peak_window_s) * 1e6)
+        raw, raw_n = self._raw, self._raw_n
+        raw.append((t_us, f))
+        raw_n.append(f)
+        while raw[0][0] <= t_us - self._smoothing_us:
+            raw.popleft()
+            raw_n.popleft()
+        self._history.append((t_us, sum(raw_n) / len(raw_n)))  # crests and falls: the mean
+        horizon_us = t_us - self._horizon_us
         while self._history[0][0] < horizon_us:
             self._history.popleft()
         if self._armed_us is None:

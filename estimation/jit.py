@@ -94,10 +94,10 @@ def _import_kernels() -> tuple[ModuleType | None, str]:
         k.propagate(x, p, np.eye(5), np.zeros((5, 5)), consts, 1e-3, 0.0, False)  # runs: the cache was sound
         k.update(x, p, 0, 0.0, 1.0, 1.0, False)
         k.propagate_encoder(x, p, np.eye(5), np.zeros((5, 5)), consts, 1e-3, 0.0, False, 0.0, 1.0)
-        dual = np.zeros(2 * (5 + 3 * 25 + k.N_CONSTANTS))
-        dual[5:30], dual[30:55] = np.eye(5).ravel(), np.eye(5).ravel()
-        dual[80:110] = consts
-        dual[110:] = dual[:110]
+        dual, n = np.zeros(k.FILTER_LEN * 2), k.FILTER_LEN
+        dual[k.S_P:k.S_F] = dual[k.S_F:k.S_Q] = np.eye(5).ravel()
+        dual[k.S_C:n] = consts
+        dual[n:] = dual[:n]
         k.dual_propagate_encoder(dual, np.zeros(k.ENCODER_OUT_LEN), 1e-3, 0.0, False, False, 0.0, 1.0)
         k.read_out(dual, np.zeros(k.READ_OUT_LEN))
     except Exception as exc:  # any numba failure here: the pure-Python path, which is always correct

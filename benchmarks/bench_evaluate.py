@@ -6,7 +6,8 @@ the estimator, scheduler and the closed loop add; and the same scenario with the
 (``SimulatedFirmware(compiled=False)``, plant.py/patient.py/sensors.py: ``python_world_speed_x``,
 ``python_world_firmware_only_speed_x``), so ``compiled_world_gain`` says what the compiled world gives. Then a run
 with each part timed (``share``: where the CPU goes, in % of that run; the timing itself adds ~1 µs per call). CPU
-time (process_time). Target: evaluate ≥ 100× real time.
+time (process_time), the fastest of ``--repeats`` runs of each (a shared host only ever adds time). Target:
+evaluate ≥ 100× real time.
 
 The EKF's numba kernels are loaded once per process (from numba's cache) before anything is timed, as an
 evaluate of many scenarios loads them once: ``kernel_load_cpu_s`` is that cost, apart, and
@@ -104,6 +105,7 @@ def _evaluate_cpu_s(params, scenario, protocol, compiled: bool) -> tuple[float, 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--device-seconds", type=float, default=60.0)
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each measurement; the fastest is reported")
     args = ap.parse_args()
     params = load_platform()
     scenario = dataclasses.replace(load_scenario(SCENARIO), duration_s=args.device_seconds)
@@ -113,12 +115,19 @@ def main() -> None:
         raise SystemExit(f"the EKF kernels did not load: {jit.status().reason}")
     kernel_load_cpu_s = time.process_time() - t0
 
-    evaluate_cpu_s, result = _evaluate_cpu_s(params, scenario, protocol, compiled=True)
-    python_cpu_s, python_result = _evaluate_cpu_s(params, scenario, protocol, compiled=False)
-    if python_result != result:
+    repeats = max(1, args.repeats)
+    runs = [_evaluate_cpu_s(params, scenario, protocol, compiled=True) for _ in range(repeats)]
+    evaluate_cpu_s, result = min(runs, key=lambda r: r[0])
+    if any(r[1] != result for r in runs):
+        raise SystemExit("two runs of the same scenario gave different figures")
+    python_runs = [_evaluate_cpu_s(params, scenario, protocol, compiled=False) for _ in range(repeats)]
+    python_cpu_s = min(r[0] for r in python_runs)
+    if any(r[1] != result for r in python_runs):
         raise SystemExit("the compiled and the Python world gave different figures")
-    firmware_cpu_s = _firmware_only_cpu_s(params, scenario, args.device_seconds, compiled=True)
-    python_firmware_cpu_s = _firmware_only_cpu_s(params, scenario, args.device_seconds, compiled=False)
+    firmware_cpu_s = min(_firmware_only_cpu_s(params, scenario, args.device_seconds, compiled=True)
+                         for _ in range(repeats))
+    python_firmware_cpu_s = min(_firmware_only_cpu_s(params, scenario, args.device_seconds, compiled=False)
+                                for _ in range(repeats))
 
     device_s = result["duration_s"]
     samples = result["samples"]
@@ -127,6 +136,7 @@ def main() -> None:
         "scenario": SCENARIO.name,
         "device_s": device_s,
         "evaluate_speed_x": round(device_s / evaluate_cpu_s, 1),
+        "repeats": repeats,
         "evaluate_us_per_sample": round(evaluate_cpu_s / samples * 1e6, 1),
         "kernel_load_cpu_s": round(kernel_load_cpu_s, 3),
         "evaluate_speed_with_load_x": round(device_s / (evaluate_cpu_s + kernel_load_cpu_s), 1),

@@ -165,6 +165,7 @@ def test_a_file_flush_that_times_out_mid_replay_is_counted_and_the_replay_comple
     were sent, so the replay goes on, says so in one line, and OUT is complete (no traceback, exit 0)."""
     import gc
 
+    from magrehab.app import replay_recorder
     from magrehab.app.replay_plan import prepare_replay, run_replay
     from magrehab.viz.batching import StreamBatcher
 
@@ -178,6 +179,8 @@ def test_a_file_flush_that_times_out_mid_replay_is_counted_and_the_replay_comple
             raise RuntimeError("Flush timed out - not all log messages were sent")
 
     monkeypatch.setattr(StreamBatcher, "write_file", write_then_time_out)
+    # A write mid-replay whatever the machine's speed: every 0.5 s, an idle one replays the 21 s sample in less
+    monkeypatch.setattr(replay_recorder, "FILE_WRITE_PERIOD_S", 0.0)
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     out = tmp_path / "out.rrd"
     plan = prepare_replay(SAMPLE, session="t-flush", speed=math.inf, from_s=0.0, to_s=math.inf, loop=False,

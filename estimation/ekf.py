@@ -76,6 +76,20 @@ class EkfTuning:
     max_position_sigma_m: float = 1.0
 
 
+class _StoredArray:
+    """A filterpy array attribute (``x``, ``P``, ``F``, ``Q``) kept in the filter's ``storage``: reading gives
+    its view (``_x``, ``_p``…), assigning copies into it, so the kernels' flat storage stays the filter's."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.view = "_" + name.lower()
+
+    def __get__(self, obj: object, owner: type | None = None) -> np.ndarray:
+        return getattr(obj, self.view) if obj is not None else self  # type: ignore[return-value]
+
+    def __set__(self, obj: object, value: np.ndarray) -> None:
+        getattr(obj, self.view)[...] = value
+
+
 class CouplingEKF(ExtendedKalmanFilter):
     """The 5-state EKF. ``propagate(dt_s, motor_force_n)`` then ``update_encoder`` / ``update_laser``.
 
@@ -115,37 +129,10 @@ class CouplingEKF(ExtendedKalmanFilter):
             self._kernels.set_tuning(self._constants, tuning, self._decay_per_s)
 
     # filterpy's arrays, kept in ``storage`` (an assignment copies into it; the shape must match)
-    @property
-    def x(self) -> np.ndarray:
-        return self._x
-
-    @x.setter
-    def x(self, value: np.ndarray) -> None:
-        self._x[...] = value
-
-    @property
-    def P(self) -> np.ndarray:  # filterpy's name
-        return self._p
-
-    @P.setter
-    def P(self, value: np.ndarray) -> None:
-        self._p[...] = value
-
-    @property
-    def F(self) -> np.ndarray:
-        return self._f
-
-    @F.setter
-    def F(self, value: np.ndarray) -> None:
-        self._f[...] = value
-
-    @property
-    def Q(self) -> np.ndarray:
-        return self._q
-
-    @Q.setter
-    def Q(self, value: np.ndarray) -> None:
-        self._q[...] = value
+    x = _StoredArray()
+    P = _StoredArray()  # filterpy's names
+    F = _StoredArray()
+    Q = _StoredArray()
 
     @property
     def model(self) -> PlatformModel:

@@ -22,6 +22,7 @@ from magrehab.app.metrics import RmseAccumulator as _Rmse
 from magrehab.app.mismatch_figures import family_table
 from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.errors import UserInputError
+from magrehab.contracts.units import encoder_x1_m_from, laser_x2_m_from
 from magrehab.drivers.protocol import EVENT_END_STOP_HIT, Command, Event, Sample
 from magrehab.drivers.sim.firmware import SimulatedFirmware
 from magrehab.drivers.sim.plant import PlantState
@@ -106,7 +107,7 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
     advance, estimate, schedule, supervise = fw.advance, estimator.step, scheduler.step, supervisor.step
     handle, truth_of, coupled_step = fw.handle, fw.truth, tracker.step
     reattached = Trigger.REATTACHED
-    # contracts.units' encoder_x1_m and laser_x2_m, with the platform's constants read once (the same floats)
+    # the platform's unit constants, read once
     m_per_count, laser_at_m = params.encoder_m_per_count, params.laser.position_m
     while ticks < cap_ticks and not (protocol_done and ticks >= n_ticks):
         # The ticks up to the next thing the firmware sends, in one call (the same as one tick() at a time).
@@ -122,9 +123,10 @@ def run_scenario(params: PlatformParams, scenario: Scenario, protocol: Trajector
                 record.append(msg)
             t_us = msg.device_time_us
             t_s = t_us * 1e-6
-            x1 = (msg.encoder_counts + 0.5) * m_per_count
-            est = estimate(EstimatorInput(msg.seq, t_us, x1, laser_at_m + msg.laser_range_mm * 1e-3, msg.laser_status,
-                                          msg.laser_seq, msg.motor_force_n))
+            x1 = encoder_x1_m_from(m_per_count, msg.encoder_counts)
+            x2_laser = laser_x2_m_from(laser_at_m, msg.laser_range_mm)
+            est = estimate(EstimatorInput(msg.seq, t_us, x1, x2_laser, msg.laser_status, msg.laser_seq,
+                                          msg.motor_force_n))
             sp = schedule(t_s, x1)
             protocol_done = protocol_done or sp.done
             step = supervise(supervisor_input(est, msg.flags), SetpointInput(sp.velocity_mps, sp.done))

@@ -44,7 +44,7 @@ class EvidenceTuning:
     # Collapse: a drop of 35 % from the maximum of the last 50 ms. Past the true peak the force follows the tail
     # F = Fp/(1+u²)², u = (|D| − Dp)/L: 35 % is u ≈ 0.45, ~2 mm past the crossing (L ≈ 4.3 mm).
     collapse_drop: float = 0.35
-    collapse_window_s: float = 0.050
+    collapse_window_s: float = 0.040
     # ... and the steepest fall over 20 ms at least this fraction of the crest per second. The tail is steepest
     # at u = 1/√3, at 0.97·Fp·w/L: 15/s is a relative speed w ≈ 7 cm/s there, which partings of the sweep
     # exceed (they accelerate: the load the coupling no longer holds pushes the top magnet off; 24–66/s
@@ -62,7 +62,7 @@ class EvidenceTuning:
     # at u = 1 (one tail length, ~5 mm past the peak): ≤ 0.1 s at the slowest parting; a push at the
     # voluntary band's top (1.5 Hz) takes 0.14 s from its crest to 25 %.
     gone_fraction: float = 0.25
-    gone_window_s: float = 0.100
+    gone_window_s: float = 0.075
     # Only without a healthy laser: with one, the laser rules confirm a parting within ~0.1 s.
     # ... and not for this long after a reset (a re-attachment, an operator reset): the resumed motion drags an
     # arm still tense from the spasm; collapse, laser run and laser offset stay on.

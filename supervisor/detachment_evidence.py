@@ -41,8 +41,11 @@ class EvidenceTuning:
     # 0.5 leaves room for the force balance's lag, and is 7 N on this platform: above a resting arm's
     # 1–3 N RMS push plus friction (≤ 3 N).
     arm_fraction: float = 0.65
-    # Collapse: a drop of 35 % from the maximum of the last 50 ms. Past the true peak the force follows the tail
-    # F = Fp/(1+u²)², u = (|D| − Dp)/L: 35 % is u ≈ 0.45, ~2 mm past the crossing (L ≈ 4.3 mm).
+    # Collapse: a drop of 35 % from the maximum of the last 40 ms. Past the true peak the force follows the tail
+    # F = Fp/(1+u²)², u = (|D| − Dp)/L: 35 % is u ≈ 0.45, ~2 mm past the crossing (L ≈ 4.3 mm). The window is
+    # the time that takes at the slowest parting the rate rule below admits (w/L = 15/0.97 per s: 0.45/15.5 =
+    # 29 ms), + 2 samples (the crest read on the mean, the read-out): 40 ms, for any L, since both are relative.
+    # A held load let go that needs longer is no parting (50 ms let 45-50 ms falls of released spasms through).
     collapse_drop: float = 0.35
     collapse_window_s: float = 0.040
     # ... and the steepest fall over 20 ms at least this fraction of the crest per second. The tail is steepest
@@ -58,9 +61,11 @@ class EvidenceTuning:
     # steeply as a parting. The crest must reach the arming level on the mean. A true crest is flat, a
     # parting's fall lasts 20+ ms: the mean keeps both (the weakest coupling's sharpest crest reads 9.1 N).
     smoothing_window_s: float = 0.015
-    # Top mass gone: the balance below 25 % of its maximum of the last 100 ms. The parting's tail reaches 25 %
-    # at u = 1 (one tail length, ~5 mm past the peak): ≤ 0.1 s at the slowest parting; a push at the
-    # voluntary band's top (1.5 Hz) takes 0.14 s from its crest to 25 %.
+    # Top mass gone: the balance below 25 % of its maximum of the last 75 ms. The parting's tail reaches 25 %
+    # at u = 1 (one tail length, ~5 mm past the peak): at the slowest parting the rate rule admits that is
+    # 1/15.5 s = 65 ms, + 2 samples: 75 ms. A held spasm let go (a half-sine of 0.2-0.4 s) takes ≥ 0.42·T =
+    # 84 ms from its crest to 25 %, a push at the voluntary band's top (1.5 Hz) 0.14 s (100 ms let released
+    # spasms under a laser block through, at 80-95 ms).
     gone_fraction: float = 0.25
     gone_window_s: float = 0.075
     # Only without a healthy laser: with one, the laser rules confirm a parting within ~0.1 s.

@@ -1,13 +1,15 @@
-"""A composed replay's recorder: the viz node's cores writing OUT, its Rerun writer in a process of its own.
+"""A composed replay's recorder: the viz node's cores writing OUT, in a process of their own at ``--speed max``.
 
-Why a process of its own: ``import rerun`` (~0.45 s), the blueprint and the column writes (~0.3 s for 60 s at
-200 Hz) are a third of a composed replay's time and take no part in its decisions. In a second process (started
-first, so its imports overlap the reading and the estimator's numba load) they run beside the loop, on a second
-core when there is one. The split is at the ``RerunLogger``: this process maps every message (``VizMapper`` →
-``StreamBatcher``, the very batches the inline recorder makes) and pipes each file write's ``Batch`` (pickled)
-to ``FileWriter``, whose child logs it with the same ``RerunLogger``: the same entities, columns and ``/raw``
-rows (docs/recordings.md). The child ignores SIGINT, SIGTERM and SIGHUP: the replay's end (or death) closes
-the pipe, and the child then finishes the file. A live viewer (a paced replay, for a person): all inline.
+Why a process of its own: ``import rerun`` (~0.45 s), the mapping of every message to columns (``VizMapper`` →
+``StreamBatcher``, ~20 µs a sample) and the column writes take no part in the replay's decisions, and were half
+of a composed replay's time. In a second process (started first, so its imports overlap the reading and the
+estimator's numba load) they run beside the loop, on a second core when there is one. The loop hands over the
+messages themselves: every ``put`` is one append, and every ``SEND_MESSAGES`` of them go down a pipe as one
+msgpack array (bit-exact; the messages are tagged). ``FileWriter``'s child maps them in the same order with
+the same ``VizMapper``, ``StreamBatcher`` and ``RerunLogger`` as the inline recorder, and writes the file when
+the loop says (its cadence, so the same batches): the same entities, columns and ``/raw`` rows
+(docs/recordings.md). The child ignores SIGINT, SIGTERM and SIGHUP: the replay's end (or death) closes the pipe,
+and the child then finishes the file. A live viewer (a paced replay, for a person): all inline.
 """
 
 from __future__ import annotations
@@ -18,10 +20,12 @@ import json
 import math
 import os
 import pickle
+import queue
 import signal
 import struct
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -39,6 +43,8 @@ VIEWER_CHECK_PERIOD_S = 1.0
 FINAL_FLUSH_TIMEOUT_S = 10.0
 FILE_FLUSH_TIMEOUT_S = 2.0
 SESSION_PREFIX = "magrehab-session: "
+SEND_MESSAGES = 1024
+"""Messages the loop gathers before it sends them to the writer process (one pipe write, one msgpack array)."""
 PIPE_SIZE_BYTES = 1 << 20
 """The pipe's buffer (Linux ``F_SETPIPE_SZ``, when allowed): the loop rarely waits for the writer."""
 _LENGTH = struct.Struct("<I")
@@ -91,26 +97,34 @@ class Recorder:
         recording_id = str(uuid.uuid4())
         meta = json.dumps(session_metadata(ns, opts.session, recording_id, display), indent=1, allow_nan=True)
         name = f"{opts.participant} {opts.session}"
-        self.mapper = VizMapper(display, rail)
-        self.logger: Any = writer
-        if writer is not None:
+        self.writer = writer
+        self.pending: list[Any] = []
+        """The messages not yet sent to the writer process, in ``put`` order."""
+        self.write_min_samples = 0 if math.isfinite(opts.speed) else MAX_SPEED_WRITE_SAMPLES
+        self.flush_timeouts = 0
+        """File writes whose flush to the OS outlasted ``FILE_FLUSH_TIMEOUT_S`` (the replay goes on)."""
+        self._samples_written = 0
+        now = time.monotonic()
+        self._next_file = now + FILE_WRITE_PERIOD_S
+        self.viewer_line = "none"
+        if writer is not None:  # the mapping and the file in the writer process: put only gathers
             writer.open(self.path, recording_id, meta, name, rail, display)
-        else:
-            from magrehab.viz.blueprint import session_blueprint
-            from magrehab.viz.logger import RerunLogger, file_sink, grpc_sink, open_stream
+            self.put = self._put_to_writer  # type: ignore[method-assign]
+            return
+        from magrehab.viz.blueprint import session_blueprint
+        from magrehab.viz.logger import RerunLogger, file_sink, grpc_sink, open_stream
 
-            blueprint = session_blueprint()
-            self.logger = RerunLogger(rail, display)
-            self.logger.attach("file", open_stream(recording_id, file_sink(self.path, footer=True), blueprint),
-                               meta, name)
+        self.mapper = VizMapper(display, rail)
+        blueprint = session_blueprint()
+        self.logger = RerunLogger(rail, display)
+        self.logger.attach("file", open_stream(recording_id, file_sink(self.path, footer=True), blueprint),
+                           meta, name)
         self.batcher = StreamBatcher(self.mapper, self.logger)
         self.handlers = {topic: getattr(self.mapper, method) for topic, _t, method, _u in VIZ_INPUTS}
         self.viewer = None
-        self.viewer_line = "none"
         self.attach_viewer: Any = None
         spec = ViewerSpec.parse(opts.viewer, has_display=has_display())
         if spec.mode != "none":
-            assert writer is None, "a live viewer: the recorder runs inline"
             from magrehab.viz.live_viewer import LiveViewer
 
             self.viewer = LiveViewer(spec, ns)
@@ -123,20 +137,20 @@ class Recorder:
                     live=True)
                 self.attach_viewer()
                 self.viewer_line = self.viewer.describe()
-        self.write_min_samples = 0 if math.isfinite(opts.speed) else MAX_SPEED_WRITE_SAMPLES
-        self.flush_timeouts = 0
-        """File writes whose flush to the OS outlasted ``FILE_FLUSH_TIMEOUT_S`` (the replay goes on)."""
-        self._samples_written = 0
-        now = time.monotonic()
-        self._next_file = now + FILE_WRITE_PERIOD_S
         self._next_live = now + VIEWER_PERIOD_S
         self._next_watch = now + VIEWER_CHECK_PERIOD_S
 
     def put(self, topic: str, msg: Any) -> None:
         self.handlers[topic](msg)
 
+    def _put_to_writer(self, _topic: str, msg: Any) -> None:
+        self.pending.append(msg)  # tagged: the writer process maps each by its type, as ``put`` by its topic
+
     def tick(self, now: float, samples: int) -> None:
         """Between items (``samples`` fed so far): what is due to the viewer and to the file."""
+        if self.writer is not None:
+            self._tick_writer(now, samples)
+            return
         if self.attach_viewer is not None and now >= self._next_watch:  # the viz node's viewer watch
             self._next_watch = now + VIEWER_CHECK_PERIOD_S
             self.viewer.watch(self.logger, self.attach_viewer, self._warn, self.path)  # type: ignore[union-attr]
@@ -152,18 +166,38 @@ class Recorder:
                 self.flush_timeouts += 1
             gc.collect(0)  # a safe point: the young objects only (the inputs were frozen at the start)
 
+    def _tick_writer(self, now: float, samples: int) -> None:
+        """The gathered messages to the writer process, and a file write when one is due (the inline cadence)."""
+        if len(self.pending) >= SEND_MESSAGES:
+            self.writer.send(self.pending)  # type: ignore[union-attr]
+            self.pending = []
+        if now >= self._next_file and samples - self._samples_written >= self.write_min_samples:
+            self._next_file = now + FILE_WRITE_PERIOD_S
+            self._samples_written = samples
+            if self.pending:
+                self.writer.send(self.pending)  # type: ignore[union-attr]
+                self.pending = []
+            self.writer.write_file(FILE_FLUSH_TIMEOUT_S)  # type: ignore[union-attr]
+            gc.collect(0)
+
     def _warn(self, _kind: str, text: str) -> None:
         self.mapper.note(text)
         _say("warning: " + text)
 
     def close(self) -> None:
         """The rest to the file, then ``/meta/closed`` (a clean end, as the viz node marks it)."""
+        if self.writer is not None:
+            if self.pending:
+                self.writer.send(self.pending)
+                self.pending = []
+            self.writer.close(FINAL_FLUSH_TIMEOUT_S, FILE_FLUSH_TIMEOUT_S)
+            self.flush_timeouts += self.writer.flush_timeouts  # the writer process's own count
+            return
         try:
             self.batcher.write_file(FILE_FLUSH_TIMEOUT_S)
         except RuntimeError:  # as in tick: written; the close below flushes
             self.flush_timeouts += 1
         self.logger.close(FINAL_FLUSH_TIMEOUT_S, (self.mapper.last_seq, self.mapper.counts))
-        self.flush_timeouts += getattr(self.logger, "flush_timeouts", 0)  # the writer process's own count
         if self.viewer is not None and self.viewer.proc is not None:
             self.viewer.proc.stop()
 
@@ -175,8 +209,9 @@ class RecorderGone(RuntimeError):
 
 
 class FileWriter:
-    """A ``RerunLogger`` of one file stream, in a child process: ``open``, ``write``, ``flush`` and ``close`` as
-    the logger's, sent down a pipe. Started before the recording is read, so that its imports overlap ours."""
+    """The viz node's cores and one file stream in a child process: ``open`` the file, ``send`` messages (mapped
+    in order), ``write_file`` (everything mapped so far, full rate, flushed), ``close``; each request goes down a
+    pipe. Started before the recording is read, so that its imports overlap ours."""
 
     def __init__(self) -> None:
         results_r, results_w = os.pipe()
@@ -193,22 +228,25 @@ class FileWriter:
         self.streams: dict[str, bool] = {}
         self.flush_timeouts = 0
         """The child's flushes to the OS that outlasted their timeout (known once closed)."""
+        import msgspec
+
+        self._encode = msgspec.msgpack.Encoder().encode
 
     def open(self, path: Any, recording_id: str, meta_json: str, recording_name: str, rail: Any, limits: Any) -> None:
         self._send("open", str(path), recording_id, meta_json, recording_name, rail, limits)
         self.streams["file"] = True
 
-    def write(self, batch: Any, names: tuple[str, ...] | None = None) -> None:
-        if not batch.empty and (names is None or "file" in names):
-            self._send("write", batch)
+    def send(self, messages: list[Any]) -> None:
+        """Bus messages (tagged structs), in the order the viz node would have received them."""
+        self._send("messages", self._encode(messages))
 
-    def flush(self, name: str, timeout_s: float) -> None:
-        if name == "file":
-            self._send("flush", timeout_s)
+    def write_file(self, flush_timeout_s: float) -> None:
+        self._send("write_file", flush_timeout_s)
 
-    def close(self, timeout_s: float, closed: tuple[int, dict[str, int]] | None = None) -> None:
-        """The file ended (``closed``: its ``/meta/closed``) and the child gone; RecorderGone when it failed."""
-        self._send("close", timeout_s, closed)
+    def close(self, timeout_s: float, flush_timeout_s: float) -> None:
+        """The rest written, ``/meta/closed`` logged, the file ended and the child gone; RecorderGone when it
+        failed."""
+        self._send("close", timeout_s, flush_timeout_s)
         self.streams.clear()
         with contextlib.suppress(OSError):
             self._pipe.close()
@@ -246,43 +284,78 @@ class FileWriter:
             return {"error": f"the writer process said {line.strip()!r}"}
 
 
-def _serve(requests: Any) -> dict[str, Any]:
-    """The child: every request to one ``RerunLogger``; at EOF without ``close`` (the replay died), the file is
-    flushed and ended without ``/meta/closed``, as a killed viz node leaves it."""
+def _read_requests(stream: Any, into: queue.SimpleQueue[bytes | None]) -> None:
+    """Every request's bytes as they come, then None (EOF, or the replay died mid-request): a thread, so that
+    the pipe is drained while this process imports and the loop never waits for a full pipe."""
+    try:
+        while len(head := stream.read(_LENGTH.size)) == _LENGTH.size:
+            size = _LENGTH.unpack(head)[0]
+            data = stream.read(size)
+            if len(data) < size:
+                break
+            into.put(data)
+    finally:
+        into.put(None)
+
+
+def _serve(requests: queue.SimpleQueue[bytes | None]) -> dict[str, Any]:
+    """The child: the messages through one ``VizMapper`` → ``StreamBatcher`` → ``RerunLogger``; at EOF without
+    ``close`` (the replay died), what was mapped is written and the file ended without ``/meta/closed``, as a
+    killed viz node leaves it."""
     from magrehab.app.replay_cli import without_pandas
 
     without_pandas()
+    import msgspec
+    from magrehab.contracts.messages import Message
+    from magrehab.viz.batching import VIZ_INPUTS, StreamBatcher
     from magrehab.viz.blueprint import session_blueprint  # at once: what the replay's process does not wait for
     from magrehab.viz.logger import RerunLogger, file_sink, open_stream
+    from magrehab.viz.mapping import VizMapper
 
     blueprint = session_blueprint()
+    split = msgspec.msgpack.Decoder(list[msgspec.Raw]).decode  # each element: one message's own msgpack
+    decode = msgspec.msgpack.Decoder(Message).decode  # type: ignore[arg-type]
     logger: RerunLogger | None = None
+    batcher: StreamBatcher | None = None
+    handlers: dict[type, Any] = {}
     timeouts = 0
-    while len(head := requests.read(_LENGTH.size)) == _LENGTH.size:
-        size = _LENGTH.unpack(head)[0]
-        data = requests.read(size)
-        if len(data) < size:
-            break  # the replay died mid-request
+
+    def write_file(timeout_s: float) -> int:
+        """The inline recorder's write (``Recorder.tick``): 1 when its flush timed out (counted, not fatal)."""
+        assert batcher is not None
+        try:
+            batcher.write_file(timeout_s)
+        except RuntimeError:  # "Flush timed out" (a loaded machine): on its way; close flushes
+            return 1
+        finally:
+            gc.collect(0)
+        return 0
+
+    while (data := requests.get()) is not None:
         verb, *args = pickle.loads(data)
         if verb == "open":
             path, recording_id, meta_json, recording_name, rail, limits = args
             logger = RerunLogger(rail, limits)
             logger.attach("file", open_stream(recording_id, file_sink(Path(path), footer=True), blueprint), meta_json,
                           recording_name)
-        elif logger is None:
+            mapper = VizMapper(limits, rail)
+            batcher = StreamBatcher(mapper, logger)
+            handlers = {type_: getattr(mapper, method) for _topic, type_, method, _u in VIZ_INPUTS}
+        elif logger is None or batcher is None:
             raise RuntimeError(f"{verb} before open")
-        elif verb == "write":
-            logger.write(args[0], ("file",))
-        elif verb == "flush":
-            try:
-                logger.flush("file", args[0])
-            except RuntimeError:  # "Flush timed out" (a loaded machine): on its way; close flushes
-                timeouts += 1
-            gc.collect(0)
+        elif verb == "messages":
+            for raw in split(args[0]):
+                msg = decode(raw)
+                handlers[type(msg)](msg, bytes(raw))  # the bytes the inline mapper would encode (/raw rows)
+        elif verb == "write_file":
+            timeouts += write_file(args[0])
         elif verb == "close":
-            logger.close(args[0], args[1])
+            timeouts += write_file(args[1])
+            logger.close(args[0], (batcher.mapper.last_seq, batcher.mapper.counts))
             return {"flush_timeouts": timeouts}
-    if logger is not None:
+    if logger is not None and batcher is not None:
+        with contextlib.suppress(RuntimeError):
+            batcher.write_file(FILE_FLUSH_TIMEOUT_S)
         logger.close(FINAL_FLUSH_TIMEOUT_S)
     return {"flush_timeouts": timeouts}
 
@@ -292,8 +365,10 @@ def main() -> None:
         signal.signal(s, signal.SIG_IGN)  # the replay ends this process by closing the pipe
     gc.disable()  # collected after each flush
     results = os.fdopen(int(sys.argv[1]), "w", encoding="utf-8")
+    requests: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
+    threading.Thread(target=_read_requests, args=(sys.stdin.buffer, requests), daemon=True).start()
     try:
-        out = _serve(sys.stdin.buffer)
+        out = _serve(requests)
         code = 0
     except Exception as e:  # one line to the replay, which says it and exits 1
         out, code = {"error": f"{type(e).__name__}: {e}"}, 1

@@ -81,17 +81,18 @@ def run_composed_replay(opts: ReplayPlan, writer: FileWriter | None = None) -> i
 
     rec = opts.rec or read_replay_inputs(opts.recording, REPLAYED_KINDS)
     schedule = build_schedule(rec, opts.from_s, opts.to_s)  # prepare_replay checked the window
-    gc.freeze()  # the inputs and the schedule never change: no collection scans them again
     try:
         recorder = Recorder(opts, writer)  # the writer imports and writes while this process runs the loop
     except RecorderGone as e:
         return _recorder_failed(e, opts.record)
     params = load_believed(load_platform(opts.platform), opts.calibration)
+    estimator = DualEstimator(params)  # loads the numba kernels (estimation/jit.py)
+    gc.freeze()  # the inputs, the schedule and the kernels' objects never change: no collection scans them again
     model = PlatformModel.from_params(params)
     core = SupervisorCore(params, SafetyLimits(model.peak_force_n, model.critical_offset_m))
     duties = SupervisorDuties(core, input_stale_s=REPLAY_INPUT_STALE_S, pair_wait_s=REPLAY_PAIR_WAIT_S,
                               restart_check=False, pending_max=REPLAY_PENDING_MAX)
-    cycle = ReplayCycle(params, DualEstimator(params), duties, recorder.put, time.time_ns)
+    cycle = ReplayCycle(params, estimator, duties, recorder.put, time.time_ns)
     speed = opts.speed
     _say(f"recording {recorder.path}; viewer {recorder.viewer_line}")
     _say(f"replaying {opts.recording} at {'max speed' if math.isinf(speed) else f'{speed!r}x'} into "

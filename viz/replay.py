@@ -44,9 +44,12 @@ REPLAYED_KINDS = ("sample", "setpoint", *EXTRA_KINDS)
 """The ``/raw/<kind>`` entities ``build_schedule`` reads."""
 
 
-@dataclass(frozen=True)
-class ReplayItem:
-    """One message to publish: ``topic`` is a ``SessionKeys`` attribute (``sample``, ``setpoint``…)."""
+class ReplayItem(msgspec.Struct, frozen=True, gc=False):
+    """One message to publish: ``topic`` is a ``SessionKeys`` attribute (``sample``, ``setpoint``…).
+
+    A struct, not a dataclass: a schedule has several items per sample, and a frozen dataclass's ``__init__``
+    (``object.__setattr__`` per field) cost ~0.1 s of a 60 s recording's start-up. ``gc=False``: it refers only to
+    a message (itself untracked) and to numbers, so it can be in no reference cycle."""
 
     topic: str
     message: msgspec.Struct

@@ -18,6 +18,14 @@ end-to-end time adds to it (start-up, reading, imports), ``total_speed_x_60s`` t
 of device time. ``startup_s``: the end-to-end time of a composed replay of the first 0.5 s only (imports, reading
 the whole file, a small OUT), what any replay costs before its first sample.
 
+Each deployment is timed ``--repeat`` times, alternating, and the best run is reported (``total_speed_x_median``:
+the composed median): on a machine others share, the best is the closest to what the code itself costs.
+
+Bytecode: every command runs with ``PYTHONPYCACHEPREFIX`` in the run's folder, filled by one untimed run of each
+deployment first, as any installed package has its ``.pyc``. Without it a machine that sets
+``PYTHONDONTWRITEBYTECODE`` compiles every magrehab module from source at each start (~0.06 s of a composed
+replay); ``--no-bytecode`` measures that (``bytecode`` says which).
+
 Run it at ``nice -n -10`` on a machine others load at nice 15 (kernel autogroup off), or the wall figures are theirs.
 """
 
@@ -28,6 +36,7 @@ import json
 import os
 import re
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -90,15 +99,27 @@ def replay_run(recording: Path, folder: Path, env: dict[str, str], *extra: str) 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recording", type=Path, help="A recording to replay (default: make a fresh 60 s one).")
+    ap.add_argument("--repeat", type=int, default=3, help="Runs of each deployment, alternating; the best counts.")
+    ap.add_argument("--no-bytecode", action="store_true",
+                    help="Leave PYTHONDONTWRITEBYTECODE as it is (modules compiled from source at each start).")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         env = dict(os.environ, HOME=tmp)
         recording = args.recording or make_recording(folder, env)
         samples = read_replay_inputs(recording, REPLAYED_KINDS).sample_messages()
+        if not args.no_bytecode:
+            warm = dict(env, PYTHONPYCACHEPREFIX=str(folder / "pycache"))
+            warm.pop("PYTHONDONTWRITEBYTECODE", None)
+            for extra in ((), ("--isolate",)):  # untimed: writes the bytecode of what each imports
+                replay_run(recording, folder, warm, "--to", "0.5", *extra)
+            env["PYTHONPYCACHEPREFIX"] = warm["PYTHONPYCACHEPREFIX"]
         startup = replay_run(recording, folder, env, "--to", "0.5")
-        composed = replay_run(recording, folder, env)
-        isolated = replay_run(recording, folder, env, "--isolate")
+        runs: dict[str, list[dict[str, float]]] = {"composed": [], "isolated": []}
+        for _ in range(max(1, args.repeat)):
+            runs["composed"].append(replay_run(recording, folder, env))
+            runs["isolated"].append(replay_run(recording, folder, env, "--isolate"))
+        composed, isolated = (min(r, key=lambda x: x["total_wall_s"]) for r in runs.values())
         est_s = estimator_s(samples)
     device_s = composed["device_s"]
     total_x = device_s / composed["total_wall_s"]
@@ -114,6 +135,8 @@ def main() -> None:
            "total_speed_x_60s": round(60.0 / (fixed_s + 60.0 / composed["speed_x"]), 1),
            "estimator_core_speed_x": round(device_s / est_s, 1),
            "estimator_share": round(est_s / composed["total_wall_s"], 2),
+           "total_speed_x_median": round(device_s / statistics.median(r["total_wall_s"] for r in runs["composed"]), 1),
+           "repeat": len(runs["composed"]), "bytecode": not args.no_bytecode,
            "target_total_x_60s": 50, "cpu_count": os.cpu_count(), "load_1min": round(os.getloadavg()[0], 2)}
     print(json.dumps(out))
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
+import numpy as np
 from magrehab.contracts.errors import UserInputError
 
 ROW_ID = "rerun.controls.RowId"
@@ -67,7 +68,9 @@ def read_replay_inputs(path: str | Path, kinds: tuple[str, ...]) -> ReplayInputs
             per_kind.setdefault(entity[len("/raw/"):], []).append(c.to_record_batch())
     out = ReplayInputs(path=p, meta=json.loads(meta_text) if meta_text else {})
     for kind, batches in per_kind.items():
-        rows: list[tuple[bytes, int, bytes]] = []
+        row_ids: list[Any] = []
+        logged: list[Any] = []
+        payloads: list[bytes] = []
         for b in batches:
             names = b.schema.names
             if RAW_COLUMN not in names or ROW_ID not in names:
@@ -75,17 +78,45 @@ def read_replay_inputs(path: str | Path, kinds: tuple[str, ...]) -> ReplayInputs
             raw = b.column(names.index(RAW_COLUMN))
             if pa.types.is_list(raw.type) or pa.types.is_large_list(raw.type):
                 raw = _flat_values(raw)
-            logged = b.column(names.index(SAMPLE_TIMELINE)).to_pylist() if SAMPLE_TIMELINE in names else \
-                [-1] * len(raw)
-            rows += zip(b.column(names.index(ROW_ID)).to_pylist(), logged, raw.to_pylist(), strict=True)
-        rows.sort(key=lambda r: r[0])  # logging order (RowIds grow with time), as read_recording orders them
-        decoder = msgspec.msgpack.Decoder(KIND_TYPES[kind])
+            n = len(payloads)
+            payloads += raw.to_pylist()
+            logged += b.column(names.index(SAMPLE_TIMELINE)).to_pylist() if SAMPLE_TIMELINE in names else \
+                [-1] * (len(payloads) - n)
+            row_ids.append(b.column(names.index(ROW_ID)))
+        order = _logging_order(row_ids)  # RowIds grow with time: logging order, as read_recording orders them
+        decode = msgspec.msgpack.Decoder(KIND_TYPES[kind]).decode
         try:
-            out.logged[kind] = [(int(at) if at is not None else -1, decoder.decode(payload))
-                                for _, at, payload in rows]
+            out.logged[kind] = [(int(at) if at is not None else -1, decode(payload))
+                                for at, payload in (zip(logged, payloads, strict=True) if order is None else
+                                                    ((logged[i], payloads[i]) for i in order))]
         except (ValueError, TypeError) as e:  # msgspec's DecodeError/ValidationError are ValueErrors
             raise UserInputError(f"/raw/{kind}: a recorded message does not decode: {e}") from None
     return out
+
+
+_ROW_ID_KEY = np.dtype([("high", ">u8"), ("low", ">u8")])
+"""A ``RowId`` (16 bytes, big-endian: time first) as two integers that sort as its bytes do."""
+
+
+def _logging_order(row_ids: list[Any]) -> list[int] | None:
+    """The rows' indexes by RowId across the chunks' ``RowId`` columns; None: already in that order. Read as
+    numbers from the column's buffer, not as 16-byte Python objects (~10 ms per 10k rows)."""
+    import pyarrow as pa
+
+    keys = []
+    for col in row_ids:
+        if not pa.types.is_fixed_size_binary(col.type) or col.type.byte_width != _ROW_ID_KEY.itemsize or \
+                col.null_count:
+            return sorted(range(sum(len(c) for c in row_ids)),
+                          key=[v for c in row_ids for v in c.to_pylist()].__getitem__)
+        keys.append(np.frombuffer(col.buffers()[1], dtype=_ROW_ID_KEY, count=col.offset + len(col))[col.offset:])
+    if not keys:
+        return None
+    key = np.concatenate(keys)
+    if len(key) < 2 or ((key["high"][1:] > key["high"][:-1]) | ((key["high"][1:] == key["high"][:-1]) &
+                                                              (key["low"][1:] > key["low"][:-1]))).all():
+        return None
+    return np.argsort(key, order=("high", "low"), kind="stable").tolist()
 
 
 def _flat_values(lists: Any) -> Any:

@@ -34,8 +34,9 @@ from typing import Any
 FILE_WRITE_PERIOD_S = 0.5
 """Wall seconds between file writes (the viz node's ``--file-flush-period``): a killed replay loses ≤ ~0.5 s."""
 MAX_SPEED_WRITE_SAMPLES = 2048
-"""At ``--speed max``, samples at least between two file writes as well: each write costs a ``send_columns`` per
-entity and a flush, so on a loaded machine (slower in wall time) writes every 0.5 s cost more than the replay."""
+"""At ``--speed max``, samples between two file writes. Inline, at least that many as well as the period: each
+write costs a ``send_columns`` per entity and a flush, so on a loaded machine (slower in wall time) writes every
+0.5 s cost more than the replay. With the writer process, every that many (``Recorder._tick_writer``)."""
 VIEWER_PERIOD_S = 0.5
 """Wall seconds between sends to a live viewer (the viz node's ``--viewer-period``)."""
 VIEWER_CHECK_PERIOD_S = 1.0
@@ -167,11 +168,15 @@ class Recorder:
             gc.collect(0)  # a safe point: the young objects only (the inputs were frozen at the start)
 
     def _tick_writer(self, now: float, samples: int) -> None:
-        """The gathered messages to the writer process, and a file write when one is due (the inline cadence)."""
+        """The gathered messages to the writer process, and a file write when one is due: paced, every
+        ``FILE_WRITE_PERIOD_S``; at ``--speed max`` every ``MAX_SPEED_WRITE_SAMPLES`` samples, whatever the wall
+        clock (the writes cost the loop nothing here, and the last one, which the replay's end waits for, is
+        small)."""
         if len(self.pending) >= SEND_MESSAGES:
             self.writer.send(self.pending)  # type: ignore[union-attr]
             self.pending = []
-        if now >= self._next_file and samples - self._samples_written >= self.write_min_samples:
+        if (samples - self._samples_written >= self.write_min_samples if self.write_min_samples else
+                now >= self._next_file):
             self._next_file = now + FILE_WRITE_PERIOD_S
             self._samples_written = samples
             if self.pending:

@@ -46,6 +46,9 @@ FILE_FLUSH_TIMEOUT_S = 2.0
 SESSION_PREFIX = "magrehab-session: "
 SEND_MESSAGES = 1024
 """Messages the loop gathers before it sends them to the writer process (one pipe write, one msgpack array)."""
+QUEUED_REQUESTS = 64
+"""Requests the writer process holds unread (~18 MB of messages at most): it takes them while it imports, and a
+long replay that outruns it waits for it (the pipe fills), as without the queue."""
 PIPE_SIZE_BYTES = 1 << 20
 """The pipe's buffer (Linux ``F_SETPIPE_SZ``, when allowed): the loop rarely waits for the writer."""
 _LENGTH = struct.Struct("<I")
@@ -289,9 +292,9 @@ class FileWriter:
             return {"error": f"the writer process said {line.strip()!r}"}
 
 
-def _read_requests(stream: Any, into: queue.SimpleQueue[bytes | None]) -> None:
+def _read_requests(stream: Any, into: queue.Queue[bytes | None]) -> None:
     """Every request's bytes as they come, then None (EOF, or the replay died mid-request): a thread, so that
-    the pipe is drained while this process imports and the loop never waits for a full pipe."""
+    the pipe is drained while this process imports and the loop does not wait for a full pipe."""
     try:
         while len(head := stream.read(_LENGTH.size)) == _LENGTH.size:
             size = _LENGTH.unpack(head)[0]
@@ -303,7 +306,7 @@ def _read_requests(stream: Any, into: queue.SimpleQueue[bytes | None]) -> None:
         into.put(None)
 
 
-def _serve(requests: queue.SimpleQueue[bytes | None]) -> dict[str, Any]:
+def _serve(requests: queue.Queue[bytes | None]) -> dict[str, Any]:
     """The child: the messages through one ``VizMapper`` → ``StreamBatcher`` → ``RerunLogger``; at EOF without
     ``close`` (the replay died), what was mapped is written and the file ended without ``/meta/closed``, as a
     killed viz node leaves it."""
@@ -370,7 +373,7 @@ def main() -> None:
         signal.signal(s, signal.SIG_IGN)  # the replay ends this process by closing the pipe
     gc.disable()  # collected after each flush
     results = os.fdopen(int(sys.argv[1]), "w", encoding="utf-8")
-    requests: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
+    requests: queue.Queue[bytes | None] = queue.Queue(maxsize=QUEUED_REQUESTS)
     threading.Thread(target=_read_requests, args=(sys.stdin.buffer, requests), daemon=True).start()
     try:
         out = _serve(requests)

@@ -32,11 +32,12 @@ from pathlib import Path
 from typing import Any
 
 FILE_WRITE_PERIOD_S = 0.5
-"""Wall seconds between file writes (the viz node's ``--file-flush-period``): a killed replay loses ≤ ~0.5 s."""
+"""Wall seconds between file writes of a paced replay (the viz node's ``--file-flush-period``): a killed replay
+loses ≤ ~0.5 s (at ``--speed max``: ≤ ``MAX_SPEED_WRITE_SAMPLES``)."""
 MAX_SPEED_WRITE_SAMPLES = 2048
-"""At ``--speed max``, samples between two file writes. Inline, at least that many as well as the period: each
-write costs a ``send_columns`` per entity and a flush, so on a loaded machine (slower in wall time) writes every
-0.5 s cost more than the replay. With the writer process, every that many (``Recorder._tick_writer``)."""
+"""At ``--speed max``, samples between two file writes, not wall seconds: each write costs a ``send_columns`` per
+entity and a flush, so on a loaded machine (slower in wall time) writes every 0.5 s cost more than the replay;
+and a write's batch sets the limit lines' rows (two per batch), so the file is the same in every replay."""
 VIEWER_PERIOD_S = 0.5
 """Wall seconds between sends to a live viewer (the viz node's ``--viewer-period``)."""
 VIEWER_CHECK_PERIOD_S = 1.0
@@ -161,27 +162,29 @@ class Recorder:
         if "viewer" in self.logger.streams and now >= self._next_live:
             self._next_live = now + VIEWER_PERIOD_S
             self.batcher.send_live()
-        if now >= self._next_file and samples - self._samples_written >= self.write_min_samples:
-            self._next_file = now + FILE_WRITE_PERIOD_S
-            self._samples_written = samples
+        if self._file_write_due(now, samples):
             try:
                 self.batcher.write_file(FILE_FLUSH_TIMEOUT_S)
             except RuntimeError:  # "Flush timed out" (a loaded machine): written, on its way; close() flushes
                 self.flush_timeouts += 1
             gc.collect(0)  # a safe point: the young objects only (the inputs were frozen at the start)
 
+    def _file_write_due(self, now: float, samples: int) -> bool:
+        """Paced: every ``FILE_WRITE_PERIOD_S``; at ``--speed max``: every ``MAX_SPEED_WRITE_SAMPLES`` samples,
+        whatever the wall clock (so the same batches, and the same limit-line rows, in every replay)."""
+        due = samples - self._samples_written >= self.write_min_samples if self.write_min_samples else \
+            now >= self._next_file
+        if due:
+            self._next_file = now + FILE_WRITE_PERIOD_S
+            self._samples_written = samples
+        return due
+
     def _tick_writer(self, now: float, samples: int) -> None:
-        """The gathered messages to the writer process, and a file write when one is due: paced, every
-        ``FILE_WRITE_PERIOD_S``; at ``--speed max`` every ``MAX_SPEED_WRITE_SAMPLES`` samples, whatever the wall
-        clock (the writes cost the loop nothing here, and the last one, which the replay's end waits for, is
-        small)."""
+        """The gathered messages to the writer process, and a file write when one is due (``_file_write_due``)."""
         if len(self.pending) >= SEND_MESSAGES:
             self.writer.send(self.pending)  # type: ignore[union-attr]
             self.pending = []
-        if (samples - self._samples_written >= self.write_min_samples if self.write_min_samples else
-                now >= self._next_file):
-            self._next_file = now + FILE_WRITE_PERIOD_S
-            self._samples_written = samples
+        if self._file_write_due(now, samples):
             if self.pending:
                 self.writer.send(self.pending)  # type: ignore[union-attr]
                 self.pending = []

@@ -75,3 +75,50 @@ def test_a_writer_that_died_is_one_line_and_exit_1(tmp_path: Path, monkeypatch: 
     assert code == 1
     assert "the replay's file writer failed" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.integration
+def test_a_replay_killed_mid_way_leaves_a_readable_file_of_what_it_had_replayed(tmp_path: Path) -> None:
+    """SIGKILL to a paced composed replay: its writer process sees the pipe close, writes every message it had
+    been sent and ends the file (footer, no ``/meta/closed``): ``rerun rrd verify`` accepts it, and it holds the
+    estimates of a first part of the recording (a killed viz node's file, docs/recordings.md)."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from magrehab.viz.recordings import closed_cleanly
+
+    out = tmp_path / "killed.rrd"
+    env = dict(os.environ, HOME=str(tmp_path / "home"))
+    env.pop("DISPLAY", None)
+    proc = subprocess.Popen([str(ROOT / ".venv" / "bin" / "magrehab"), "replay", str(SAMPLE), "--speed", "2",
+                             "--record", str(out), "--no-progress", "--run-dir", str(tmp_path / "run")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:  # the loop has started
+            if "replaying" in line:
+                break
+        sizes = [out.stat().st_size if out.exists() else 0]
+        deadline = time.monotonic() + 60  # the 21 s sample at 2×: a file write every 0.5 s for ~10 s
+        while len(set(sizes)) < 4 and time.monotonic() < deadline:  # three writes after the first bytes
+            time.sleep(0.05)
+            sizes.append(out.stat().st_size if out.exists() else 0)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    deadline = time.monotonic() + 60  # the writer process finishes the file after the replay died
+    while not verify(out)[0] and time.monotonic() < deadline:
+        time.sleep(0.2)
+    ok, line = verify(out)
+    assert ok, line
+    assert not closed_cleanly(out)
+    rec, whole = read_recording(out), read_recording(SAMPLE)
+    samples = [int(q) for q in rec.samples["seq"]]
+    estimated = {int(q) for q in rec.estimates["seq"]}
+    assert 0 < len(samples) < len(whole.samples["seq"])
+    assert samples == [int(q) for q in whole.samples["seq"][:len(samples)]]  # a first part, in order
+    assert estimated == {q for q in samples if q <= max(estimated)}  # each estimated, up to the last sent

@@ -14,6 +14,9 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	# compile the EKF's numba kernels into their cache once (7 CPU-s), not inside a first session's start-up
 	$(BIN)/python -c "from magrehab.estimation import jit; jit.kernels()"
+	# byte-compile magrehab's own modules once: with PYTHONDONTWRITEBYTECODE set (as here) every command would
+	# compile them from source at start-up (~0.06 s of a replay); a changed file is still recompiled in memory
+	$(BIN)/python -m compileall -q app contracts drivers estimation nodes scheduler supervisor viz config > /dev/null
 	touch $(STAMP)
 
 # A simulated session: the composed control loop, viz and the simulator; live status; Ctrl-C stops the motor first.

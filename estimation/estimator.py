@@ -1,7 +1,9 @@
 """The estimator core: the paper's two EKFs side by side, and the fused estimate the rest of the system uses.
 
 - ``sensor``: encoder + laser (gated by ``LaserHealth``); reset to the laser when it has rejected it for long
-  (the magnets detached and the model lost the top magnet).
+  (the magnets detached and the model lost the top magnet). With a laser much noisier than the file says
+  (``LaserNoiseTracker``), a parting it believes just after a crossing near the peak is undone on the force
+  where the laser agrees: such a laser cannot tell that parting from a hold.
 - ``sensorless``: encoder only; the offset is observed through the bottom magnet's force balance.
 - ``fused``: the sensor-based filter while the laser is healthy, the sensorless one otherwise.
 
@@ -22,6 +24,7 @@ from magrehab.estimation.adaptation import AdaptationTuning, ParameterAdapter
 from magrehab.estimation.ekf import DIST, V1, V2, X1, X2, CouplingEKF, EkfTuning
 from magrehab.estimation.health import LASER_STATUS_VALID, LaserHealth, LaserHealthTuning
 from magrehab.estimation.jit import kernels as jit_kernels
+from magrehab.estimation.laser_noise import LaserNoiseTracker, LaserNoiseTuning
 from magrehab.estimation.model import PlatformModel
 
 SENSOR, SENSORLESS = "sensor", "sensorless"
@@ -88,7 +91,19 @@ class EstimatorTuning:
     # While the sensor-based filter believes the magnets apart, this many consecutive rejected laser
     # readings re-initialise it at the laser (instead of LaserHealthTuning.fail_after_s).
     detached_reset_after_readings: int = 2
+    # A healthy laser's last reading must be this recent (1.5 periods of the 33 Hz laser), and this close (in
+    # its σ), for the sensor-based filter to recapture on the force.
+    recapture_laser_age_s: float = 0.045
+    recapture_laser_sigma: float = 2.0
+    # ... and only this soon after it parted: a false parting near the peak is undone while the force still
+    # holds; later (a recovery) the laser's health and the supervisor decide, as before.
+    recapture_laser_window_s: float = 0.1
+    # ... and only with a laser this much noisier than the file says (LaserNoiseTracker): at 2 mm the laser
+    # follows a free top magnet and a graze past the critical offset must stay a parting; at 3.5-5 mm against
+    # the 3.5 mm critical offset it cannot tell a parting from a hold, and the free magnet follows its noise.
+    noisy_laser_factor: float = 1.5
     adaptation: AdaptationTuning = field(default_factory=AdaptationTuning)
+    laser_noise: LaserNoiseTuning = field(default_factory=LaserNoiseTuning)
 
 
 class _Filter:
@@ -133,11 +148,14 @@ class DualEstimator:
         self.health = LaserHealth(self.tuning.laser)
         self.encoder_var_m2 = params.encoder_m_per_count**2 / 12.0
         self.laser_var_m2 = params.laser.noise_m**2
+        self.laser_noise = LaserNoiseTracker(params.laser.noise_m, self.tuning.laser_noise)
         self._encoder_gate = self.tuning.laser.gate_sigma
         self.sensor: _Filter | None = None
         self.sensorless: _Filter | None = None
         self._last_time_us: int | None = None
         self._last_laser_seq: int | None = None
+        self._laser_reading: tuple[float, float] = (-math.inf, 0.0)  # (device time s, x2 m) of the last valid one
+        self._sensor_parted_s: float | None = None  # since when the sensor-based filter believes the magnets apart
         self._force_balance_n = 0.0
         self._prev_v1 = 0.0
         self.resets = 0
@@ -181,6 +199,14 @@ class DualEstimator:
         self._recapture(self.sensorless)
         if not self.health.healthy:  # without the laser the sensor-based filter re-finds the magnet the same way
             self._recapture(self.sensor)
+        elif self.sensor.ekf.detached:  # with it, only just after it parted, where the laser puts the top magnet
+            if self._sensor_parted_s is None:
+                self._sensor_parted_s = t_s
+            noisy = self.laser_noise.sigma_m >= self.tuning.noisy_laser_factor * self.params.laser.noise_m
+            if noisy and t_s - self._sensor_parted_s <= self.tuning.recapture_laser_window_s:
+                self._recapture(self.sensor, t_s)
+        if not self.sensor.ekf.detached:
+            self._sensor_parted_s = None
         self._adapt()
         self.mode = SENSOR if self.health.healthy else SENSORLESS
         if kernels is not None:
@@ -238,6 +264,7 @@ class DualEstimator:
         if s.laser_status != LASER_STATUS_VALID:
             self.health.on_invalid(t_s)
             return
+        self._laser_reading = (t_s, s.laser_x2_m)
         self._laser_adapt(s)
         f = self.sensor
         assert f is not None
@@ -245,6 +272,8 @@ class DualEstimator:
         ratio = self.health.test_ratio_of(y, var)
         f.innovation[1] = y
         f.test_ratio[1] = ratio
+        if self._coupled():
+            self.laser_noise.on_innovation(y, var - self.laser_var_m2)
         if self.health.on_reading(t_s, ratio):
             f.ekf.update_laser(s.laser_x2_m, self.laser_var_m2)
         elif self.health.state == "failed" or (
@@ -267,14 +296,25 @@ class DualEstimator:
         alpha = dt / (self.tuning.force_balance_tau_s + dt)
         self._force_balance_n += alpha * (seen - self._force_balance_n)
 
-    def _recapture(self, f: _Filter) -> None:
-        """A filter that lost the top magnet re-finds it once the bottom magnet feels the coupling again."""
+    def _recapture(self, f: _Filter, laser_t_s: float | None = None) -> None:
+        """A filter that lost the top magnet re-finds it once the bottom magnet feels the coupling again.
+
+        ``laser_t_s``: the laser is healthy, and the top magnet is re-found only where its latest reading (no
+        older than ``recapture_laser_age_s``) agrees, within ``recapture_laser_sigma`` of its noise: near the
+        peak force the coupled model barely holds the offset, and noise alone can take it past the critical
+        one while the coupling holds; a true parting moves the top magnet away from that branch."""
         if not f.ekf.detached or abs(self._force_balance_n) < self.tuning.recapture_force_n:
             return
         offset = f.ekf.model.coupling.offset_for_force(self._force_balance_n)
         if offset is None:
             return
         x1 = f.ekf.state[X1]
+        if laser_t_s is not None:
+            at_s, x2_m = self._laser_reading
+            sigma = math.hypot(self.laser_noise.sigma_m, self.tuning.recapture_sigma_m)
+            if laser_t_s - at_s > self.tuning.recapture_laser_age_s or abs(
+                    x1 - offset - x2_m) > self.tuning.recapture_laser_sigma * sigma:
+                return
         f.ekf.reset_top_to(x1 - offset, self.tuning.recapture_sigma_m)
         f.ekf.x[DIST, 0] = 0.0
         f.ekf.detached = False

@@ -21,13 +21,14 @@ hand and friction do: at reversals and whenever the push holds the armrest again
 found from the samples (the force's rate equals the coupling's slope times v1; none within 2 s of a parting)
 and each (40–700 ms) gives k to a few % from the 0.1 N force read-out. No laser noise enters, so 5 mm lasers
 with 10 % outliers do as well as 2 mm ones. Kd is written when ≥ 3 phases give σ ≤ 5 % and agree with the
-laser's k (4 σ); else the laser's k at σ ≤ 5 %; else refused. Unseen sessions of protocols/calibration.toml
-(write_mismatch_family seeds 7301, 5519, 8803; kd, laser, combo, travel, mass, friction, hand; 48): Kd
-written in 38, all within 10 % (−7.9 to +2.0 %, mean −1.5 %), refused in 10 (0–4 phases: a light hand's
-low static friction under a strong push, or a spasm under a laser block latching a fault at ~23 s);
-travel within 0.05 %; `evaluate` of each with the calibration: coupled x2 ≤ 0.15 mm in 45 (above: two
-with Kd refused, and one at 0.42 mm that is 0.45 without it). A light hand's stuck phases are short: more
-reversals (4 mm at 3 RPM) did not give more. On a real platform a compliant belt between motor and slider
+laser's k (4 σ); else when 2 phases and the laser's k, agreeing, give σ ≤ 5 % together (inverse-variance);
+else the laser's k at σ ≤ 5 %; else refused. Unseen sessions of protocols/calibration.toml
+(write_mismatch_family seeds 7301, 5519, 8803, 2468, 9137; kd, laser, combo, travel, mass, friction, hand;
+140): Kd written in 118, all within 10 % (−7.2 to +7.7 %, mean −0.7 %), refused in 22: 18 whose session a
+fault ended at ~23 s (a spasm under a laser block), 4 full ones with 1–4 phases (a light hand's low static
+friction, friction or combo at 0.7–0.85); travel within 0.1 %; coupled x2 with the calibration 0.04–0.11 mm
+on 14 of them (0.5–0.6 mm for travel ±2 % without). Three phases at least (the former rule) wrote 106.
+A light hand's stuck phases are short: more reversals (4 mm at 3 RPM) did not give more. On a real platform a compliant belt between motor and slider
 would add in series.
 
 **Friction level** (eq. 3 with eq. 7's top-magnet balance), per recording, every sample while moving:
@@ -68,7 +69,12 @@ from magrehab.app.calibration_data import (
 )
 from magrehab.app.calibration_fits import fit_mixture, near_partings
 from magrehab.app.calibration_friction import fit_friction
-from magrehab.app.calibration_stuck import STICK_LASER_AGREEMENT_SIGMA, STICK_MIN_RUNS, fit_stuck
+from magrehab.app.calibration_stuck import (
+    STICK_COMBINED_MIN_RUNS,
+    STICK_LASER_AGREEMENT_SIGMA,
+    STICK_MIN_RUNS,
+    fit_stuck,
+)
 from magrehab.contracts.config import PlatformParams
 from magrehab.contracts.errors import UserInputError
 from magrehab.estimation.model import CouplingForce
@@ -154,7 +160,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         gain = float(q2[1])
     travel = params.drive.travel_per_rev_m
     kd = params.magnet.energy_constant_n_per_m2
-    stuck = fit_stuck(preps, params, float(q2[0]), float(q2[1]), float(q2s[1]))
+    stuck = fit_stuck(preps, params, float(q2[0]), float(q2[1]), float(q2s[1]), STICK_COMBINED_MIN_RUNS)
     result.extra["stuck_runs"] = stuck[2]
     result.extra["laser_gain"] = {"value": float(q2[1]), "uncertainty": float(q2s[1])}
     disagree = abs(stuck[0] - q2[1]) > STICK_LASER_AGREEMENT_SIGMA * math.hypot(stuck[1], q2s[1])
@@ -173,6 +179,13 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
 
         qf, qfs, res, noise = fit_mixture(fixed_res, np.array([q2[0], q2[2]]), 2, COUPLED_GATE_M)
         q2, q2s = np.array([qf[0], k_stuck, qf[1]]), np.array([qfs[0], stuck[1], qfs[1]])
+    elif stuck[2] >= STICK_COMBINED_MIN_RUNS and not disagree and _combined_rel_sigma(stuck, q2[1], q2s[1]) < \
+            KD_MAX_REL_SIGMA:
+        # Too few phases alone (a light hand's low static friction slips sooner), but with the laser's k, which
+        # they agree with, known well enough: the two independent estimates, weighted by their σ.
+        w_s, w_l = stuck[1] ** -2, float(q2s[1]) ** -2
+        k_both = (w_s * stuck[0] + w_l * float(q2[1])) / (w_s + w_l)
+        result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(k_both * kd, (w_s + w_l) ** -0.5 * kd, kd)
     elif float(np.std(fc)) < MIN_FORCE_SPREAD_N:  # the others stand: travel and laser noise need no force
         result.refused.append(f"{inputs[0].name}: transmitted force spread {np.std(fc):.2f} N and {stuck[2]} "
                               f"stuck phases, at least {MIN_FORCE_SPREAD_N} N or {STICK_MIN_RUNS} are needed to "
@@ -192,6 +205,14 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     result.laser_readings = len(res)
     result.extra.update({"laser_lag_s": float(q2[2]), "parted_s": parted_s, **noise})
     return result
+
+
+def _combined_rel_sigma(stuck: tuple[float, float, int], laser_gain: float, laser_sigma: float) -> float:
+    """Relative σ of the stuck phases' and the laser's k combined (inverse-variance), inf when either is not."""
+    if not (math.isfinite(stuck[1]) and stuck[1] > 0 and laser_sigma > 0):
+        return math.inf
+    w_s, w_l = stuck[1] ** -2, laser_sigma ** -2
+    return (w_s + w_l) ** -0.5 / ((w_s * stuck[0] + w_l * laser_gain) / (w_s + w_l))
 
 
 def _laser_noise(params: PlatformParams, noise: dict[str, float], readings: float, result: CalibrationResult) -> None:

@@ -27,6 +27,8 @@ STICK_TRIM = 2
 STICK_MIN_SPAN_M = 1e-4
 """x1 must travel this much over a run (3 counts): the slope is over x1."""
 STICK_MIN_RUNS = 3
+STICK_COMBINED_MIN_RUNS = 2
+"""Fewer phases than STICK_MIN_RUNS give k only together with the laser's (app/calibrate.py), at least this many."""
 STICK_FORCE_FRACTION = 0.6
 STICK_OUTLIER_FRACTION = 0.25
 STICK_MIN_REL_SIGMA = 0.01
@@ -38,7 +40,7 @@ phase picked up where the magnets parted unseen (a spasm under a laser block) re
 
 
 def fit_stuck(preps: list[Prepared], params: PlatformParams, scale: float, laser_gain: float,
-               laser_sigma: float) -> tuple[float, float, int]:
+               laser_sigma: float, min_runs: int = STICK_MIN_RUNS) -> tuple[float, float, int]:
     """Kd from the phases where static friction holds the top magnet (eq. 3 at v2 = 0): x2 is then fixed,
     so the transmitted force (eq. 6's balance, ``f_motor − m1·a1 − b1·v1``) follows the encoder exactly along
     eq. 2: ``F = k·F_file(s·x1 − c)``, one ``c`` per phase, whatever the hand and friction do. A stuck phase
@@ -105,13 +107,13 @@ def fit_stuck(preps: list[Prepared], params: PlatformParams, scale: float, laser
             sd = math.sqrt(max(float(cov[0, 0]), 0.0))
             if fit.x[0] > 0 and sd > 0:
                 gains.append((float(fit.x[0]), sd))
-        if len(gains) < STICK_MIN_RUNS:
+        if len(gains) < min_runs:
             return k, math.inf, len(gains)
         g = np.array(gains)
         g[:, 1] = np.maximum(g[:, 1], STICK_MIN_REL_SIGMA * g[:, 0])
         med = float(np.median(g[:, 0]))
         keep = np.abs(g[:, 0] / med - 1.0) < STICK_OUTLIER_FRACTION
-        if keep.sum() < STICK_MIN_RUNS:
+        if keep.sum() < min_runs:
             return k, math.inf, int(keep.sum())
         g = g[keep]
         w = 1.0 / g[:, 1] ** 2

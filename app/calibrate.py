@@ -28,8 +28,8 @@ else the laser's k at σ ≤ 5 %; else refused. Unseen sessions of protocols/cal
 fault ended at ~23 s (a spasm under a laser block), 4 full ones with 1–4 phases (a light hand's low static
 friction, friction or combo at 0.7–0.85); travel within 0.1 %; coupled x2 with the calibration 0.04–0.11 mm
 on 14 of them (0.5–0.6 mm for travel ±2 % without). Three phases at least (the former rule) wrote 106.
-A light hand's stuck phases are short: more reversals (4 mm at 3 RPM) did not give more. On a real platform a compliant belt between motor and slider
-would add in series.
+A light hand's stuck phases are short: more reversals (4 mm at 3 RPM) did not give more. On a real platform
+a compliant belt between motor and slider would add in series.
 
 **Friction level** (eq. 3 with eq. 7's top-magnet balance), per recording, every sample while moving:
 ``F − m_top·a1 = f·friction(v1) + b·v1 + c``; ``f`` scales ``friction.top_kinetic_coeff`` and

@@ -230,3 +230,12 @@ def test_a_replay_applies_the_recorded_calibration_by_default(tmp_path):
                           recordings_dir=tmp_path)
     assert opts.calibration is not None
     assert load_calibration(opts.calibration) == {"magnet.energy_constant_n_per_m2": 40.0}
+
+
+def test_two_stuck_phases_and_the_laser_combine_by_their_sigma():
+    from magrehab.app.calibrate import _combined_rel_sigma
+
+    # stuck 1.00 ± 0.04, laser 1.00 ± 0.08: σ = 1/√(1/0.04² + 1/0.08²) = 0.0358, below either alone
+    assert abs(_combined_rel_sigma((1.0, 0.04, 2), 1.0, 0.08) - 0.0358) < 1e-3
+    # the stuck phases not known (fewer than fit_stuck's min_runs): nothing to combine
+    assert _combined_rel_sigma((1.0, float("inf"), 1), 1.0, 0.08) == float("inf")

@@ -149,6 +149,7 @@ class ParameterAdapter:
         self.tuning = t = tuning or AdaptationTuning()
         self.nominal = model
         self.laser_sigma_m = laser_sigma_m
+        self.gain_laser_sigma_m = laser_sigma_m  # the estimator's learned laser noise (LaserNoiseTracker)
         # Travel: laser x2 + offset ≈ s·x1_raw; x normalised by 1 m so the prior's weight is in readings.
         self._travel = _Ls1(1.0, t.travel_prior_readings * 0.3**2, t.memory_readings)
         self.travel_scale = 1.0
@@ -195,7 +196,7 @@ class ParameterAdapter:
             c = self._gain.theta[0]
             if c > 0:
                 k = 1.0 / c
-                rel = self._gain.sigma(self.laser_sigma_m, 0) / c
+                rel = self._gain.sigma(self.gain_laser_sigma_m, 0) / c
                 if rel < t.gain_max_rel_sigma:
                     self.coupling_gain = min(t.gain_bounds[1], max(t.gain_bounds[0], self._gain_floor, k))
 

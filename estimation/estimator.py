@@ -274,6 +274,10 @@ class DualEstimator:
         f.test_ratio[1] = ratio
         if self._coupled():
             self.laser_noise.on_innovation(y, var - self.laser_var_m2)
+            # The coupling gain's regression weighs the laser by its noise as it is: at the file's 2 mm a 5 mm
+            # laser's gain looked known to 10 % and was adopted 27 % low. (Not the travel's: until the scale is
+            # adopted its bias reads as noise, and at that σ a 2 % scale was adopted seconds later.)
+            self.adapter.gain_laser_sigma_m = self.laser_noise.sigma_m
         if self.health.on_reading(t_s, ratio):
             f.ekf.update_laser(s.laser_x2_m, self.laser_var_m2)
         elif self.health.state == "failed" or (

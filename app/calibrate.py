@@ -10,10 +10,13 @@ D(·) the inverse of eq. 2 on its attached branch, k the coupling gain relative 
 as a factor), τ the laser's lag; the mount is the file's ``laser.position_m``. Maximum likelihood under the
 laser's own noise model (least_squares, EM weights: Gaussian readings plus outliers even over the coupled
 gate; σ and the fraction estimated, reported as comments: REPORTED_ONLY_KEYS). σ from the weighted
-Jacobian. Readings within 2 s of a parting (a run of readings out of the gate) and above 0.8 of the fitted
-peak are left out: inside the gate they sit farther from x1 than the attached branch explains, and pulled k
-low. s is known to ~0.01 %. k from the offsets is information-poor: F/K ≈ 0.2–0.6 mm against 2–5 mm per
-reading gives σ(k) 4–15 % at 2 mm and 10–45 % at 5 mm from 2 minutes; it is the start and the fallback.
+Jacobian, or the jackknife over 8 blocks of the recording when larger. A scale within 4 σ of the file's is
+reported, not written: a 5 mm laser knows it to ~0.03 % (0.1 mm at the rail's middle), and a correct file
+"corrected" by 0.05–0.1 % (2–4 σ) gave coupled x2 0.20–0.35 mm against 0.05 without. Readings within 2 s of
+a parting (a run of readings out of the gate) and above 0.8 of the fitted peak are left out: inside the gate
+they sit farther from x1 than the attached branch explains, and pulled k low. s is known to 0.01–0.03 %. k
+from the offsets is information-poor: F/K ≈ 0.2–0.6 mm against 2–5 mm per reading gives σ(k) 4–15 % at 2 mm
+and 10–45 % at 5 mm from 2 minutes; it is the start and the fallback.
 
 **Kd: the stuck phases** (app/calibration_stuck.py). While static friction (eq. 3 at v2 = 0) holds the top magnet, x2
 is fixed and the transmitted force follows the encoder along eq. 2, ``F = k·F_file(s·x1 − c)``, whatever the
@@ -67,7 +70,7 @@ from magrehab.app.calibration_data import (
     prepare,
     read_calibration_inputs,
 )
-from magrehab.app.calibration_fits import fit_mixture, near_partings
+from magrehab.app.calibration_fits import fit_mixture, jackknife_sigma, near_partings
 from magrehab.app.calibration_friction import fit_friction
 from magrehab.app.calibration_stuck import (
     STICK_COMBINED_MIN_RUNS,
@@ -93,6 +96,10 @@ kept more outliers on the x1 side of an offset top magnet, shrank the offsets an
 FORCE_FRACTION = 0.8
 """Readings whose transmitted force exceeds this fraction of the fitted peak are left out (near parting)."""
 FORCE_CUT_ITERATIONS = 3
+TRAVEL_ADOPT_SIGMA = 4.0
+"""A travel per revolution within this many of its σ of the file's is not written (the file's stands): at a
+5 mm laser's σ (0.05 %, 0.17 mm at the rail's middle) an unneeded correction costs more coupled x2 than it
+could fix; estimation/adaptation.py adopts its own online fit the same way."""
 KD_MAX_REL_SIGMA = 0.05
 """Kd known to less than this relative standard error, or it is not written: within 10 % at 2 σ."""
 
@@ -118,7 +125,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     # --- 2. laser against encoder through the coupling: travel per rev, coupling gain -------------------------
     d_grid = np.linspace(-coupling.peak_offset_m, coupling.peak_offset_m, 2001)
     f_grid = np.array([coupling.force(float(d)) for d in d_grid])
-    x1l, v1l, fl, x2l = [], [], [], []
+    x1l, v1l, fl, x2l, tl = [], [], [], [], []
     parted_s = 0.0
     for p in preps:
         i = p.laser_idx
@@ -131,7 +138,8 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         v1l.append(p.v1[i][keep])
         fl.append(ftr[keep])
         x2l.append(p.x2_laser[keep])
-    x1a, v1a, fa, x2a = (np.concatenate(z) for z in (x1l, v1l, fl, x2l))
+        tl.append(p.t[i][keep] + (tl[-1][-1] + 1.0 if tl and len(tl[-1]) else 0.0))  # recordings one after another
+    x1a, v1a, fa, x2a, ta = (np.concatenate(z) for z in (x1l, v1l, fl, x2l, tl))
 
     def offset(force_n: np.ndarray, gain: float) -> np.ndarray:
         return np.interp(force_n / gain, f_grid, d_grid)
@@ -142,7 +150,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     gain = 1.0
     for _ in range(FORCE_CUT_ITERATIONS):
         ok = np.abs(fa) < FORCE_FRACTION * gain * coupling.peak_force_n
-        x1c, v1c, fc, x2c = x1a[ok], v1a[ok], fa[ok], x2a[ok]
+        x1c, v1c, fc, x2c, tc = x1a[ok], v1a[ok], fa[ok], x2a[ok], ta[ok]
         if len(x2c) < MIN_LASER_READINGS:
             raise UserInputError(f"{inputs[0].name}: {len(x2c)} laser readings while coupled, at least "
                                  f"{MIN_LASER_READINGS} needed")
@@ -163,6 +171,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
     stuck = fit_stuck(preps, params, float(q2[0]), float(q2[1]), float(q2s[1]), STICK_COMBINED_MIN_RUNS)
     result.extra["stuck_runs"] = stuck[2]
     result.extra["laser_gain"] = {"value": float(q2[1]), "uncertainty": float(q2s[1])}
+    k_held: float | None = None  # a Kd written from the stuck phases: the scale is refitted with it held
     disagree = abs(stuck[0] - q2[1]) > STICK_LASER_AGREEMENT_SIGMA * math.hypot(stuck[1], q2s[1])
     if stuck[2] >= STICK_MIN_RUNS and stuck[1] / stuck[0] < KD_MAX_REL_SIGMA and disagree:
         result.refused.append(
@@ -170,15 +179,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
             f"the laser ({q2[1]:.3g} ± {q2s[1]:.2g}) disagree: not written; run protocols/calibration.toml again")
     elif stuck[2] >= STICK_MIN_RUNS and stuck[1] / stuck[0] < KD_MAX_REL_SIGMA:
         result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(stuck[0] * kd, stuck[1] * kd, kd)
-        # The laser's scale and lag again, the gain held at the stuck phases' (the laser's own trades with
-        # the scale: a 5 mm laser's wandered to 4.5 ± 6.8 and put the travel 0.04 % off, x2 0.19 mm).
-        k_stuck = float(stuck[0])
-
-        def fixed_res(q: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-            return laser_res(np.array([q[0], k_stuck, q[1]]), mask)
-
-        qf, qfs, res, noise = fit_mixture(fixed_res, np.array([q2[0], q2[2]]), 2, COUPLED_GATE_M)
-        q2, q2s = np.array([qf[0], k_stuck, qf[1]]), np.array([qfs[0], stuck[1], qfs[1]])
+        k_held = float(stuck[0])
     elif stuck[2] >= STICK_COMBINED_MIN_RUNS and not disagree and _combined_rel_sigma(stuck, q2[1], q2s[1]) < \
             KD_MAX_REL_SIGMA:
         # Too few phases alone (a light hand's low static friction slips sooner), but with the laser's k, which
@@ -186,6 +187,7 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         w_s, w_l = stuck[1] ** -2, float(q2s[1]) ** -2
         k_both = (w_s * stuck[0] + w_l * float(q2[1])) / (w_s + w_l)
         result.parameters["magnet.energy_constant_n_per_m2"] = Estimate(k_both * kd, (w_s + w_l) ** -0.5 * kd, kd)
+        k_held = float(k_both)
     elif float(np.std(fc)) < MIN_FORCE_SPREAD_N:  # the others stand: travel and laser noise need no force
         result.refused.append(f"{inputs[0].name}: transmitted force spread {np.std(fc):.2f} N and {stuck[2]} "
                               f"stuck phases, at least {MIN_FORCE_SPREAD_N} N or {STICK_MIN_RUNS} are needed to "
@@ -198,7 +200,22 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
             f"{f' giving {stuck[0]:.3g} ± {stuck[1]:.2g}' if math.isfinite(stuck[1]) else ''}, at least "
             f"{STICK_MIN_RUNS}; laser gain {q2[1]:.3g} ± {q2s[1]:.2g} × the file's; σ ≤ {KD_MAX_REL_SIGMA:.0%} "
             "needed): not written; run protocols/calibration.toml again (its reversals)")
-    result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), float(q2s[0] * travel), travel)
+    fun, q_final, n_final, bounds = laser_res, q2, 3, ([0.9, lo, -1.0], [1.1, hi, 1.0])
+    if k_held is not None:
+        # The laser's scale and lag again, the gain held at the written one (the laser's own trades with the
+        # scale: a 5 mm laser's wandered to 4.5 ± 6.8 and put the travel 0.04 % off, x2 0.19 mm).
+        k_sigma = result.parameters["magnet.energy_constant_n_per_m2"].uncertainty / kd
+
+        def fixed_res(q: np.ndarray, mask: np.ndarray | None, k_held: float = k_held) -> np.ndarray:
+            return laser_res(np.array([q[0], k_held, q[1]]), mask)
+
+        qf, qfs, res, noise = fit_mixture(fixed_res, np.array([q2[0], q2[2]]), 2, COUPLED_GATE_M)
+        q2, q2s = np.array([qf[0], k_held, qf[1]]), np.array([qfs[0], k_sigma, qfs[1]])
+        fun, q_final, n_final, bounds = fixed_res, qf, 2, (-np.inf, np.inf)
+    travel_sigma = max(float(q2s[0]), jackknife_sigma(fun, q_final, n_final, COUPLED_GATE_M, tc, 0, bounds))
+    result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), travel_sigma * travel, travel)
+    if abs(float(q2[0]) - 1.0) <= TRAVEL_ADOPT_SIGMA * travel_sigma:
+        result.agrees_with_file.append("drive.travel_per_rev_m")
     _laser_noise(params, noise, float(len(x2c)), result)
     fit_friction(preps, params, result)
     result.residual_rms_m = float(math.sqrt(float(res @ res) / len(res)))
@@ -242,13 +259,17 @@ def write_overrides(result: CalibrationResult, out: Path) -> None:
     """FILE.toml: platform-file keys with the identified values (see contracts/calibration.py)."""
     by_section: dict[str, list[str]] = {}
     for key in WRITTEN_KEYS:
-        if key in result.parameters:
+        if key in result.parameters and key not in result.agrees_with_file:
             sec, name = key.split(".", 1)
             e = result.parameters[key]
             by_section.setdefault(sec, []).append(f"{name} = {e.value!r}  # ± {e.uncertainty:.3g}, file {e.nominal!r}")
     text = "# magrehab calibrate: overrides of platform-file keys (use with --calibration)\n"
     for sec, lines in by_section.items():
         text += f"\n[{sec}]\n" + "\n".join(lines) + "\n"
+    kept = [k for k in result.agrees_with_file if k in result.parameters]
+    if kept:
+        text += f"\n# identified, within {TRAVEL_ADOPT_SIGMA:g} σ of the file's: not written\n" + "".join(
+            f"# {k} = {result.parameters[k].value!r}  # ± {result.parameters[k].uncertainty:.3g}\n" for k in kept)
     seen = [k for k in REPORTED_ONLY_KEYS if k in result.parameters]
     if seen:
         text += "\n# identified, not applied (app/calibrate.py REPORTED_ONLY_KEYS):\n" + "".join(
@@ -261,7 +282,8 @@ def write_overrides(result: CalibrationResult, out: Path) -> None:
 
 def render_text(result: CalibrationResult) -> None:
     for key, e in result.parameters.items():
-        print(f"{key:36s} {e.value:12.6g} ± {e.uncertainty:.3g}   (file {e.nominal:g})")
+        kept = "  agrees with the file: not written" if key in result.agrees_with_file else ""
+        print(f"{key:36s} {e.value:12.6g} ± {e.uncertainty:.3g}   (file {e.nominal:g}){kept}")
     print(f"laser residual RMS {result.residual_rms_m * 1e3:.3f} mm over {result.laser_readings} readings, "
           f"laser lag {result.extra.get('laser_lag_s', 0.0) * 1e3:.1f} ms")
     lv = result.extra.get("friction_level")

@@ -43,7 +43,13 @@ class CalibrationResult:
     laser_readings: int = 0
     refused: list[str] = field(default_factory=list)
     """One line per parameter the recordings do not excite (not written; the CLI prints them on stderr)."""
+    agrees_with_file: list[str] = field(default_factory=list)
+    """Keys identified, but within their uncertainty of the file's value: reported, not written."""
     extra: dict[str, Any] = field(default_factory=dict)
+
+    def overrides(self, keys: tuple[str, ...]) -> dict[str, float]:
+        """The values to write of ``keys`` (identified, and not agreeing with the file's)."""
+        return {k: self.parameters[k].value for k in keys if k in self.parameters and k not in self.agrees_with_file}
 
     def as_json(self) -> dict[str, Any]:
         """``--json``: exactly ``{"parameters": {"<section>.<key>": {value, uncertainty, nominal}}, "residual_rms_m"}``

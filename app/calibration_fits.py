@@ -73,6 +73,32 @@ def fit_mixture(fun: Any, x0: np.ndarray, n_params: int, window_m: float, bounds
                                                                  "outlier_fraction": outlier_fraction}
 
 
+JACKKNIFE_BLOCKS = 8
+"""Blocks of the recording (~15 s of 2 minutes) left out in turn for the jackknife σ."""
+
+
+def jackknife_sigma(fun: Any, q: np.ndarray, n_params: int, window_m: float, t_s: np.ndarray,
+                    index: int, bounds: Any = (-np.inf, np.inf)) -> float:
+    """σ of ``q[index]`` from refits leaving out one of JACKKNIFE_BLOCKS consecutive blocks of the readings in
+    turn (delete-a-group jackknife): errors that persist over seconds (the push's, the model's near a spasm)
+    are not independent from reading to reading as the Jacobian's σ takes them. On 5 mm lasers the travel's
+    errors scattered ~2× that σ."""
+    edges = np.quantile(t_s, np.linspace(0.0, 1.0, JACKKNIFE_BLOCKS + 1))
+    block = np.clip(np.searchsorted(edges, t_s, side="right") - 1, 0, JACKKNIFE_BLOCKS - 1)
+    values = []
+    for b in range(JACKKNIFE_BLOCKS):
+        keep = block != b
+
+        def sub(p: np.ndarray, mask: np.ndarray | None, keep=keep) -> np.ndarray:
+            r = fun(p, None)[keep]
+            return r if mask is None else r[mask]
+
+        values.append(float(fit_mixture(sub, q, n_params, window_m, bounds)[0][index]))
+    v = np.array(values)
+    n = len(v)
+    return float(math.sqrt((n - 1) / n * float(np.sum((v - v.mean()) ** 2))))
+
+
 def near_partings(t_s: np.ndarray, out_of_gate: np.ndarray, at_s: np.ndarray | None = None) -> np.ndarray:
     """Which of ``at_s`` (default: the readings' times ``t_s``) lie within PARTING_MARGIN_S of a parting:
     PARTING_RUN or more readings out of the coupled gate within PARTING_WINDOW_S of each other (a lone

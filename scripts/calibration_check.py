@@ -40,7 +40,7 @@ def check(seed: int, kd: float, travel: float) -> str:
     bus = [sample_to_bus(params, m, 0) for m in raw]
     columns = {f: np.array([getattr(b, f) for b in bus]) for f in bus[0].__struct_fields__}
     result = calibrate([CalibrationInput(f"seed {seed}", columns)], params)
-    believed = apply_calibration(params, {k: result.parameters[k].value for k in WRITTEN})
+    believed = apply_calibration(params, result.overrides(WRITTEN))  # what `calibrate --out` writes
     calibrated = run_scenario(params, scenario, protocol, believed=believed)
     k = result.parameters["magnet.energy_constant_n_per_m2"]
     t = result.parameters["drive.travel_per_rev_m"]

@@ -239,3 +239,21 @@ def test_two_stuck_phases_and_the_laser_combine_by_their_sigma():
     assert abs(_combined_rel_sigma((1.0, 0.04, 2), 1.0, 0.08) - 0.0358) < 1e-3
     # the stuck phases not known (fewer than fit_stuck's min_runs): nothing to combine
     assert _combined_rel_sigma((1.0, float("inf"), 1), 1.0, 0.08) == float("inf")
+
+
+def test_a_travel_agreeing_with_the_file_is_reported_not_written(tmp_path):
+    from magrehab.app.calibrate import write_overrides
+    from magrehab.app.calibration_data import CalibrationResult, Estimate
+
+    res = CalibrationResult()
+    res.parameters["drive.travel_per_rev_m"] = Estimate(0.08801, 1e-5, 0.088)
+    res.parameters["magnet.energy_constant_n_per_m2"] = Estimate(1.1, 0.02, 1.0)
+    res.agrees_with_file.append("drive.travel_per_rev_m")
+    assert res.overrides(("drive.travel_per_rev_m", "magnet.energy_constant_n_per_m2")) == {
+        "magnet.energy_constant_n_per_m2": 1.1}
+    out = tmp_path / "cal.toml"
+    write_overrides(res, out)
+    lines = out.read_text().splitlines()
+    assert not any(line.startswith("travel_per_rev_m") for line in lines)
+    assert any(line.startswith("# drive.travel_per_rev_m = 0.08801") for line in lines)
+    assert "energy_constant_n_per_m2 = 1.1  # ± 0.02, file 1.0" in lines

@@ -29,8 +29,9 @@ else the laser's k at σ ≤ 5 %; else refused. Unseen sessions of protocols/cal
 (write_mismatch_family seeds 7301, 5519, 8803, 2468, 9137; kd, laser, combo, travel, mass, friction, hand;
 140): Kd written in 118, all within 10 % (−7.2 to +7.7 %, mean −0.7 %), refused in 22: 18 whose session a
 fault ended at ~23 s (a spasm under a laser block), 4 full ones with 1–4 phases (a light hand's low static
-friction, friction or combo at 0.7–0.85); travel within 0.1 %; coupled x2 with the calibration 0.04–0.11 mm
-on 14 of them (0.5–0.6 mm for travel ±2 % without). Three phases at least (the former rule) wrote 106.
+friction, friction or combo at 0.7–0.85); travel within 0.1 % (written in the 40 at ±2 %, none of the 100
+others); `evaluate` of each with the calibration: coupled x2 0.02–0.12 mm in all 140 (0.5–0.6 mm for travel
+±2 % without). Three phases at least (the former rule) wrote Kd in 106.
 A light hand's stuck phases are short: more reversals (4 mm at 3 RPM) did not give more. On a real platform
 a compliant belt between motor and slider would add in series.
 

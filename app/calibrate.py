@@ -10,9 +10,9 @@ D(·) the inverse of eq. 2 on its attached branch, k the coupling gain relative 
 as a factor), τ the laser's lag; the mount is the file's ``laser.position_m``. Maximum likelihood under the
 laser's own noise model (least_squares, EM weights: Gaussian readings plus outliers even over the coupled
 gate; σ and the fraction estimated, reported as comments: REPORTED_ONLY_KEYS). σ from the weighted
-Jacobian, or the jackknife over 8 blocks of the recording when larger. A scale within 4 σ of the file's is
-reported, not written: a 5 mm laser knows it to ~0.03 % (0.1 mm at the rail's middle), and a correct file
-"corrected" by 0.05–0.1 % (2–4 σ) gave coupled x2 0.20–0.35 mm against 0.05 without. Readings within 2 s of
+Jacobian, or the jackknife over 8 blocks of the recording when larger. The scale is shrunk towards the file's,
+d·max(0, 1 − σ²/d²) (within 1 σ: the file's, not written): a 5 mm laser knows it to 0.025–0.04 % only (0.1 mm
+at the rail's middle), and a correct file "corrected" by 2–4 σ gave coupled x2 0.20–0.35 mm. Readings within 2 s of
 a parting (a run of readings out of the gate) and above 0.8 of the fitted peak are left out: inside the gate
 they sit farther from x1 than the attached branch explains, and pulled k low. s is known to 0.01–0.03 %. k
 from the offsets is information-poor: F/K ≈ 0.2–0.6 mm against 2–5 mm per reading gives σ(k) 4–15 % at 2 mm
@@ -29,9 +29,11 @@ else the laser's k at σ ≤ 5 %; else refused. Unseen sessions of protocols/cal
 (write_mismatch_family seeds 7301, 5519, 8803, 2468, 9137; kd, laser, combo, travel, mass, friction, hand;
 140): Kd written in 118, all within 10 % (−7.2 to +7.7 %, mean −0.7 %), refused in 22: 18 whose session a
 fault ended at ~23 s (a spasm under a laser block), 4 full ones with 1–4 phases (a light hand's low static
-friction, friction or combo at 0.7–0.85); travel within 0.1 % (written in the 40 at ±2 %, none of the 100
-others); `evaluate` of each with the calibration: coupled x2 0.02–0.12 mm in all 140 (0.5–0.6 mm for travel
-±2 % without). Three phases at least (the former rule) wrote Kd in 106.
+friction, friction or combo at 0.7–0.85); travel within 0.09 % (the file's kept in 74 of the 100 at 1.0);
+`evaluate` of each with the calibration: coupled x2 ≤ 0.15 mm in 138 (0.5–0.6 mm for travel ±2 % without;
+0.16 and 0.32 mm: 5 mm lasers whose scale came 2.5 and 3.7 σ off; the fit unshrunk: 137). Three phases at
+least (the former rule) wrote Kd in 106. Five phases all of 40–65 ms read 0.76 ± 0.03 for 1.0 (a 5 mm laser's
+0.67 ± 0.10 agreed): short phases may hold a creeping slip; not solved.
 A light hand's stuck phases are short: more reversals (4 mm at 3 RPM) did not give more. On a real platform
 a compliant belt between motor and slider would add in series.
 
@@ -97,10 +99,6 @@ kept more outliers on the x1 side of an offset top magnet, shrank the offsets an
 FORCE_FRACTION = 0.8
 """Readings whose transmitted force exceeds this fraction of the fitted peak are left out (near parting)."""
 FORCE_CUT_ITERATIONS = 3
-TRAVEL_ADOPT_SIGMA = 4.0
-"""A travel per revolution within this many of its σ of the file's is not written (the file's stands): at a
-5 mm laser's σ (0.05 %, 0.17 mm at the rail's middle) an unneeded correction costs more coupled x2 than it
-could fix; estimation/adaptation.py adopts its own online fit the same way."""
 KD_MAX_REL_SIGMA = 0.05
 """Kd known to less than this relative standard error, or it is not written: within 10 % at 2 σ."""
 
@@ -214,8 +212,12 @@ def calibrate(inputs: list[CalibrationInput], params: PlatformParams) -> Calibra
         q2, q2s = np.array([qf[0], k_held, qf[1]]), np.array([qfs[0], k_sigma, qfs[1]])
         fun, q_final, n_final, bounds = fixed_res, qf, 2, (-np.inf, np.inf)
     travel_sigma = max(float(q2s[0]), jackknife_sigma(fun, q_final, n_final, COUPLED_GATE_M, tc, 0, bounds))
-    result.parameters["drive.travel_per_rev_m"] = Estimate(float(q2[0] * travel), travel_sigma * travel, travel)
-    if abs(float(q2[0]) - 1.0) <= TRAVEL_ADOPT_SIGMA * travel_sigma:
+    # Shrunk towards the file's (positive-part James–Stein): d·max(0, 1 − σ²/d²); within 1 σ, the file's.
+    d = float(q2[0]) - 1.0
+    shrink = max(0.0, 1.0 - (travel_sigma / d) ** 2) if d else 0.0
+    result.parameters["drive.travel_per_rev_m"] = Estimate((1.0 + d * shrink) * travel, travel_sigma * travel, travel)
+    result.extra["travel_fit"] = float(q2[0])
+    if shrink == 0.0:
         result.agrees_with_file.append("drive.travel_per_rev_m")
     _laser_noise(params, noise, float(len(x2c)), result)
     fit_friction(preps, params, result)
@@ -269,7 +271,7 @@ def write_overrides(result: CalibrationResult, out: Path) -> None:
         text += f"\n[{sec}]\n" + "\n".join(lines) + "\n"
     kept = [k for k in result.agrees_with_file if k in result.parameters]
     if kept:
-        text += f"\n# identified, within {TRAVEL_ADOPT_SIGMA:g} σ of the file's: not written\n" + "".join(
+        text += "\n# identified, within 1 σ of the file's: not written\n" + "".join(
             f"# {k} = {result.parameters[k].value!r}  # ± {result.parameters[k].uncertainty:.3g}\n" for k in kept)
     seen = [k for k in REPORTED_ONLY_KEYS if k in result.parameters]
     if seen:

@@ -12,7 +12,9 @@ the loop's own clock): in the composed loop a function call chain, in the isolat
 supervisor → driver, 3 bus hops. Beside the isolated session a ping goes round a chain of 3 processes with plain
 Zenoh callbacks on the same transport configuration: the transport's share. CPU: the session's processes (the
 launcher, viz, the control process or the four nodes) over the measured window, the simulated platform excluded,
-in cores.
+in cores; apart from it the web viewer's server (viz streams to it) and the viewer client attached to it: the
+viewer binary pulling the live stream headless (``rerun URL --save``: what a browser's viewer receives, without
+the rendering, whose cost is the browser's and not the session's).
 
 ``python benchmarks/bench_closed_loop.py [--duration S] [--floor S]`` (default 20 s per session, 10 s floor).
 """
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -29,6 +32,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from urllib.parse import parse_qs, unquote, urlparse
 
 import zenoh
 
@@ -39,6 +43,7 @@ from magrehab.contracts.bus import BusConfig, Node, free_tcp_ports  # noqa: E402
 from magrehab.contracts.keys import SessionKeys  # noqa: E402
 from magrehab.contracts.messages import LinkStatus  # noqa: E402
 from magrehab.contracts.session_credentials import join_auth  # noqa: E402
+from magrehab.viz.viewer import disable_analytics, viewer_binary  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_host_freeze import implied_quantile_ms, overshoots_ms  # noqa: E402
@@ -153,10 +158,29 @@ def _children(pid: int) -> list[int]:
         return []
 
 
+VIEWER_LINE = re.compile(r"viewer web pid \d+ url (\S+)")
+
+
+def attach_viewer_client(page_url: str, tmp: Path) -> tuple[subprocess.Popen, Path]:
+    """A viewer client on the web viewer's gRPC stream (the ``?url=`` of its page): the viewer binary saving what it
+    receives to the returned path (loopback, a free port for the server it also opens, analytics off in a HOME of
+    its own)."""
+    grpc = unquote(parse_qs(urlparse(page_url).query)["url"][0])
+    binary = viewer_binary()
+    env = {**os.environ, "HOME": str(tmp), "XDG_CONFIG_HOME": str(tmp), "XDG_DATA_HOME": str(tmp)}
+    disable_analytics(binary, env)
+    (port,) = free_tcp_ports(1)
+    saved = tmp / f"viewer-client-{uuid.uuid4().hex[:6]}.rrd"
+    return subprocess.Popen([str(binary), grpc, "--save", str(saved), "--bind", "127.0.0.1", "--port", str(port)],
+                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL), saved
+
+
 def session_loop(rate_hz: float, duration_s: float, tmp: Path, extra: tuple[str, ...],
                  viewer: str = "web") -> tuple[list[int], dict]:
     """Run a simulated session at ``rate_hz``; its closed-loop latencies (µs) over ``duration_s`` and stats
-    (CPU of the session's processes, and apart from it of the viewer's server that viz streams to)."""
+    (CPU of the session's processes, and apart from it of the viewer's server that viz streams to and of the
+    viewer client attached to that server)."""
     name = f"bench-{uuid.uuid4().hex[:8]}"
     proto = tmp / "strokes.toml"
     proto.write_text(PROTOCOL)
@@ -166,17 +190,22 @@ def session_loop(rate_hz: float, duration_s: float, tmp: Path, extra: tuple[str,
                              "--duration", f"{duration_s + SETTLE_S + 10:g}", "--viewer", viewer,
                              "--record", str(run_dir / "bench.rrd"), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    client, received = None, None
     try:
         first = proc.stdout.readline()
         info = json.loads(Path(first.split(" endpoints ", 1)[1].strip()).read_text())
-        while "all nodes up" not in proc.stdout.readline():
+        while "all nodes up" not in (line := proc.stdout.readline()):
             if proc.poll() is not None:
                 raise RuntimeError("the session ended before all nodes were up")
+            page = VIEWER_LINE.search(line)
+            if page and client is None:
+                client, received = attach_viewer_client(page.group(1), run_dir)
         threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
         latencies: list[int] = []
         stats = {"commands_rejected": 0, "stale_stops": 0, "seq_gaps": 0}
         run = Path(first.split(" endpoints ", 1)[1].strip()).parent
-        pids = [proc.pid, *(p for n, p in json.loads((run / "pids.json").read_text()).items() if n != "sim")]
+        by_name = json.loads((run / "pids.json").read_text())
+        pids = [proc.pid, *(p for n, p in by_name.items() if n != "sim")]
         node = Node(BusConfig.joiner(tuple(info["endpoints"].values()),
                                      auth=join_auth(run, SessionKeys(name))), SessionKeys(name), "bench").open()
         collecting = False
@@ -191,21 +220,32 @@ def session_loop(rate_hz: float, duration_s: float, tmp: Path, extra: tuple[str,
         while time.monotonic() < end:
             node.poll(0.05)
         collecting = True
-        viewers = [c for p in pids for c in _children(p) if c not in pids]
-        cpu0, view0, t0 = sum(_cpu_s(p) for p in pids), sum(_cpu_s(p) for p in viewers), time.monotonic()
+        # the viewer's server is viz's child; the simulator, the launcher's child, is not the session's CPU
+        viewers = [c for p in pids for c in _children(p) if c not in pids and c not in by_name.values()]
+        clients = [client.pid] if client is not None and client.poll() is None else []
+        cpu0, t0 = sum(_cpu_s(p) for p in pids), time.monotonic()
+        view0, client0 = sum(_cpu_s(p) for p in viewers), sum(_cpu_s(p) for p in clients)
         end = t0 + duration_s
         while time.monotonic() < end:
             node.poll(0.05)
-        stats["cpu_cores"] = round((sum(_cpu_s(p) for p in pids) - cpu0) / (time.monotonic() - t0), 3)
+        window_s = time.monotonic() - t0
+        stats["cpu_cores"] = round((sum(_cpu_s(p) for p in pids) - cpu0) / window_s, 3)
         if viewers:
-            stats["viewer_server_cpu_cores"] = round((sum(_cpu_s(p) for p in viewers) - view0)
-                                                     / (time.monotonic() - t0), 3)
+            stats["viewer_server_cpu_cores"] = round((sum(_cpu_s(p) for p in viewers) - view0) / window_s, 3)
+        if client is not None:  # attached: still running, and what it received (bytes) grew over the window
+            stats["viewer_client_attached"] = client.poll() is None
+            stats["viewer_client_received_bytes"] = received.stat().st_size if received.is_file() else 0
+        if clients:
+            stats["viewer_client_cpu_cores"] = round((sum(_cpu_s(p) for p in clients) - client0) / window_s, 3)
         node.poll(1.1)  # the status that closes the window
         node.close()
         return latencies, stats
     finally:
         proc.terminate()
         proc.wait(30)
+        if client is not None:
+            client.terminate()
+            client.wait(10)
 
 
 def host_floor(duration_s: float) -> dict:

@@ -155,7 +155,7 @@ class ControlLoop:
         c, box = self.cycle, self.outbox
         return {"samples": c.samples, "commands": c.commands, "publish_dropped": box.dropped,
                 "publish_queue_high_water": box.high_water, "publish_errors": box.errors,
-                "publish_queue_max": box.maxlen, "watchdog_stops": c.watchdog_stops,
+                "publish_queue_max": box.maxlen, "publish_wakeups": box.wakeups, "watchdog_stops": c.watchdog_stops,
                 "longest_cycle_us": self.longest_cycle_us, "host_stalls": c.clock.stalls,
                 "busy_us_per_sample": self.busy_us // max(1, c.samples),
                 "waited_us_per_sample": self.waited_us // max(1, c.samples),

@@ -10,6 +10,11 @@ longer than one message's encode and put; with ``yield_below`` messages waiting 
 that stays busy must not starve the bus). Before, the publisher drained its queue regardless; each of the loop's
 own system calls then handed it the GIL for up to a switch interval (0.5 ms), several times a sample in a
 backlog, and at 1 kHz a backlog fed itself (a p99 of 17 ms).
+
+The loop wakes it at most every ``period_s`` (and at once when it yielded mid-queue, or for the watchdog), so it
+puts a few cycles' messages back to back, each still a put of its own: one wake-up of it, and of each
+subscriber's receiving thread, per burst rather than per sample (each wake-up of an idle thread here costs
+more than a put: docs/performance.md).
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ import collections
 import contextlib
 import os
 import threading
+import time
+from collections.abc import Callable
 from typing import Any
 
 from magrehab.contracts.bus import Node
@@ -27,14 +34,23 @@ OUTBOX_MAX = 4096
 YIELD_BELOW = OUTBOX_MAX // 8
 """The publisher yields to a busy loop only while fewer messages than this wait: a loop that stays busy (a backlog,
 a starved host) must not starve the bus until the queue drops messages."""
+PUBLISH_PERIOD_S = 0.020
+"""The publisher is woken at most this often: 4 samples' messages a burst at 200 Hz, 20 at 1 kHz. What the bus
+sees comes ≤ 20 ms later, against the viewer's 0.5 s batches and a 1 s status line."""
 
 
 class Outbox:
     """Bounded, drop-oldest, lock-free for the producer (the loop): ``put`` never blocks, a side thread publishes."""
 
-    def __init__(self, node: Node, maxlen: int = OUTBOX_MAX, yield_below: int = YIELD_BELOW) -> None:
+    def __init__(self, node: Node, maxlen: int = OUTBOX_MAX, yield_below: int = YIELD_BELOW,
+                 period_s: float = PUBLISH_PERIOD_S, clock: Callable[[], float] = time.monotonic) -> None:
         self.node = node
         self.yield_below = yield_below
+        self.period_s, self._clock = period_s, clock
+        self._next_wake_s = 0.0
+        self._resume = False
+        """It stopped with messages left (the loop began a cycle): the cycle's end wakes it, whatever the period."""
+        self.wakeups = 0
         self.items: collections.deque[tuple[str, Any]] = collections.deque(maxlen=maxlen)
         self.maxlen = maxlen
         self.dropped = 0
@@ -64,13 +80,19 @@ class Outbox:
             self.high_water = n + 1
         items.append((key, msg))
 
-    def wake(self) -> None:
-        """At the end of a cycle (``busy`` off): one byte into a pipe if the publisher sleeps and there is work
-        (no lock; a full pipe means already awake). Most cycles of an idle publisher with nothing queued, and of
-        a busy one, make no system call."""
+    def wake(self, now: bool = False) -> None:
+        """At the end of a cycle (``busy`` off): one byte into a pipe if the publisher sleeps, there is work and
+        ``period_s`` has passed since its last wake-up (``now``: whatever the period; no lock, a full pipe means
+        already awake). Most cycles make no system call."""
         self.busy = False
         if self._sleeping and (self.items or self._closing):
+            if not (now or self._resume or self._closing or len(self.items) >= self.yield_below):
+                t = self._clock()
+                if t < self._next_wake_s:
+                    return
+                self._next_wake_s = t + self.period_s
             self._sleeping = False
+            self.wakeups += 1
             with contextlib.suppress(BlockingIOError, OSError):
                 os.write(self._wfd, b"\0")
 
@@ -90,6 +112,7 @@ class Outbox:
                     self.published += 1
                 except Exception:  # the bus going away at shutdown must not kill the thread
                     self.errors += 1
+            self._resume = bool(items)
             if self._closing:
                 while items:  # the loop has stopped: what is left goes out
                     key, msg = items.popleft()

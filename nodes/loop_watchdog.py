@@ -147,7 +147,7 @@ class LoopWatchdog:
                   "queued_ms": round(queued_s * 1000, 1), "where": where,
                   "threads": "; ".join(f"{name}: {what}" for name, what in threads.items()),
                   "host_steal_ms": steal_ms, "loop_cpu_steal_ms": round(loop_cpu_stolen_s * 1000)}))
-        outbox.wake()
+        outbox.wake(now=True)
 
     def stop(self) -> None:
         self._stop.set()

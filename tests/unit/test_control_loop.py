@@ -71,6 +71,39 @@ def test_outbox_publishes_in_order_from_its_own_thread() -> None:
     assert box.dropped == 0
 
 
+def _blocked_reading(box: Outbox) -> bool:
+    """The publisher thread is asleep in its pipe's read (Linux: the read system call, number 0 on x86-64 and
+    63 on arm64)."""
+    try:
+        return Path(f"/proc/self/task/{box.native_id}/syscall").read_text().split()[0] in ("0", "63")
+    except (OSError, IndexError):
+        return False
+
+
+def test_the_loop_wakes_the_publisher_at_most_once_a_period_and_it_then_puts_every_message_queued() -> None:
+    """Cycles that end within ``period_s`` of the publisher's last wake-up make no system call: their messages go
+    out, each on its own, at the first cycle end after the period (a fake clock: no timing here)."""
+    pub = _Publisher()
+    now = [100.0]
+    box = Outbox(pub, maxlen=64, period_s=0.02, clock=lambda: now[0])  # type: ignore[arg-type]
+    box.start()
+    _wait(lambda: _blocked_reading(box))
+    box.put("k", 0)
+    box.wake()  # the first: at once
+    _wait(lambda: len(pub.published) == 1 and _blocked_reading(box))  # asleep on its pipe: only a wake-up wakes it
+    for i in range(1, 4):  # three more cycles within the period
+        box.put("k", i)
+        now[0] += 0.005
+        box.wake()
+    assert box.wakeups == 1 and len(pub.published) == 1 and len(box.items) == 3
+    now[0] += 0.006  # the period has passed since the first wake-up
+    box.wake()
+    _wait(lambda: len(pub.published) == 4)
+    assert box.wakeups == 2
+    box.close()
+    assert [m for _, m in pub.published] == [0, 1, 2, 3] and box.dropped == 0
+
+
 def test_a_full_outbox_drops_the_oldest_and_counts_them_without_blocking_the_producer() -> None:
     pub = _Publisher()
     pub.gate.clear()  # the bus is stuck: nothing leaves

@@ -19,7 +19,9 @@ from magrehab.contracts.awake_clock import AwakeClock
 from magrehab.drivers import protocol as proto
 from magrehab.nodes.realtime import thread_fifo
 
-WATCHDOG_PERIOD_S = 0.005
+WATCHDOG_PERIOD_S = 0.010
+"""Its step: a deadline of 50 ms fires within 50-60 ms of the loop's last cycle; each step is a wake-up of an idle
+thread (at 5 ms it was a third of the control process's context switches at 200 Hz)."""
 WATCHDOG_MAX_GAP_S = 0.020
 """The watchdog's own awake clock: a sleep of its own longer than this is a host stall, not the loop's fault."""
 ALL_THREADS_AFTER_S = 2 * WATCHDOG_PERIOD_S

@@ -22,8 +22,9 @@ from magrehab.contracts.node_status import final_status_line, report_status_ever
 from magrehab.drivers.sim.firmware import Truth as FirmwareTruth
 
 NODE_NAME = "sim"
-TRUTH_FLUSH_PERIOD_S = 0.005
-"""How often the bus thread publishes queued truth: a few samples' worth of delay, never the physics'."""
+TRUTH_FLUSH_PERIOD_S = 0.020
+"""How often the bus thread publishes queued truth (each message its own put): a few samples' worth of delay, never
+the physics'; one burst per wake-up of the recorder's receiving thread, as from the control loop's publisher."""
 APPLIED_KIND = "injection_applied"
 SIM_INJECTIONS = ("block_laser", "unblock_laser", "spasm", "unplug_serial")
 """Inject kinds the simulated platform applies (untargeted or ``target="sim"``); others are ignored."""

@@ -27,7 +27,9 @@ from magrehab.supervisor.supervisor_duties import INPUT_STALE_S
 log = logging.getLogger("magrehab.control")
 
 TICK_PERIOD_S = 0.010
-"""Driver staleness tick (STOP heartbeats while not active) and device-staleness check."""
+"""Driver staleness tick (STOP heartbeats while not active) and device-staleness check, run at the first cycle end
+once due (≤ ``WAIT_MAX_S`` late, against a 100 ms command staleness): the loop wakes for bytes, not for the tick
+(a third of its wake-ups at 200 Hz were tick timeouts a few ms before the next sample)."""
 LINK_STATUS_PERIOD_S = 1.0
 STATE_PERIOD_S = 0.2
 """``SupervisorState`` this often besides every transition (the isolated supervisor: 0.5 s): ``session status``
@@ -96,7 +98,7 @@ class ControlLoop:
                     time.sleep(min(WAIT_MAX_S, max(0.0, self._next_open_s - now)))
             else:
                 try:
-                    data = port.read(min(WAIT_MAX_S, max(0.0, next_tick - now)))
+                    data = port.read(WAIT_MAX_S)
                 except (*LINK_ERRORS, serial.SerialException) as e:
                     port.close()
                     now = mono()

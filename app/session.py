@@ -510,9 +510,10 @@ class SessionLauncher:
         k, st, node = self.keys, self.status, self.node
         now = time.monotonic
         node.watch_liveliness(st.on_alive)
-        node.subscribe(k.sample, Sample, self._on_sample)
-        node.subscribe(k.estimate, Estimate, self._on_estimate)
-        node.subscribe(k.setpoint, Setpoint, lambda m: st.on_setpoint(m, now()))
+        # deferred: handled at the next poll (every POLL_S), in arrival order, not a wake-up of this thread each
+        node.subscribe(k.sample, Sample, self._on_sample, deferred=True)
+        node.subscribe(k.estimate, Estimate, self._on_estimate, deferred=True)
+        node.subscribe(k.setpoint, Setpoint, lambda m: st.on_setpoint(m, now()), deferred=True)
         node.subscribe(k.supervisor_state, SupervisorState, lambda m: setattr(st, "supervisor", m))
         node.subscribe(k.link_status, LinkStatus, lambda m: setattr(st, "link", m))
         node.subscribe(k.events, Event, self._on_event)

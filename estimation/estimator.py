@@ -3,7 +3,9 @@
 - ``sensor``: encoder + laser (gated by ``LaserHealth``); reset to the laser when it has rejected it for long
   (the magnets detached and the model lost the top magnet). With a laser much noisier than the file says
   (``LaserNoiseTracker``), a parting it believes just after a crossing near the peak is undone on the force
-  where the laser agrees: such a laser cannot tell that parting from a hold.
+  where the laser agrees: such a laser cannot tell that parting from a hold. So is one after which the
+  coupling held more force than the peak it was modelled on (the adapter raised it): the model's peak was
+  low, the magnets did not part.
 - ``sensorless``: encoder only; the offset is observed through the bottom magnet's force balance.
 - ``fused``: the sensor-based filter while the laser is healthy, the sensorless one otherwise.
 
@@ -156,6 +158,7 @@ class DualEstimator:
         self._last_laser_seq: int | None = None
         self._laser_reading: tuple[float, float] = (-math.inf, 0.0)  # (device time s, x2 m) of the last valid one
         self._sensor_parted_s: float | None = None  # since when the sensor-based filter believes the magnets apart
+        self._sensor_parted_gain = 1.0  # the adapter's coupling gain when it parted
         self._force_balance_n = 0.0
         self._prev_v1 = 0.0
         self.resets = 0
@@ -201,9 +204,12 @@ class DualEstimator:
             self._recapture(self.sensor)
         elif self.sensor.ekf.detached:  # with it, only just after it parted, where the laser puts the top magnet
             if self._sensor_parted_s is None:
-                self._sensor_parted_s = t_s
+                self._sensor_parted_s, self._sensor_parted_gain = t_s, self.adapter.coupling_gain
             noisy = self.laser_noise.sigma_m >= self.tuning.noisy_laser_factor * self.params.laser.noise_m
-            if noisy and t_s - self._sensor_parted_s <= self.tuning.recapture_laser_window_s:
+            # The coupling has since held a force above the peak this parting was modelled on (the adapter
+            # raised it): the parting was the model's too-low peak, not the magnets'.
+            held = self.adapter.coupling_gain > self._sensor_parted_gain
+            if (noisy or held) and t_s - self._sensor_parted_s <= self.tuning.recapture_laser_window_s:
                 self._recapture(self.sensor, t_s)
         if not self.sensor.ekf.detached:
             self._sensor_parted_s = None

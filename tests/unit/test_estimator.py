@@ -131,3 +131,22 @@ def test_outputs_built_by_position_carry_each_field_in_its_place(params):
                            "sensor_offset_m": e.sensor.x1_m - e.sensor.x2_m, "fused_offset_sigma_m": e.offset_sigma_m,
                            "device_flags": 7, "peak_force_n": e.peak_force_n,
                            "laser_innovation_m": e.sensor.innovation[1]}
+
+
+def test_a_parting_on_a_too_low_peak_is_undone_when_the_coupling_holds_more(params):
+    """A coupling 30 % stronger than the model holds a spasm at ~16 N against the model's 13.8 N peak.
+
+    The model saturates there, so the sensor-based filter's offset runs past the critical one; with a
+    healthy 2 mm laser it used to stay parted, free, for ~50 ms (3.5 mm off the truth). The held force
+    raised the adapted peak since that parting: the filter recaptures on the force where the laser agrees."""
+    from magrehab.drivers.sim.scenario import Perturbation
+
+    sc = Scenario(name="strong", seed=3, participant=Participant(voluntary_force_n=1.0),
+                  plant_factors=(("magnet.energy_constant_n_per_m2", 1.3),),
+                  perturbations=(Perturbation(3.0, -17.0, 0.3),))
+    run = _run(params, sc, 5.0)
+    assert max(abs(e.coupling_force_n) for _, e, _ in run) > DualEstimator(params).model.peak_force_n
+    true_critical_m = SimulatedFirmware(params, sc).plant.model.critical_offset_m
+    assert max(abs(tr.x1_m - tr.x2_m) for _, _, tr in run) < 0.8 * true_critical_m  # the truth stays coupled
+    assert sum(e.sensor.detached for _, e, _ in run) <= 3
+    assert max(abs(e.sensor.x2_m - tr.x2_m) for _, e, tr in run) < 2e-3

@@ -104,6 +104,11 @@ class EstimatorTuning:
     # follows a free top magnet and a graze past the critical offset must stay a parting; at 3.5-5 mm against
     # the 3.5 mm critical offset it cannot tell a parting from a hold, and the free magnet follows its noise.
     noisy_laser_factor: float = 1.5
+    # ... or once the adapter raised the coupling's peak on a held force, since the parting and by this factor
+    # since the force was well below the peak: a graze past the critical offset holds the force near the peak,
+    # and the force balance's own errors there (a 30 % mass error times a spasm's acceleration, with the 5 %
+    # held-force margin) raise it a few percent.
+    held_peak_rise: float = 1.1
     adaptation: AdaptationTuning = field(default_factory=AdaptationTuning)
     laser_noise: LaserNoiseTuning = field(default_factory=LaserNoiseTuning)
 
@@ -159,6 +164,7 @@ class DualEstimator:
         self._laser_reading: tuple[float, float] = (-math.inf, 0.0)  # (device time s, x2 m) of the last valid one
         self._sensor_parted_s: float | None = None  # since when the sensor-based filter believes the magnets apart
         self._sensor_parted_gain = 1.0  # the adapter's coupling gain when it parted
+        self._calm_gain = 1.0  # ... and when it last was attached with the force well below the peak
         self._force_balance_n = 0.0
         self._prev_v1 = 0.0
         self.resets = 0
@@ -206,13 +212,17 @@ class DualEstimator:
             if self._sensor_parted_s is None:
                 self._sensor_parted_s, self._sensor_parted_gain = t_s, self.adapter.coupling_gain
             noisy = self.laser_noise.sigma_m >= self.tuning.noisy_laser_factor * self.params.laser.noise_m
-            # The coupling has since held a force above the peak this parting was modelled on (the adapter
-            # raised it): the parting was the model's too-low peak, not the magnets'.
-            held = self.adapter.coupling_gain > self._sensor_parted_gain
+            # The coupling has since held more force than the peak this parting was modelled on (the adapter
+            # raised it), and well above the peak believed while the force was low: the parting was the model's
+            # too-low peak, not the magnets'.
+            gain = self.adapter.coupling_gain
+            held = gain > self._sensor_parted_gain and gain > self.tuning.held_peak_rise * self._calm_gain
             if (noisy or held) and t_s - self._sensor_parted_s <= self.tuning.recapture_laser_window_s:
-                self._recapture(self.sensor, t_s)
+                self._recapture(self.sensor, t_s, nearer_than_parted=not noisy)
         if not self.sensor.ekf.detached:
             self._sensor_parted_s = None
+            if abs(self._force_balance_n) < 0.7 * self.model.peak_force_n:
+                self._calm_gain = self.adapter.coupling_gain
         self._adapt()
         self.mode = SENSOR if self.health.healthy else SENSORLESS
         if kernels is not None:
@@ -306,13 +316,15 @@ class DualEstimator:
         alpha = dt / (self.tuning.force_balance_tau_s + dt)
         self._force_balance_n += alpha * (seen - self._force_balance_n)
 
-    def _recapture(self, f: _Filter, laser_t_s: float | None = None) -> None:
+    def _recapture(self, f: _Filter, laser_t_s: float | None = None, nearer_than_parted: bool = False) -> None:
         """A filter that lost the top magnet re-finds it once the bottom magnet feels the coupling again.
 
         ``laser_t_s``: the laser is healthy, and the top magnet is re-found only where its latest reading (no
         older than ``recapture_laser_age_s``) agrees, within ``recapture_laser_sigma`` of its noise: near the
         peak force the coupled model barely holds the offset, and noise alone can take it past the critical
-        one while the coupling holds; a true parting moves the top magnet away from that branch."""
+        one while the coupling holds; a true parting moves the top magnet away from that branch.
+        ``nearer_than_parted``: a laser as the file says picks the branch, its reading nearer the attached one
+        than the parted estimate (a stronger coupling that held, then truly parted, must stay parted)."""
         if not f.ekf.detached or abs(self._force_balance_n) < self.tuning.recapture_force_n:
             return
         offset = f.ekf.model.coupling.offset_for_force(self._force_balance_n)
@@ -324,6 +336,8 @@ class DualEstimator:
             sigma = math.hypot(self.laser_noise.sigma_m, self.tuning.recapture_sigma_m)
             if laser_t_s - at_s > self.tuning.recapture_laser_age_s or abs(
                     x1 - offset - x2_m) > self.tuning.recapture_laser_sigma * sigma:
+                return
+            if nearer_than_parted and abs(x1 - offset - x2_m) >= abs(f.ekf.state[X2] - x2_m):
                 return
         f.ekf.reset_top_to(x1 - offset, self.tuning.recapture_sigma_m)
         f.ekf.x[DIST, 0] = 0.0

@@ -4,8 +4,9 @@
   (the magnets detached and the model lost the top magnet). With a laser much noisier than the file says
   (``LaserNoiseTracker``), a parting it believes just after a crossing near the peak is undone on the force
   where the laser agrees: such a laser cannot tell that parting from a hold. So is one after which the
-  coupling held more force than the peak it was modelled on (the adapter raised it): the model's peak was
-  low, the magnets did not part.
+  coupling held ≥ 10 % more force than the peak it was modelled on (the adapter raised it), where the laser's
+  reading is nearer the attached branch than the parted estimate: the model's peak was low, not the magnets
+  apart.
 - ``sensorless``: encoder only; the offset is observed through the bottom magnet's force balance.
 - ``fused``: the sensor-based filter while the laser is healthy, the sensorless one otherwise.
 

@@ -202,7 +202,9 @@ def test_losing_the_operator_console_ends_the_session_cleanly(tmp_path: Path, ho
     from magrehab.viz.recordings import has_footer
 
     run, rec = tmp_path / "run", tmp_path / "s.rrd"
-    proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", "--duration", "60", "--no-status",
+    # The status lines (stdout is a pipe: one a second) say when the supervisor runs the protocol: a session
+    # ended before that exits 1 ("the protocol never ran"), which is not what this test is about.
+    proc = subprocess.Popen([str(MAGREHAB), "session", "start", "--sim", "--duration", "60",
                              "--run-dir", str(run), "--viewer", "none", "--record", str(rec)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pids: dict[str, int] = {}
@@ -211,7 +213,8 @@ def test_losing_the_operator_console_ends_the_session_cleanly(tmp_path: Path, ho
         while "all nodes up" not in (line := proc.stdout.readline()):
             assert line and time.monotonic() < deadline, "the session never came up"
         pids = json.loads((run / "pids.json").read_text())
-        time.sleep(1.0)
+        while "supervisor running" not in (line := proc.stdout.readline()):
+            assert line and time.monotonic() < deadline, "the supervisor never ran the protocol"
         if how == "SIGHUP":
             proc.send_signal(signal.SIGHUP)
             out = proc.stdout.read()

@@ -131,6 +131,9 @@ def evaluate_cmd(
     jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, max=64,
                                       help="Scenarios run in parallel (processes); results are identical.")] = 1,
     calibration: CalibrationOpt = None,
+    believe_plant: Annotated[bool, typer.Option(
+        "--believe-plant", help="magrehab believes each scenario's true plant (the platform file × its [plant] "
+        "factors), as a perfect `calibrate` would write it: the figures no calibration can beat.")] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Run scenarios in one process (simulated platform + the live cores), deterministic and fast: RMSE."""
@@ -140,9 +143,12 @@ def evaluate_cmd(
     from magrehab.contracts.config import load_platform
     from magrehab.contracts.paths import DEFAULT_PROTOCOL
 
+    if calibration and believe_plant:
+        raise UserInputError("--calibration and --believe-plant: give one (both say what magrehab believes)")
     params = load_platform(platform)
     believed = load_believed(params, calibration) if calibration else None
-    result = evaluate(params, scenarios, protocol, DEFAULT_PROTOCOL, jobs=jobs, believed=believed)
+    result = evaluate(params, scenarios, protocol, DEFAULT_PROTOCOL, jobs=jobs, believed=believed,
+                      believe_plant=believe_plant)
     if json_out:
         _emit_json(result)
     else:

@@ -229,19 +229,28 @@ def _run_job(job: tuple[PlatformParams, Scenario, TrajectoryProtocol, PlatformPa
 
 
 def evaluate(params: PlatformParams, paths: list[Path], protocol_path: Path | None,
-             default_protocol: Path, jobs: int = 1, believed: PlatformParams | None = None) -> dict:
-    """Run every scenario; ``jobs`` > 1 runs them in that many processes (results identical, in order)."""
+             default_protocol: Path, jobs: int = 1, believed: PlatformParams | None = None,
+             believe_plant: bool = False) -> dict:
+    """Run every scenario; ``jobs`` > 1 runs them in that many processes (results identical, in order).
+
+    ``believe_plant``: magrehab believes each scenario's true plant (the file × its ``[plant]`` factors; its
+    ``[sensors]`` stay the file's, as `calibrate` writes no sensor noise): what a perfect calibration gives.
+    """
     files = scenario_files(paths)
     scenarios = [load_scenario(f) for f in files]  # validate all before running any
-    protocol_cache: dict[Path, TrajectoryProtocol] = {}
+    protocol_cache: dict[tuple[Path, tuple], TrajectoryProtocol] = {}
+
+    def believed_for(sc: Scenario) -> PlatformParams | None:
+        return params.scaled(dict(sc.plant_factors)) if believe_plant else believed
 
     def protocol_for(sc: Scenario) -> TrajectoryProtocol:
         p = protocol_path or _scenario_protocol(sc) or default_protocol
-        if p not in protocol_cache:
-            protocol_cache[p] = load_protocol(p, believed or params)
-        return protocol_cache[p]
+        key = (p, sc.plant_factors if believe_plant else ())
+        if key not in protocol_cache:
+            protocol_cache[key] = load_protocol(p, believed_for(sc) or params)
+        return protocol_cache[key]
 
-    work = [(params, sc, protocol_for(sc), believed) for sc in scenarios]
+    work = [(params, sc, protocol_for(sc), believed_for(sc)) for sc in scenarios]
     if jobs > 1 and len(work) > 1:
         import multiprocessing
 

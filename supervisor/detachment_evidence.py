@@ -116,6 +116,7 @@ class EvidenceTuning:
     innovation_window_s: float = 2.0
     innovation_min_readings: int = 15
     innovation_floor_m: float = 5e-4
+    parted_margin: float = 0.05
 
 
 class Evidence(NamedTuple):
@@ -134,6 +135,7 @@ class DetachmentEvidence:
     def __init__(self, peak_force_n: float, critical_offset_m: float, tuning: EvidenceTuning | None = None) -> None:
         self.model_peak_n = peak_force_n
         self.limit_n = peak_force_n
+        self.parted_at_n = math.inf  # the crest of the last parting confirmed, × (1 + parted_margin)
         self.critical_offset_m = critical_offset_m
         self.tuning = tuning or EvidenceTuning()
         self._raw: deque[tuple[int, float]] = deque()  # (t_us, |F|) over smoothing_window_s
@@ -154,7 +156,7 @@ class DetachmentEvidence:
     def set_limit(self, adapted_peak_n: float) -> None:
         """The adapted peak: limits follow it down, never above the model's."""
         if math.isfinite(adapted_peak_n) and adapted_peak_n > 0:
-            self.limit_n = min(self.model_peak_n, adapted_peak_n)
+            self.limit_n = min(self.model_peak_n, adapted_peak_n, self.parted_at_n)
 
     def reset(self) -> None:
         self._holdoff_pending = True
@@ -279,6 +281,10 @@ class DetachmentEvidence:
         return best / window_s
 
     def _confirm(self, kind: str, reason: str) -> Evidence:
+        crest = max((f for _, f in self._history), default=0.0)
+        if crest >= self.tuning.arm_fraction * self.model_peak_n:
+            self.parted_at_n = min(self.parted_at_n, (1.0 + self.tuning.parted_margin) * crest)
+            self.limit_n = min(self.limit_n, self.parted_at_n)
         self._armed_us = None
         self._rearm = True
         return Evidence(kind, False, False, reason)

@@ -116,6 +116,8 @@ class EvidenceTuning:
     innovation_window_s: float = 2.0
     innovation_min_readings: int = 15
     innovation_floor_m: float = 5e-4
+    # A parting's crest (on the 15 ms mean) read 0.89-1.06 of the true peak on the sweep: the limit it sets is
+    # 5 % above it.
     parted_margin: float = 0.05
 
 
@@ -135,7 +137,8 @@ class DetachmentEvidence:
     def __init__(self, peak_force_n: float, critical_offset_m: float, tuning: EvidenceTuning | None = None) -> None:
         self.model_peak_n = peak_force_n
         self.limit_n = peak_force_n
-        self.parted_at_n = math.inf  # the crest of the last parting confirmed, × (1 + parted_margin)
+        self.parted_at_n = math.inf  # the least crest of the partings learned (learn_parting), × (1 + parted_margin)
+        self.last_crest_n = 0.0  # the mean force's crest before the last confirmation
         self.critical_offset_m = critical_offset_m
         self.tuning = tuning or EvidenceTuning()
         self._raw: deque[tuple[int, float]] = deque()  # (t_us, |F|) over smoothing_window_s
@@ -157,6 +160,14 @@ class DetachmentEvidence:
         """The adapted peak: limits follow it down, never above the model's."""
         if math.isfinite(adapted_peak_n) and adapted_peak_n > 0:
             self.limit_n = min(self.model_peak_n, adapted_peak_n, self.parted_at_n)
+
+    def learn_parting(self) -> None:
+        """The last confirmation was the coupled magnets parting (the supervisor acted on it): its crest is what
+        this coupling holds, so the limit follows it down for the rest of the session (never up). Not the
+        confirmations while the magnets are already apart (a recovery's swings): their crests are no peak."""
+        if self.last_crest_n >= self.tuning.arm_fraction * self.model_peak_n:
+            self.parted_at_n = min(self.parted_at_n, (1.0 + self.tuning.parted_margin) * self.last_crest_n)
+            self.limit_n = min(self.limit_n, self.parted_at_n)
 
     def reset(self) -> None:
         self._holdoff_pending = True
@@ -281,10 +292,7 @@ class DetachmentEvidence:
         return best / window_s
 
     def _confirm(self, kind: str, reason: str) -> Evidence:
-        crest = max((f for _, f in self._history), default=0.0)
-        if crest >= self.tuning.arm_fraction * self.model_peak_n:
-            self.parted_at_n = min(self.parted_at_n, (1.0 + self.tuning.parted_margin) * crest)
-            self.limit_n = min(self.limit_n, self.parted_at_n)
+        self.last_crest_n = max((f for _, f in self._history), default=0.0)
         self._armed_us = None
         self._rearm = True
         return Evidence(kind, False, False, reason)

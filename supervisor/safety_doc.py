@@ -69,8 +69,8 @@ coupling's peak known (docs/detection.md: the table, derivations and figures):
 
 - armed when the force reaches {arm_fraction:.0%} of the model's peak force Fp (13.78 N with the shipped
   parameters);
-- pre-alarm at {prealarm_fraction:.0%} of the peak limit (Fp, or the estimator's adapted peak when lower,
-  never higher) (→ `warning`: the motor slows), cleared below
+- pre-alarm at {prealarm_fraction:.0%} of the peak limit (Fp; the adapted peak or {parted:.2f}× a confirmed
+  parting's crest when lower, never higher) (→ `warning`: the motor slows), cleared below
   {prealarm_clear_fraction:.0%} once disarmed;
 - confirmed when, armed, the force **collapses** by {collapse_drop:.0%} from its maximum within
   {collapse_window_ms:.0f} ms (steepest {steepest_window_ms:.0f} ms fall ≥ {steepest_min_rate_per_s:.0f}× it per s),
@@ -119,6 +119,7 @@ def render() -> str:
               "steepest_window_ms": e.steepest_window_s * 1000, "gone_window_ms": e.gone_window_s * 1000,
               "laser_after_armed_ms": e.laser_after_armed_s * 1000,
               "max_position_sigma_mm": r.max_position_sigma_m * 1000,
-              "warning_factor": a.warning_speed_factor, "blind": SupervisorTuning().blind_force_fraction}
+              "warning_factor": a.warning_speed_factor, "blind": SupervisorTuning().blind_force_fraction,
+              "parted": 1.0 + e.parted_margin}
     return (_INTRO.format(**values) + transition_table_markdown() + "\n```mermaid\n" + mermaid_diagram() + "```\n"
             + _WATCHDOG.format(**values))

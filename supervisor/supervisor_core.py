@@ -227,6 +227,7 @@ class SupervisorCore:
             self._fire(Trigger.PREALARM_CLEAR, t_us, why)
         elif verdict == "detached" and self.state in (State.RUNNING, State.WARNING):
             if self._fire(Trigger.DETACHED, t_us, why):
+                self.watchdog.evidence.learn_parting()
                 self.recovery.start(t_us)
                 self._actions.append(("pause", None))
         elif verdict == "detached" and self.state != State.RECOVERING and (

@@ -103,7 +103,9 @@ def _stop_control_placement(answer_logged_first: bool, named: bool) -> tuple[int
     events = inputs.logged["event"]
     k, (_, answer) = next((k, e) for k, e in enumerate(events)
                           if e[1].kind == "transition" and e[1].data["trigger"] == "stop")
-    data = {**answer.data, **({"control_wall_ns": control.wall_ns} if named else {})}
+    # A live answer names its control already: unnamed, it is an older recording's answer.
+    data = {**{k: v for k, v in answer.data.items() if k != "control_wall_ns"},
+            **({"control_wall_ns": control.wall_ns} if named else {})}
     events[k] = (control_at - 2 if answer_logged_first else control_at, msgspec.structs.replace(answer, data=data))
     item, = [i for i in build_schedule(inputs).items if i.topic == "control"]
     return item.device_time_us, answer.device_time_us

@@ -51,7 +51,8 @@ class CoupledTracker:
     reattachments_s: list[float] = field(default_factory=list)
     """Device times the supervisor declared the magnets re-attached (``reattached`` adds one as it happens)."""
     episodes: list[list] = field(default_factory=list)
-    """[true crossing s, last sample past the critical offset s, laser blocked at any time] per episode."""
+    """[true crossing s, last sample past the critical offset s, laser blocked at any time, deepest past the
+    critical offset m] per episode: a graze of 0.05 mm and a parting of 6 cm are both detachments."""
     last_detached_s: float = -math.inf
 
     def reattached(self, t_s: float) -> None:
@@ -62,16 +63,19 @@ class CoupledTracker:
         if abs(true_offset_m) >= self.critical_offset_m:
             last = self.episodes[-1][1] if self.episodes else -math.inf
             if last < t_s - COUPLED_SETTLE_S or any(last < r < t_s for r in self.reattachments_s):
-                self.episodes.append([t_s, t_s, False])
-            self.episodes[-1][1] = t_s
-            self.episodes[-1][2] = self.episodes[-1][2] or laser_blocked
+                self.episodes.append([t_s, t_s, False, 0.0])
+            ep = self.episodes[-1]
+            ep[1] = t_s
+            ep[2] = ep[2] or laser_blocked
+            ep[3] = max(ep[3], abs(true_offset_m) - self.critical_offset_m)
             self.last_detached_s = t_s
         return t_s - self.last_detached_s > COUPLED_SETTLE_S
 
 
 def match_detachments(episodes: list[list], detections_s: list[float], reattachments_s: list[float],
                       faults_s: list[float] = (), fault_spans_s: list[tuple[float, float]] = ()) -> dict:
-    """Rows ``{true_s, detected_s, reattached_s, laser_blocked, fault_s}`` per episode, and the false detections.
+    """Rows ``{true_s, detected_s, reattached_s, laser_blocked, fault_s, depth_mm}`` per episode, and the false
+    detections. ``depth_mm``: how far the true offset went past the critical offset (a graze: ≤ 1 mm).
 
     ``fault_s``: the first fault latch in the episode's detection window (``faults_s``: device times of the
     latches), else the latch of a fault still latched at the crossing (``fault_spans_s``: (latched, left) device
@@ -79,7 +83,7 @@ def match_detachments(episodes: list[list], detections_s: list[float], reattachm
     known."""
     used: set[int] = set()
     rows = []
-    for start, end, blocked in episodes:
+    for start, end, blocked, *deepest in episodes:
         hit = next((i for i, d in enumerate(detections_s)
                     if i not in used and start - DETECTION_EARLY_S <= d <= end + DETECTION_LATE_S), None)
         detected = None if hit is None else detections_s[hit]
@@ -91,6 +95,7 @@ def match_detachments(episodes: list[list], detections_s: list[float], reattachm
                      "laser_blocked": blocked,
                      "fault_s": next((round(f, 6) for f in sorted(faults_s)
                                       if start - DETECTION_EARLY_S <= f <= end + DETECTION_LATE_S),
-                                     next((round(a, 6) for a, b in fault_spans_s if a <= start <= b), None))})
+                                     next((round(a, 6) for a, b in fault_spans_s if a <= start <= b), None)),
+                     "depth_mm": round(deepest[0] * 1000, 3) if deepest else None})
     false_s = [round(d, 6) for i, d in enumerate(detections_s) if i not in used]
     return {"detachments": rows, "false_detachments": len(false_s), "false_detections_s": false_s}

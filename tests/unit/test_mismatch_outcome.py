@@ -52,3 +52,20 @@ def test_a_fault_still_latched_at_the_crossing_is_its_fault() -> None:
     assert held["detachments"][0]["fault_s"] == 9.5 and outcome(held["detachments"][0]) == "safe_fault"
     left = match_detachments(eps, [], [], faults_s=[9.5], fault_spans_s=[(9.5, 9.8)])  # reset before it
     assert left["detachments"][0]["fault_s"] is None
+
+
+def test_each_detachment_reports_how_deep_past_the_critical_offset_it_went() -> None:
+    """A graze (0.2 mm past and back) and a parting (6 cm) are both detachments; ``depth_mm`` tells them apart."""
+    from magrehab.app.metrics import CoupledTracker
+
+    tracker = CoupledTracker(0.0035)
+    for i in range(600):
+        t = i * 0.01
+        graze = 0.0035 + 0.0002 * max(0.0, 1 - abs(t - 1.05) / 0.05) if 1.0 <= t < 1.1 else 0.0
+        parting = 0.0035 + 0.06 * (t - 4.0) if 4.0 <= t < 5.0 else 0.0
+        tracker.step(t, -(graze or parting), False)
+    rows = match_detachments(tracker.episodes, [4.02], [])["detachments"]
+    assert [round(r["true_s"], 2) for r in rows] == [1.0, 4.0]
+    assert 0.15 <= rows[0]["depth_mm"] <= 0.2 + 1e-9 and rows[0]["detected_s"] is None
+    assert rows[1]["depth_mm"] > 55.0 and rows[1]["detected_s"] == 4.02
+    assert match_detachments([[1.0, 1.1, False]], [], [])["detachments"][0]["depth_mm"] is None  # no depth known

@@ -252,16 +252,26 @@ def test_operator_controls_of_a_live_session_land_where_the_live_supervisor_acte
     """Pause, resume and stop during a live session, in either deployment: the replay takes the same transitions
     at the same device times. (The composed loop runs ahead of the recorder: placed where the recorder saw it,
     a control landed a sample or more before the live supervisor had acted on it.)"""
-    live = LiveSession(tmp_path, "ctl", SLOW_STROKES, extra_args=deployment[1], keep_samples=False)
-    try:
-        live.wait_for(lambda: live.state() is not None and live.state().state == "running", 30, "running")
-        for action in ("pause", "resume", "stop"):
-            time.sleep(1.0)
-            live.cli("session", action)
-        time.sleep(0.5)
-        live.stop()
-    finally:
-        live.close()
+    for attempt in range(2):
+        # A session a loaded host starves into a staleness fault (the isolated scheduler's set-points 150 ms
+        # late) refuses the controls, rightly: that is not what this checks, so it runs once more.
+        live = LiveSession(tmp_path, "ctl", SLOW_STROKES, extra_args=deployment[1],
+                           keep_samples=False)
+        try:
+            live.wait_for(lambda s=live: s.state() is not None and s.state().state == "running", 30, "running")
+            for action in ("pause", "resume", "stop"):
+                time.sleep(1.0)
+                out = live.cli("session", action, expect=None)
+                stale = any(st.state == "fault" and "stale" in st.reason for _, st in live.states)
+                if "refused" in out and attempt == 0 and stale:
+                    break
+                assert "refused" not in out, out
+            else:
+                time.sleep(0.5)
+                live.stop()
+                break
+        finally:
+            live.close()
     r = _replay(live.record, tmp_path / "R2.rrd", tmp_path)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     def operator_transitions(path: Path) -> list[tuple]:

@@ -87,8 +87,9 @@ def test_an_unseen_sweep_mostly_within_50_ms_and_false_alarms_rare(unseen_sweep)
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="NOT REACHED (docs/detection.md, Limits): an offset that crosses the true "
                    "critical offset by 0.01-1 mm and comes back by itself leaves the force at 93 %+ of its peak; "
-                   "a slow parting is 0.9-1.2 mm apart 50 ms past the crossing, and the laser rules confirm it "
-                   "125-325 ms after; a held spasm let go falls as fast as some partings (15-18/s of its crest)")
+                   "a slow parting is at most 1 mm apart 50 ms past the crossing, and the laser rules confirm it "
+                   "55-545 ms after; a held spasm let go falls as fast as some partings (15-18/s of its crest). "
+                   "The same with the true plant believed (evaluate --believe-plant)")
 def test_the_detection_bar_on_an_unseen_sweep(unseen_sweep):
     assert _detection_bar(unseen_sweep) == []
 

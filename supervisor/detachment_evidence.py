@@ -17,8 +17,9 @@ stronger (a weaker magnet, a thicker plate). So no rule here needs the true peak
 - laser innovations: the sensor filter's last ``run_readings`` laser innovations all lie on the parting's side
   (the laser sees the top magnet farther behind than the coupled model puts it), each by a robust σ of the
   recent innovations, together by ``run_sum_sigma``, while armed and the force is falling from its crest;
-- pre-alarm: the force reached ``prealarm_fraction`` of the limit, the adapted peak when lower than the
-  model's, never higher (the model-based warning: slower motion).
+- pre-alarm: the force reached ``prealarm_fraction`` of the limit, the adapted peak or 1 + ``parted_margin``
+  times the crest of a parting the supervisor acted on when lower than the model's, never higher (the
+  model-based warning: slower motion).
 
 A confirmation is any of collapse, top mass gone, laser run (while armed), laser offset, laser innovations.
 The thresholds are fractions of the force's own recent maximum (the laser innovations': of their own recent

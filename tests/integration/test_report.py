@@ -31,7 +31,8 @@ def test_evaluate_keys_and_table_shape(figures) -> None:
     for table in ("rmse_m", "rmse_coupled_m"):
         assert set(figures[table]) == {"sensor", "sensorless", "fused", "follow_baseline"}
         assert set(figures[table]["follow_baseline"]) == {"x2"}
-    assert set(figures["detachments"][0]) == {"true_s", "detected_s", "reattached_s", "laser_blocked", "fault_s"}
+    assert set(figures["detachments"][0]) == {"true_s", "detected_s", "reattached_s", "laser_blocked", "fault_s",
+                                              "depth_mm"}
 
 
 def test_figures_are_sane(figures) -> None:
@@ -41,6 +42,7 @@ def test_figures_are_sane(figures) -> None:
     (d,) = figures["detachments"]
     assert 0 <= d["detected_s"] - d["true_s"] < 0.1  # detection latency
     assert 0 < d["reattached_s"] - d["detected_s"] < 3.0  # recovery time
+    assert d["depth_mm"] > 5.0  # the sample's spasm parts the magnets: no graze
     assert figures["false_detachments"] == 0 and figures["faults"] == [] and figures["end_stop_hits"] == 0
     (w,) = figures["laser_blocked_windows"]
     assert w["sensorless_fraction"] > 0.9  # the laser-blocked window ran on the sensorless filter

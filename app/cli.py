@@ -132,8 +132,9 @@ def evaluate_cmd(
                                       help="Scenarios run in parallel (processes); results are identical.")] = 1,
     calibration: CalibrationOpt = None,
     believe_plant: Annotated[bool, typer.Option(
-        "--believe-plant", help="magrehab believes each scenario's true plant (the platform file × its [plant] "
-        "factors), as a perfect `calibrate` would write it: the figures no calibration can beat.")] = False,
+        "--believe-plant", help="magrehab believes each scenario's true plant (the platform file × the "
+        "scenario's plant factors), as a perfect `calibrate` would write it: the figures no calibration can "
+        "beat.")] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Run scenarios in one process (simulated platform + the live cores), deterministic and fast: RMSE."""

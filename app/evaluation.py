@@ -240,17 +240,15 @@ def evaluate(params: PlatformParams, paths: list[Path], protocol_path: Path | No
     scenarios = [load_scenario(f) for f in files]  # validate all before running any
     protocol_cache: dict[tuple[Path, tuple], TrajectoryProtocol] = {}
 
-    def believed_for(sc: Scenario) -> PlatformParams | None:
-        return params.scaled(dict(sc.plant_factors)) if believe_plant else believed
-
-    def protocol_for(sc: Scenario) -> TrajectoryProtocol:
+    def job(sc: Scenario) -> tuple[PlatformParams, Scenario, TrajectoryProtocol, PlatformParams | None]:
+        belief = params.scaled(dict(sc.plant_factors)) if believe_plant else believed
         p = protocol_path or _scenario_protocol(sc) or default_protocol
         key = (p, sc.plant_factors if believe_plant else ())
         if key not in protocol_cache:
-            protocol_cache[key] = load_protocol(p, believed_for(sc) or params)
-        return protocol_cache[key]
+            protocol_cache[key] = load_protocol(p, belief or params)
+        return params, sc, protocol_cache[key], belief
 
-    work = [(params, sc, protocol_for(sc), believed_for(sc)) for sc in scenarios]
+    work = [job(sc) for sc in scenarios]
     if jobs > 1 and len(work) > 1:
         import multiprocessing
 

@@ -83,7 +83,7 @@ def match_detachments(episodes: list[list], detections_s: list[float], reattachm
     known."""
     used: set[int] = set()
     rows = []
-    for start, end, blocked, *deepest in episodes:
+    for start, end, blocked, deepest_m in episodes:
         hit = next((i for i, d in enumerate(detections_s)
                     if i not in used and start - DETECTION_EARLY_S <= d <= end + DETECTION_LATE_S), None)
         detected = None if hit is None else detections_s[hit]
@@ -96,6 +96,6 @@ def match_detachments(episodes: list[list], detections_s: list[float], reattachm
                      "fault_s": next((round(f, 6) for f in sorted(faults_s)
                                       if start - DETECTION_EARLY_S <= f <= end + DETECTION_LATE_S),
                                      next((round(a, 6) for a, b in fault_spans_s if a <= start <= b), None)),
-                     "depth_mm": round(deepest[0] * 1000, 3) if deepest else None})
+                     "depth_mm": round(deepest_m * 1000, 3)})
     false_s = [round(d, 6) for i, d in enumerate(detections_s) if i not in used]
     return {"detachments": rows, "false_detachments": len(false_s), "false_detections_s": false_s}

@@ -23,12 +23,12 @@ def test_a_fault_in_time_is_safe_only_with_the_laser_blocked() -> None:
 
 
 def test_each_episode_gets_the_first_fault_in_its_window() -> None:
-    out = match_detachments([[10.0, 10.4, True], [20.0, 20.2, False]], [10.3], [11.0],
+    out = match_detachments([[10.0, 10.4, True, 0.01], [20.0, 20.2, False, 0.01]], [10.3], [11.0],
                             faults_s=[5.0, 10.6, 10.01, 30.0])
     first, second = out["detachments"]
     assert first["fault_s"] == 10.01 and first["detected_s"] == 10.3
     assert second["fault_s"] is None and second["detected_s"] is None
-    assert match_detachments([[1.0, 1.1, False]], [], [])["detachments"][0]["fault_s"] is None
+    assert match_detachments([[1.0, 1.1, False, 0.01]], [], [])["detachments"][0]["fault_s"] is None
 
 
 def test_a_crossing_after_a_declared_reattachment_is_a_new_detachment() -> None:
@@ -47,7 +47,7 @@ def test_a_crossing_after_a_declared_reattachment_is_a_new_detachment() -> None:
 
 def test_a_fault_still_latched_at_the_crossing_is_its_fault() -> None:
     """The motor stopped before the magnets parted (laser blind, the force near the limit): the safe outcome."""
-    eps = [[10.0, 10.4, True]]
+    eps = [[10.0, 10.4, True, 0.01]]
     held = match_detachments(eps, [], [], faults_s=[9.5], fault_spans_s=[(9.5, float("inf"))])
     assert held["detachments"][0]["fault_s"] == 9.5 and outcome(held["detachments"][0]) == "safe_fault"
     left = match_detachments(eps, [], [], faults_s=[9.5], fault_spans_s=[(9.5, 9.8)])  # reset before it
@@ -68,4 +68,4 @@ def test_each_detachment_reports_how_deep_past_the_critical_offset_it_went() -> 
     assert [round(r["true_s"], 2) for r in rows] == [1.0, 4.0]
     assert 0.15 <= rows[0]["depth_mm"] <= 0.2 + 1e-9 and rows[0]["detected_s"] is None
     assert rows[1]["depth_mm"] > 55.0 and rows[1]["detected_s"] == 4.02
-    assert match_detachments([[1.0, 1.1, False]], [], [])["detachments"][0]["depth_mm"] is None  # no depth known
+    assert match_detachments([[1.0, 1.1, False, 2.5e-4]], [], [])["detachments"][0]["depth_mm"] == 0.25
